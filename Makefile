@@ -1,0 +1,30 @@
+# Every target bootstraps .venv on first use, so a fresh clone needs only Python 3.11 and pip.
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+PROFILE ?= quick
+DATA_ROOT ?=
+TABLE_FLAGS = --profile=$(PROFILE) $(if $(DATA_ROOT),--data_root=$(DATA_ROOT))
+
+.PHONY: install test bench table1 tables figures clean-venv
+
+install: $(STAMP)
+
+$(STAMP): setup.py
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	@touch $(STAMP)
+
+test: $(STAMP)
+	$(PY) -m pytest tests
+
+bench: $(STAMP)
+	$(PY) -m experiments.benchmark
+
+table1: $(STAMP)
+	$(PY) -m experiments.table1
+
+clean-venv:
+	rm -rf $(VENV)

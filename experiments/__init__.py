@@ -1,0 +1,1 @@
+"""absl-flag entry points, one per job: ``python -m experiments.<job> --help``."""

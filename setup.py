@@ -1,0 +1,24 @@
+"""Installs ssl-pose: a TensorFlow 2 reproduction of Kayhan et al. (arXiv:1912.04618).
+
+TensorFlow and Keras are pinned to one tested release: the model's variable layout, the
+original-checkpoint import and the SavedModel export are checked against it, and a silent
+upgrade of either changes numbers users compare against.
+"""
+from setuptools import find_packages, setup
+
+setup(
+    name="ssl-pose",
+    version="0.1.0",
+    description="DAU-Net and semi-supervised 2D pose estimation of surgical instruments",
+    python_requires=">=3.11,<3.12",
+    packages=find_packages(include=["ssl_pose", "ssl_pose.*", "experiments", "experiments.*"]),
+    install_requires=[
+        "tensorflow-cpu==2.21.0",
+        "keras==3.15.1",
+        "numpy>=1.26,<3",
+        "opencv-python-headless>=4.9,<6",
+        "scipy>=1.11,<2",
+        "absl-py>=2.1,<3",
+    ],
+    extras_require={"test": ["pytest>=8,<9"]},
+)

@@ -1,0 +1,1 @@
+"""Data: annotation loaders, the synthetic stand-in, targets, augmentation, tf.data pipelines."""
