@@ -1,0 +1,71 @@
+"""Total-variation confidence of output maps (REFERENCE.md section 4).
+
+``V(y) = sum_c sum_ij |y[i+1,j,c] - y[i,j,c]| + |y[i,j+1,c] - y[i,j,c]|``: the anisotropic total
+variation of one image over all its channels, computed on the raw network output at network
+resolution (equal to ``tf.image.total_variation``). Low TV means flat maps, i.e. low confidence.
+
+The paper's absolute thresholds (700, 1000 for multi-instrument frames, 400 for single ones)
+were set for 256 x 320 x 9 EndoVis outputs. The TV of a fixed-shape peak (a blob whose size is a
+fixed fraction of the frame) grows linearly with the image scale: its pixel differences shrink
+as 1/s while their number grows as s**2. ``scale_tv_threshold`` applies that rule to move a
+threshold to another output size. Thresholds are not rescaled for a different channel count.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import tensorflow as tf
+
+PAPER_OUTPUT_SIZE = (256, 320)
+
+
+def _rank_error(shape) -> ValueError:
+    return ValueError(f"total variation expects maps of shape (H, W, C) or (B, H, W, C), "
+                      f"got shape {tuple(shape)}")
+
+
+def total_variation(maps) -> tf.Tensor:
+    """Anisotropic TV of (B, H, W, C) maps -> float32 (B,), or of (H, W, C) -> float32 scalar.
+
+    Sums absolute vertical and horizontal neighbour differences over all channels; works
+    eagerly and inside ``tf.function`` (the rank must be static).
+    """
+    maps = tf.convert_to_tensor(maps)
+    rank = maps.shape.rank
+    if rank not in (3, 4):
+        raise _rank_error(maps.shape)
+    maps = tf.cast(maps, tf.float32)
+    batched = maps if rank == 4 else maps[tf.newaxis]
+    vertical = tf.reduce_sum(tf.abs(batched[:, 1:] - batched[:, :-1]), axis=[1, 2, 3])
+    horizontal = tf.reduce_sum(tf.abs(batched[:, :, 1:] - batched[:, :, :-1]), axis=[1, 2, 3])
+    tv = vertical + horizontal
+    return tv if rank == 4 else tv[0]
+
+
+def total_variation_np(maps) -> np.ndarray | np.float64:
+    """NumPy twin of ``total_variation``: (B, H, W, C) -> float64 (B,), (H, W, C) -> float64."""
+    maps = np.asarray(maps, dtype=np.float64)
+    if maps.ndim not in (3, 4):
+        raise _rank_error(maps.shape)
+    axes = tuple(range(maps.ndim - 3, maps.ndim))
+    vertical = np.abs(np.diff(maps, axis=-3)).sum(axis=axes)
+    horizontal = np.abs(np.diff(maps, axis=-2)).sum(axis=axes)
+    return vertical + horizontal
+
+
+def scale_tv_threshold(threshold: float, from_size=PAPER_OUTPUT_SIZE, to_size=None) -> float:
+    """Moves a TV threshold set for ``from_size`` outputs to ``to_size`` outputs.
+
+    Sizes are (height, width) in output pixels. The factor is the side-length ratio
+    ``to / from`` (TV of a fixed-shape peak is linear in the image scale); for sizes of
+    different aspect ratios it is ``sqrt(to_area / from_area)``, the geometric mean of the two
+    side ratios (which equals the side ratio for proportional sizes). ``to_size`` is required.
+    """
+    if to_size is None:
+        raise ValueError("scale_tv_threshold needs to_size=(height, width) of the outputs")
+    for name, size in (("from_size", from_size), ("to_size", to_size)):
+        if len(size) != 2 or any(not isinstance(v, (int, np.integer)) or v < 2 for v in size):
+            raise ValueError(f"{name} must be (height, width) with integers >= 2, got {size!r}")
+    factor = math.sqrt((to_size[0] * to_size[1]) / (from_size[0] * from_size[1]))
+    return float(threshold) * factor
