@@ -1,0 +1,100 @@
+"""Frame extraction: a tiny MJPG video becomes numbered PNG frames matching the label names."""
+import os
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from experiments import extract_frames
+from ssl_pose.data import layout
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def frames():
+    """Five 48x64 BGR frames: a bright square moving right on a grey level that grows."""
+    out = []
+    for k in range(5):
+        f = np.full((48, 64, 3), 40 * k + 20, np.uint8)
+        f[10:30, 8 * k:8 * k + 20] = (250, 200, 30)
+        out.append(f)
+    return out
+
+
+def write_video(path, images):
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 5.0, (64, 48))
+    assert writer.isOpened()
+    for image in images:
+        writer.write(image)
+    writer.release()
+
+
+@pytest.fixture()
+def video(tmp_path):
+    path = str(tmp_path / "Video.avi")
+    write_video(path, frames())
+    return path
+
+
+def test_extracts_numbered_frames_close_to_the_video(tmp_path, video):
+    out = str(tmp_path / "raw")
+    extract_frames.check_output(out, "test", overwrite=False)
+    assert extract_frames.extract_video(video, out, "test") == 5
+    assert sorted(os.listdir(out)) == [f"img_000{k}.png" for k in range(1, 6)]
+    for k, expected in enumerate(frames(), start=1):
+        got = cv2.imread(os.path.join(out, layout.endovis_frame_name("test", k)))
+        assert got.shape == (48, 64, 3)
+        # MJPG is lossy: the mean error stays within a few grey levels.
+        assert np.abs(got.astype(int) - expected.astype(int)).mean() < 6
+
+
+def test_first_offsets_train_names(tmp_path, video):
+    out = str(tmp_path / "raw")
+    extract_frames.extract_video(video, out, "train", first=3)
+    assert sorted(os.listdir(out)) == [f"img_00000{k}_raw.png" for k in range(3, 8)]
+
+
+def test_refuses_to_overwrite_unless_asked(tmp_path, video):
+    out = str(tmp_path / "raw")
+    extract_frames.extract_video(video, out, "test")
+    with open(os.path.join(out, "notes.txt"), "w") as f:
+        f.write("kept")
+    with pytest.raises(FileExistsError, match=r"holds 5 frame images \(e\.g\. img_0001\.png\).*--overwrite"):
+        extract_frames.check_output(out, "test", overwrite=False)
+    extract_frames.check_output(out, "test", overwrite=True)
+    assert os.listdir(out) == ["notes.txt"]
+
+
+def test_unopenable_video_is_a_clear_error(tmp_path):
+    bad = tmp_path / "Video.avi"
+    bad.write_text("not a video")
+    with pytest.raises(OSError, match=r"OpenCV cannot open the video .*Video\.avi"):
+        extract_frames.extract_video(str(bad), str(tmp_path / "raw"), "test")
+    with pytest.raises(FileNotFoundError, match=r"video .*missing\.avi not found"):
+        extract_frames.extract_video(str(tmp_path / "missing.avi"), str(tmp_path / "raw"), "test")
+
+
+def test_find_videos_errors(tmp_path):
+    with pytest.raises(FileNotFoundError, match=r"no Dataset1/, .*Dataset4/ folder in"):
+        extract_frames.find_endovis_videos(str(tmp_path), "train", "Video.avi")
+    os.makedirs(tmp_path / "Dataset2")
+    with pytest.raises(FileNotFoundError, match=r"Dataset2 holds 0 files matching --video_glob='Video\.avi'"):
+        extract_frames.find_endovis_videos(str(tmp_path), "train", "Video.avi")
+
+
+def test_cli_walks_the_download_into_the_loader_layout(tmp_path):
+    videos = tmp_path / "Tracking_Robotic_Testing"
+    os.makedirs(videos / "Dataset2")
+    write_video(str(videos / "Dataset2" / "clip.avi"), frames())
+    root = tmp_path / "endovis"
+    cmd = [sys.executable, "-m", "experiments.extract_frames", f"--endovis_videos={videos}",
+           "--split=test", f"--output={root}", "--video_glob=*.avi"]
+    result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+    assert "test Dataset2: 5 frames written" in result.stderr
+    frame_dir = layout.endovis_frame_dir(str(root), "test", 2)
+    assert sorted(os.listdir(frame_dir)) == [f"img_000{k}.png" for k in range(1, 6)]
+    again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    assert again.returncode != 0 and "pass --overwrite" in again.stderr
