@@ -1,0 +1,219 @@
+"""Table 1 of the paper: labelled / total frames per sequence of EndoVis and RMIT, train and test.
+
+  python -m experiments.table1 [--endovis_labels=DIR] [--endovis_root=DIR] [--rmit_root=DIR]
+      [--synthetic_profile=quick] [--output_dir=results/table1]
+
+Counts come from the annotation files found (ssl_pose/data/endovis.py, rmit.py); every cell shows
+the paper's number beside ours. Data sources, each chosen only by its flags:
+
+- EndoVis: --endovis_labels (the release's folder with train_labels/ and test_labels/), else the
+  EndoVisPoseAnnotation/ folder of --endovis_root, else the synthetic stand-in.
+- RMIT: --rmit_root, else the synthetic stand-in.
+
+The synthetic stand-in (generated on first use, profile --synthetic_profile; see data/README.md)
+only has the paper's sizes at profile "paper"; the header of the table names the source of each
+dataset and says "SYNTHETIC" where the stand-in was used. Environment variables such as
+SSL_POSE_ENDOVIS_LABELS are not read: pass the folder as a flag.
+
+Writes table1.md, table1.csv and table1.json to --output_dir and prints the Markdown.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import sys
+
+from absl import app, flags
+
+from ssl_pose import config
+from ssl_pose.data import endovis, layout, rmit
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
+flags.DEFINE_string("endovis_root", None, "EndoVis root in the layout of data/README.md.")
+flags.DEFINE_string("rmit_root", None, "RMIT root in the layout of data/README.md.")
+flags.DEFINE_string("synthetic_profile", "quick", "Profile of the synthetic stand-in used by default.")
+flags.DEFINE_string("output_dir", "results/table1", "Where table1.{md,csv,json} are written.")
+
+SPLITS = ("train", "test")
+# The paper's Table 1: (dataset, split) -> {sequence: (labelled, total)}.
+PAPER_TABLE1 = {
+    (config.ENDOVIS, "train"): {1: (210, 1107), 2: (240, 1125), 3: (252, 1124), 4: (238, 1123)},
+    (config.ENDOVIS, "test"): {1: (80, 370), 2: (76, 375), 3: (76, 375), 4: (76, 375),
+                               5: (301, 1500), 6: (301, 1500)},
+    (config.RMIT, "train"): {1: (201, 201), 2: (111, 111), 3: (265, 271)},
+    (config.RMIT, "test"): {1: (201, 201), 2: (111, 111), 3: (266, 276)},
+}
+COLUMNS = tuple((d, s) for d in config.DATASETS for s in SPLITS)
+COLUMN_TITLES = {config.ENDOVIS: "EndoVis", config.RMIT: "RMIT"}
+TOTAL = "Total"
+
+
+@dataclasses.dataclass(frozen=True)
+class Table1Row:
+    """One cell of Table 1: ours (None where no data) beside the paper's (None where it has none).
+
+    sequence is the sequence number, or "Total" for the sum over the column.
+    """
+
+    dataset: str
+    split: str
+    sequence: int | str
+    labelled: int | None
+    total: int | None
+    paper_labelled: int | None
+    paper_total: int | None
+
+    @property
+    def matches_paper(self) -> bool:
+        return (self.labelled, self.total) == (self.paper_labelled, self.paper_total)
+
+
+def _counts(records) -> dict[int, tuple[int, int]]:
+    out: dict[int, list[int]] = {}
+    for r in records:
+        c = out.setdefault(r.sequence, [0, 0])
+        c[0] += int(r.labelled)
+        c[1] += 1
+    return {s: (c[0], c[1]) for s, c in out.items()}
+
+
+def build_table1(endovis_records_by_split, rmit_records_by_split) -> list[Table1Row]:
+    """Rows of Table 1, column by column (EndoVis train, test, RMIT train, test).
+
+    Args:
+      endovis_records_by_split / rmit_records_by_split: ``{"train": records, "test": records}``
+        (FrameRecords), or None when that dataset was not loaded.
+
+    Returns:
+      For each column, one row per sequence (the paper's and any others found, ascending) and a
+      "Total" row; a column without data has labelled = total = None.
+    """
+    by_dataset = {config.ENDOVIS: endovis_records_by_split, config.RMIT: rmit_records_by_split}
+    rows = []
+    for dataset, split in COLUMNS:
+        paper = PAPER_TABLE1[(dataset, split)]
+        records = by_dataset[dataset]
+        ours = _counts(records[split]) if records is not None else {}
+        for sequence in sorted(set(paper) | set(ours)):
+            mine, theirs = ours.get(sequence, (None, None)), paper.get(sequence, (None, None))
+            rows.append(Table1Row(dataset, split, sequence, *mine, *theirs))
+        total = (sum(c[0] for c in ours.values()), sum(c[1] for c in ours.values()))
+        rows.append(Table1Row(
+            dataset, split, TOTAL, *(total if records is not None else (None, None)),
+            sum(c[0] for c in paper.values()), sum(c[1] for c in paper.values())))
+    return rows
+
+
+def _pair(labelled, total) -> str:
+    return "---" if labelled is None else f"{labelled} / {total}"
+
+
+def render_markdown(rows: list[Table1Row], sources: dict[str, str]) -> str:
+    """The table in the paper's layout, each cell ``ours (paper: theirs)``, under a source header.
+
+    Args:
+      rows: from build_table1.
+      sources: dataset name -> description of where its data came from.
+    """
+    lines = ["# Table 1: labelled / total frames per sequence", ""]
+    lines += [f"- {COLUMN_TITLES[d]}: {sources[d]}" for d in config.DATASETS if d in sources]
+    matched = sum(r.matches_paper for r in rows if r.labelled is not None)
+    compared = sum(r.labelled is not None for r in rows)
+    lines += [f"- {matched} of {compared} cells equal the paper's.", ""]
+    header = [""] + [f"{COLUMN_TITLES[d]} {'training' if s == 'train' else 'testing'}"
+                     for d, s in COLUMNS]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    cells = {(r.dataset, r.split, r.sequence): r for r in rows}
+    sequences = sorted({r.sequence for r in rows if r.sequence != TOTAL}) + [TOTAL]
+    for sequence in sequences:
+        out = [f"**Seq {sequence}**" if sequence != TOTAL else f"**{TOTAL}**"]
+        for dataset, split in COLUMNS:
+            r = cells.get((dataset, split, sequence))
+            if r is None or (r.labelled is None and r.paper_labelled is None):
+                out.append("---")
+                continue
+            cell = f"{_pair(r.labelled, r.total)} (paper: {_pair(r.paper_labelled, r.paper_total)})"
+            out.append(cell if r.matches_paper or r.labelled is None else f"**{cell}**")
+        lines.append("| " + " | ".join(out) + " |")
+    lines += ["", "Bold: differs from the paper."]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(rows, sources, summaries, output_dir: str) -> str:
+    """Writes table1.md, table1.csv, table1.json to ``output_dir``; returns the Markdown."""
+    os.makedirs(output_dir, exist_ok=True)
+    markdown = render_markdown(rows, sources)
+    with open(os.path.join(output_dir, "table1.md"), "w", encoding="utf-8") as f:
+        f.write(markdown)
+    fields = [f.name for f in dataclasses.fields(Table1Row)] + ["matches_paper"]
+    with open(os.path.join(output_dir, "table1.csv"), "w", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f)
+        writer.writerow(fields)
+        for r in rows:
+            writer.writerow([getattr(r, name) for name in fields])
+    doc = {
+        "sources": sources,
+        "rows": [dict(dataclasses.asdict(r), matches_paper=r.matches_paper) for r in rows],
+        "quirks": {s.title: dict(s.counts) for s in summaries},
+    }
+    with open(os.path.join(output_dir, "table1.json"), "w", encoding="utf-8") as f:
+        json.dump(doc, f, indent=2)
+    return markdown
+
+
+def load_endovis(labels_dir=None, root=None, synthetic_profile="quick"):
+    """({split: records}, [summaries], source description) from the first source given."""
+    if labels_dir is not None:
+        source = f"labels from {labels_dir}"
+    elif root is not None:
+        labels_dir, source = layout.endovis_labels_dir(root), f"data at {root}"
+    else:
+        from ssl_pose.data.synthetic import ensure_synthetic
+
+        root = ensure_synthetic(config.ENDOVIS, profile=synthetic_profile)
+        labels_dir = layout.endovis_labels_dir(root)
+        source = f"SYNTHETIC stand-in (profile {synthetic_profile}) at {root}, not the real data"
+    loaded = {s: endovis.load_endovis_split(labels_dir, s, root=root) for s in SPLITS}
+    return {s: r for s, (r, _) in loaded.items()}, [m for _, m in loaded.values()], source
+
+
+def load_rmit(root=None, synthetic_profile="quick"):
+    """({split: records}, [summaries], source description)."""
+    if root is not None:
+        source = f"data at {root}"
+    else:
+        from ssl_pose.data.synthetic import ensure_synthetic
+
+        root = ensure_synthetic(config.RMIT, profile=synthetic_profile)
+        source = f"SYNTHETIC stand-in (profile {synthetic_profile}) at {root}, not the real data"
+    loaded = {s: rmit.load_rmit_split(root, s) for s in SPLITS}
+    return {s: r for s, (r, _) in loaded.items()}, [m for _, m in loaded.values()], source
+
+
+def main(argv):
+    del argv
+    try:
+        run()
+    except (OSError, ValueError) as e:  # missing or malformed annotation files
+        sys.exit(f"error: {e}")
+
+
+def run():
+    """Loads the data the flags name, builds, writes and prints the table."""
+    endo, endo_summaries, endo_source = load_endovis(
+        FLAGS.endovis_labels, FLAGS.endovis_root, FLAGS.synthetic_profile)
+    rm, rm_summaries, rm_source = load_rmit(FLAGS.rmit_root, FLAGS.synthetic_profile)
+    summaries = endo_summaries + rm_summaries
+    for summary in summaries:
+        summary.log()
+    rows = build_table1(endo, rm)
+    sources = {config.ENDOVIS: endo_source, config.RMIT: rm_source}
+    print(write_outputs(rows, sources, summaries, FLAGS.output_dir), end="")
+    print(f"\nWritten to {FLAGS.output_dir}/table1.{{md,csv,json}}")
+
+
+if __name__ == "__main__":
+    app.run(main)
