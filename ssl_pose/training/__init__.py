@@ -1,0 +1,18 @@
+"""Training: one custom loop (``loop``) and four methods that differ only in their loss.
+
+``settings`` holds the hyperparameters (paper defaults), ``task`` the method interface,
+``supervised`` / ``mean_teacher`` / ``vat`` / ``pseudo_label`` the methods, ``schedules`` the
+ramp-up and learning rates, ``ema`` weight averages, ``checkpointing`` resumable and best
+checkpoints, ``progress`` and ``summaries`` what a run reports.
+"""
+from ssl_pose.training.loop import (
+    NonFiniteLossError,
+    TrainResult,
+    make_task,
+    model_config,
+    train,
+)
+from ssl_pose.training.settings import TrainSettings, resolve
+
+__all__ = ["NonFiniteLossError", "TrainResult", "TrainSettings", "make_task", "model_config",
+           "resolve", "train"]

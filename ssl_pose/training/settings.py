@@ -1,0 +1,296 @@
+"""Training hyperparameters: small frozen dataclasses holding the paper's defaults.
+
+Values follow REFERENCE.md section 6 and the paper's "Learning" / "Regularization" paragraphs:
+Adam with default parameters, learning rate 1e-3 held constant, 50,000 iterations, batch 5
+(``int(0.8 * 5) = 4`` labelled + 1 unlabelled sample when a method uses unlabelled data),
+checkpoints every 200 iterations (250 for VAT), label noise U(-0.01, 0.01), dropout 10%
+(EndoVis) / 30% (RMIT). Fields whose paper value depends on the dataset are ``None`` here and
+filled in by :func:`resolve`, so a run directory's ``settings.json`` always records concrete
+values.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+from ssl_pose import config
+
+SUPERVISED = "supervised"
+MEAN_TEACHER = "mean_teacher"
+VAT = "vat"
+PSEUDO_LABEL = "pseudo_label"
+METHODS = (SUPERVISED, MEAN_TEACHER, VAT, PSEUDO_LABEL)
+# Methods whose batches hold int(labelled_fraction * batch) labelled samples + the rest
+# unlabelled (mean teacher, VAT) or pseudo-labelled (pseudo-labelling).
+SEMI_SUPERVISED_METHODS = (MEAN_TEACHER, VAT, PSEUDO_LABEL)
+
+PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
+LR_SCHEDULES = ("constant", "cosine", "step")
+BEST_MODES = ("max", "min")
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelSettings:
+    """DAU-Net architecture (REFERENCE.md section 3); the paper's final model is DAU-Net-64-3.
+
+    ``dropout=None`` means the paper's rate for the dataset (``DatasetSpec.dropout``).
+    """
+
+    base_features: int = 64
+    depth: int = 3
+    dropout: float | None = None
+    attention: bool = True
+    activation: str = "rlrelu"
+    dilation: int = 1
+    l2: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimizerSettings:
+    """Adam and its learning-rate schedule.
+
+    The paper uses Adam "with default parameters" (Kingma & Ba: betas 0.9 / 0.999, epsilon
+    1e-8, which is also TF1's default; Keras' own default epsilon is 1e-7) and a constant
+    learning rate. ``schedule`` adds optional decay: ``cosine`` decays to
+    ``learning_rate * final_fraction`` over ``decay_steps`` (default: all iterations);
+    ``step`` multiplies by ``decay_rate`` every ``decay_steps``. ``warmup_steps`` ramps linearly
+    from 0. ``weight_average_decay`` (None = off, the paper) keeps an exponential moving average
+    of all model weights that evaluation, the best checkpoint and the final export use.
+    """
+
+    learning_rate: float = 1e-3
+    beta_1: float = 0.9
+    beta_2: float = 0.999
+    epsilon: float = 1e-8
+    schedule: str = "constant"
+    decay_steps: int | None = None
+    decay_rate: float = 0.1
+    final_fraction: float = 0.0
+    warmup_steps: int = 0
+    weight_average_decay: float | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class MeanTeacherSettings:
+    """Mean teacher (Tarvainen & Valpola 2017) as the paper uses it.
+
+    Teacher = EMA of all student weights with ``ema_decay`` (paper alpha = 0.95); consistency
+    weight ``consistency * w(t)`` with ``w`` the sigmoid ramp-up over ``rampup_steps``
+    (paper xi in {1, 0.1}, T = 20,000).
+    """
+
+    ema_decay: float = 0.95
+    consistency: float = 1.0
+    rampup_steps: int = 20_000
+
+
+@dataclasses.dataclass(frozen=True)
+class VATSettings:
+    """Virtual adversarial training (Miyato et al. 2018): ``epsilon`` in {0.1, 1, 10} (paper),
+    power-iteration step ``xi = 1e-6``, one power iteration."""
+
+    epsilon: float = 1.0
+    xi: float = 1e-6
+    power_iterations: int = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class PseudoLabelSettings:
+    """Pseudo-labelling's data side (the loss is the supervised one over every sample).
+
+    ``folder``: a pseudo-label folder written by ``python -m experiments.pseudo_label``.
+    ``zero_unlabelled_targets``: the original code's behaviour (REFERENCE.md section 6): every
+    unlabelled training frame is used, each with all-zero target maps, and no folder is needed.
+    Its published pseudo-labelling numbers are those of this setting.
+    """
+
+    folder: str | None = None
+    zero_unlabelled_targets: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class DataSettings:
+    """What the training input pipeline is asked for.
+
+    ``input_size`` (height, width) and ``augment`` (policy name) default to the dataset's
+    paper values when None. ``label_noise``: half-width of the per-sample uniform offset added
+    to the training targets (paper 0.01). ``labelled_fraction``: share of each batch that is
+    labelled when a method uses unlabelled data (``int(0.8 * batch)``, REFERENCE.md section 6).
+    """
+
+    data_root: str | None = None
+    input_size: tuple[int, int] | None = None
+    augment: str | None = None
+    label_noise: float = 0.01
+    labelled_fraction: float = 0.8
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopSettings:
+    """Intervals and bookkeeping of the training loop (steps are optimizer steps).
+
+    ``checkpoint_every=None`` means the original's interval: 200, or 250 for VAT.
+    ``eval_every=0`` disables periodic evaluation; ``best_metric`` names the key of the
+    evaluation dict whose best value (``best_mode`` max/min) is kept under ``model_dir/best``.
+    ``loss_scale_factor`` multiplies the supervised loss: 1.0 follows the paper; the original
+    code's extra ``batch / n_labelled`` factor (1.25 for batch 5) is reached with 1.25.
+    """
+
+    iterations: int = 50_000
+    batch_size: int = 5
+    loss_scale_factor: float = 1.0
+    checkpoint_every: int | None = None
+    max_checkpoints: int = 3
+    eval_every: int = 0
+    best_metric: str | None = None
+    best_mode: str = "max"
+    summary_every: int = 100
+    image_summary_every: int = 1000
+    log_every: int = 100
+    seed: int = 0
+    deterministic: bool = False
+    precision: str = "float32"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainSettings:
+    """Everything one training run needs; :func:`resolve` fills the dataset-dependent fields."""
+
+    dataset: str = config.ENDOVIS
+    method: str = SUPERVISED
+    model: ModelSettings = ModelSettings()
+    optimizer: OptimizerSettings = OptimizerSettings()
+    data: DataSettings = DataSettings()
+    loop: LoopSettings = LoopSettings()
+    mean_teacher: MeanTeacherSettings = MeanTeacherSettings()
+    vat: VATSettings = VATSettings()
+    pseudo_label: PseudoLabelSettings = PseudoLabelSettings()
+
+    @property
+    def spec(self) -> config.DatasetSpec:
+        return config.get_spec(self.dataset)
+
+    @property
+    def uses_unlabelled(self) -> bool:
+        """Whether batches mix labelled with unlabelled / pseudo-labelled samples."""
+        return self.method in SEMI_SUPERVISED_METHODS
+
+    @property
+    def labelled_per_batch(self) -> int:
+        """Labelled samples per (global) batch: ``int(fraction * batch)``, or all of it."""
+        if not self.uses_unlabelled:
+            return self.loop.batch_size
+        return int(self.data.labelled_fraction * self.loop.batch_size)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+
+def resolve(settings: TrainSettings) -> TrainSettings:
+    """Fill every None that means "the paper's value for this dataset", then validate.
+
+    Raises ValueError (see :func:`validate`) for an unknown method / dataset or inconsistent
+    values.
+    """
+    if settings.method not in METHODS:
+        raise ValueError(f"unknown method {settings.method!r}; expected one of {METHODS}")
+    spec = config.get_spec(settings.dataset)
+    model = settings.model
+    if model.dropout is None:
+        model = dataclasses.replace(model, dropout=spec.dropout)
+    data = settings.data
+    data = dataclasses.replace(
+        data,
+        input_size=tuple(data.input_size or spec.input_size),
+        augment=data.augment or spec.augment_policy,
+    )
+    loop = settings.loop
+    if loop.checkpoint_every is None:
+        loop = dataclasses.replace(
+            loop, checkpoint_every=250 if settings.method == VAT else 200
+        )
+    resolved = dataclasses.replace(settings, model=model, data=data, loop=loop)
+    validate(resolved)
+    return resolved
+
+
+def validate(settings: TrainSettings) -> None:
+    """Raise ValueError naming the offending value when ``settings`` cannot train.
+
+    Checks the method, dataset, precision, schedule, batch split (``int(fraction * batch) >= 1``
+    labelled and ``>= 1`` unlabelled sample when unlabelled data is used), pseudo-labelling's
+    data source, and positive intervals. See README.md, "Training".
+    """
+    if settings.method not in METHODS:
+        raise ValueError(f"unknown method {settings.method!r}; expected one of {METHODS}")
+    config.get_spec(settings.dataset)
+    loop, opt = settings.loop, settings.optimizer
+    if loop.precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {loop.precision!r}; expected one of {PRECISIONS}")
+    if opt.schedule not in LR_SCHEDULES:
+        raise ValueError(
+            f"unknown learning-rate schedule {opt.schedule!r}; expected one of {LR_SCHEDULES}"
+        )
+    if loop.best_mode not in BEST_MODES:
+        raise ValueError(f"best_mode must be one of {BEST_MODES}, got {loop.best_mode!r}")
+    if loop.batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {loop.batch_size}")
+    if settings.uses_unlabelled:
+        n_lab = settings.labelled_per_batch
+        if n_lab < 1 or loop.batch_size - n_lab < 1:
+            raise ValueError(
+                f"batch_size {loop.batch_size} is too small for method {settings.method!r}: "
+                f"a batch needs int({settings.data.labelled_fraction} * batch) = {n_lab} >= 1 "
+                f"labelled and {loop.batch_size - n_lab} >= 1 unlabelled samples "
+                "(use batch_size >= 2; the paper uses 5 = 4 + 1)"
+            )
+    if settings.method == PSEUDO_LABEL:
+        pl = settings.pseudo_label
+        if not pl.folder and not pl.zero_unlabelled_targets:
+            raise ValueError(
+                "method 'pseudo_label' needs a pseudo-label folder (written by "
+                "`python -m experiments.pseudo_label`), or zero_unlabelled_targets=True for "
+                "the original code's behaviour; see README.md, 'Pseudo-labelling'"
+            )
+    for name in ("iterations", "checkpoint_every", "summary_every", "log_every",
+                 "image_summary_every", "max_checkpoints"):
+        value = getattr(loop, name)
+        if value is not None and value < 1:
+            raise ValueError(f"{name} must be >= 1, got {value}")
+    if loop.eval_every < 0:
+        raise ValueError(f"eval_every must be >= 0 (0 = off), got {loop.eval_every}")
+    mt = settings.mean_teacher
+    if not 0.0 <= mt.ema_decay < 1.0:
+        raise ValueError(f"mean teacher ema_decay must be in [0, 1), got {mt.ema_decay}")
+    if opt.weight_average_decay is not None and not 0.0 <= opt.weight_average_decay < 1.0:
+        raise ValueError(
+            f"weight_average_decay must be in [0, 1) or None, got {opt.weight_average_decay}"
+        )
+    if settings.vat.power_iterations < 1:
+        raise ValueError(f"VAT power_iterations must be >= 1, got {settings.vat.power_iterations}")
+
+
+def from_dict(values: dict[str, Any]) -> TrainSettings:
+    """Inverse of ``TrainSettings.to_dict`` (e.g. a run directory's settings.json)."""
+    nested = {
+        "model": ModelSettings,
+        "optimizer": OptimizerSettings,
+        "data": DataSettings,
+        "loop": LoopSettings,
+        "mean_teacher": MeanTeacherSettings,
+        "vat": VATSettings,
+        "pseudo_label": PseudoLabelSettings,
+    }
+    kwargs = dict(values)
+    for key, cls in nested.items():
+        if key in kwargs:
+            kwargs[key] = cls(**kwargs[key])
+    if kwargs.get("data") is not None and kwargs["data"].input_size is not None:
+        kwargs["data"] = dataclasses.replace(
+            kwargs["data"], input_size=tuple(kwargs["data"].input_size)
+        )
+    return TrainSettings(**kwargs)
