@@ -38,18 +38,25 @@ from ssl_pose import config
 from ssl_pose.data import layout
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("video", None, "One video file to extract.")
-flags.DEFINE_string(
-    "endovis_videos", None,
-    "Folder holding the challenge download's Dataset1/, Dataset2/, ... of one split.")
-flags.DEFINE_string(
-    "output", None, "Frame folder (--video) or EndoVis root (--endovis_videos).")
-flags.DEFINE_enum("split", None, ["train", "test"], "Split, which fixes the frame names.")
-flags.DEFINE_integer("first", 1, "Frame number given to the first video frame (--video only).")
-flags.DEFINE_string("video_glob", "Video.avi", "Video file name pattern inside each DatasetN/.")
-flags.DEFINE_string(
-    "endovis_labels", None, "Optional label folder to check frame counts against (--endovis_videos).")
-flags.DEFINE_bool("overwrite", False, "Delete and replace frames already in the output folder.")
+
+
+def define_flags():
+    """Defines the flags (only when run as a program, so that importing this module for its
+    functions never clashes with the flags of other entry points)."""
+    flags.DEFINE_string("video", None, "One video file to extract.")
+    flags.DEFINE_string(
+        "endovis_videos", None,
+        "Folder holding the challenge download's Dataset1/, Dataset2/, ... of one split.")
+    flags.DEFINE_string(
+        "output", None, "Frame folder (--video) or EndoVis root (--endovis_videos).")
+    flags.DEFINE_enum("split", None, ["train", "test"], "Split, which fixes the frame names.")
+    flags.DEFINE_integer("first", 1, "Frame number given to the first video frame (--video only).")
+    flags.DEFINE_string("video_glob", "Video.avi", "Video file name pattern inside each DatasetN/.")
+    flags.DEFINE_string(
+        "endovis_labels", None,
+        "Optional label folder to check frame counts against (--endovis_videos).")
+    flags.DEFINE_bool("overwrite", False, "Delete and replace frames already in the output folder.")
+
 
 SPLIT_SEQUENCES = {"train": config.ENDOVIS_SPEC.train_sequences,
                    "test": config.ENDOVIS_SPEC.test_sequences}
@@ -201,4 +208,5 @@ def run():
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

@@ -29,13 +29,22 @@ from absl import app, flags
 
 from ssl_pose import config
 from ssl_pose.data import endovis, layout, rmit
+from ssl_pose.data.summary import sequence_counts
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
-flags.DEFINE_string("endovis_root", None, "EndoVis root in the layout of data/README.md.")
-flags.DEFINE_string("rmit_root", None, "RMIT root in the layout of data/README.md.")
-flags.DEFINE_string("synthetic_profile", "quick", "Profile of the synthetic stand-in used by default.")
-flags.DEFINE_string("output_dir", "results/table1", "Where table1.{md,csv,json} are written.")
+
+
+def define_flags():
+    """Defines the flags (only when run as a program, so that importing this module for its
+    functions never clashes with the flags of other entry points)."""
+    flags.DEFINE_string(
+        "endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
+    flags.DEFINE_string("endovis_root", None, "EndoVis root in the layout of data/README.md.")
+    flags.DEFINE_string("rmit_root", None, "RMIT root in the layout of data/README.md.")
+    flags.DEFINE_string(
+        "synthetic_profile", "quick", "Profile of the synthetic stand-in used by default.")
+    flags.DEFINE_string("output_dir", "results/table1", "Where table1.{md,csv,json} are written.")
+
 
 SPLITS = ("train", "test")
 # The paper's Table 1: (dataset, split) -> {sequence: (labelled, total)}.
@@ -71,15 +80,6 @@ class Table1Row:
         return (self.labelled, self.total) == (self.paper_labelled, self.paper_total)
 
 
-def _counts(records) -> dict[int, tuple[int, int]]:
-    out: dict[int, list[int]] = {}
-    for r in records:
-        c = out.setdefault(r.sequence, [0, 0])
-        c[0] += int(r.labelled)
-        c[1] += 1
-    return {s: (c[0], c[1]) for s, c in out.items()}
-
-
 def build_table1(endovis_records_by_split, rmit_records_by_split) -> list[Table1Row]:
     """Rows of Table 1, column by column (EndoVis train, test, RMIT train, test).
 
@@ -96,7 +96,7 @@ def build_table1(endovis_records_by_split, rmit_records_by_split) -> list[Table1
     for dataset, split in COLUMNS:
         paper = PAPER_TABLE1[(dataset, split)]
         records = by_dataset[dataset]
-        ours = _counts(records[split]) if records is not None else {}
+        ours = sequence_counts(records[split]) if records is not None else {}
         for sequence in sorted(set(paper) | set(ours)):
             mine, theirs = ours.get(sequence, (None, None)), paper.get(sequence, (None, None))
             rows.append(Table1Row(dataset, split, sequence, *mine, *theirs))
@@ -216,4 +216,5 @@ def run():
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

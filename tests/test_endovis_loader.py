@@ -23,9 +23,11 @@ def real(endovis_labels_dir):
 
 def test_real_counts_equal_table1(real):
     counts = {}
-    for records, _ in real.values():
-        counts.update(endovis.endovis_sequence_counts(records))
+    for split, (records, _) in real.items():
+        counts.update({(split, s): c for s, c in endovis.endovis_sequence_counts(records).items()})
     assert counts == PAPER_COUNTS
+    with pytest.raises(ValueError, match="several splits"):
+        endovis.endovis_sequence_counts(real["train"][0] + real["test"][0])
     assert real["train"][1].labelled == 940 and real["train"][1].frames == 4479
     assert real["test"][1].labelled == 910 and real["test"][1].frames == 4495
 

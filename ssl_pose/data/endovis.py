@@ -44,7 +44,7 @@ import numpy as np
 from ssl_pose import config
 from ssl_pose.data import layout
 from ssl_pose.data.records import FrameRecord
-from ssl_pose.data.summary import LoadSummary
+from ssl_pose.data.summary import LoadSummary, sequence_counts
 
 SPEC = config.ENDOVIS_SPEC
 SPLITS = ("train", "test")
@@ -63,7 +63,9 @@ ENDOVIS_QUIRKS = {
         "joint given twice for one instrument while another instrument lacks it: "
         "the copy nearer the other instrument moved to it"
     ),
-    "duplicate_joint_dropped": "joint given twice for one instrument: first copy kept, rest dropped",
+    "duplicate_joint_dropped": (
+        "joint given twice for one instrument: first copy kept, rest dropped"
+    ),
     "idless_assigned": 'annotations without "id": given to the one instrument lacking that joint',
     "idless_assigned_nearest": (
         'annotations without "id", several instruments lack that joint: given to the nearest'
@@ -143,14 +145,9 @@ def load_endovis_split(
     return records, summary
 
 
-def endovis_sequence_counts(records) -> dict[tuple[str, int], tuple[int, int]]:
-    """``{(split, sequence): (labelled, total)}`` frame counts, in first-seen order."""
-    counts: dict[tuple[str, int], list[int]] = {}
-    for r in records:
-        c = counts.setdefault((r.split, r.sequence), [0, 0])
-        c[0] += int(r.labelled)
-        c[1] += 1
-    return {k: (v[0], v[1]) for k, v in counts.items()}
+def endovis_sequence_counts(records) -> dict[int, tuple[int, int]]:
+    """``{sequence: (labelled, total)}`` of the records of one split (Table 1's cells)."""
+    return sequence_counts(records)
 
 
 def _check_split(split: str) -> None:
@@ -243,7 +240,9 @@ def _entry_record(entry, path, split, sequence, position, root, summary) -> Fram
     else:
         keypoints = np.zeros((0, SPEC.num_joints, 2), np.float32)
     if root is None:
-        image_path = _filename_tail(filename) if filename else layout.endovis_frame_name(split, position)
+        image_path = (
+            _filename_tail(filename) if filename else layout.endovis_frame_name(split, position)
+        )
     else:
         image_path = layout.endovis_frame_path(root, split, sequence, position)
     return FrameRecord(

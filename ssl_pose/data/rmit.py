@@ -121,8 +121,12 @@ def load_rmit_split(
     sequences = tuple(SPEC.train_sequences if sequences is None else sequences)
     unknown = [s for s in sequences if s not in SPEC.train_sequences]
     if unknown:
-        raise ValueError(f"unknown RMIT sequence(s) {unknown}; expected some of {SPEC.train_sequences}")
-    expected = ", ".join(os.path.basename(layout.rmit_annotation_file("", s)) for s in SPEC.train_sequences)
+        raise ValueError(
+            f"unknown RMIT sequence(s) {unknown}; expected some of {SPEC.train_sequences}"
+        )
+    expected = ", ".join(
+        os.path.basename(layout.rmit_annotation_file("", s)) for s in SPEC.train_sequences
+    )
     if not os.path.isdir(root):
         raise FileNotFoundError(
             f"RMIT root {root} does not exist; expected it to hold {expected} and the frame "

@@ -13,6 +13,22 @@ from typing import Mapping
 
 from absl import logging
 
+def sequence_counts(records) -> dict[int, tuple[int, int]]:
+    """``{sequence: (labelled, total)}`` frame counts of records of one split, ascending.
+
+    Raises ValueError when the records mix splits or datasets (their sequence numbers overlap).
+    """
+    origins = {(r.dataset, r.split) for r in records}
+    if len(origins) > 1:
+        raise ValueError(f"records of several splits {sorted(origins)}: count each on its own")
+    counts: dict[int, list[int]] = {}
+    for r in records:
+        c = counts.setdefault(r.sequence, [0, 0])
+        c[0] += int(r.labelled)
+        c[1] += 1
+    return {s: (counts[s][0], counts[s][1]) for s in sorted(counts)}
+
+
 # How many frame keys (e.g. "train1/000130") are kept per quirk as examples.
 MAX_EXAMPLES = 5
 
@@ -41,7 +57,9 @@ class LoadSummary:
     def count(self, quirk: str, where: str, n: int = 1) -> None:
         """Adds ``n`` occurrences of ``quirk`` at frame ``where``; unknown names raise KeyError."""
         if quirk not in self.quirk_descriptions:
-            raise KeyError(f"unknown quirk {quirk!r}; expected one of {list(self.quirk_descriptions)}")
+            raise KeyError(
+                f"unknown quirk {quirk!r}; expected one of {list(self.quirk_descriptions)}"
+            )
         if n <= 0:
             return
         self.counts[quirk] += n
