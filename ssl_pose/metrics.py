@@ -1,0 +1,302 @@
+"""Detection metrics of the paper (REFERENCE.md section 8) and the map MSE of Tables 4 and 7.
+
+Per joint type: precision, recall, F1, RMSE and MAE over true positives, with a distance
+threshold T = ``spec.threshold_px`` in ORIGINAL-frame pixels. Every coordinate here is (x, y)
+original-frame pixels; NaN marks a missing joint (a NaN ground-truth joint is not a ground-truth
+joint, a NaN predicted joint is not a prediction).
+
+Three matching rules, per frame and joint type:
+
+``paper`` (default)
+    Hungarian matching of the ground-truth joints to the predicted joints on squared distance;
+    a matched pair is a TP if its distance < T, else an FP; FN += max(0, n_instruments -
+    n_predicted), n_instruments = instruments annotated in the frame (rows of the ground truth
+    with at least one joint), n_predicted = predicted instruments that have this joint.
+    Predictions left unmatched are not counted.
+``strict``
+    As ``paper``, and every unmatched prediction is an FP as well.
+``original``
+    The original evaluate.py, whose published EndoVis numbers the paper's rule does not
+    reproduce (see ``_original_frame`` for each behaviour and what is approximated).
+
+For a single-instrument dataset (RMIT: one ground-truth and one predicted instrument per frame)
+``paper`` and ``strict`` reduce to precision = recall = fraction of frames whose joint lies
+within T.
+
+RMSE = sqrt(sum of squared TP distances / TP); MAE = sum of TP distances / TP (pixels). A
+ratio with a zero denominator is NaN; F1 is 0 when precision + recall is 0.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy import optimize
+
+from ssl_pose import coords
+
+RULES = ("paper", "strict", "original")
+METRIC_NAMES = ("precision", "recall", "f1", "rmse", "mae")
+AVERAGE_ROW = "Avr"
+# Cost the original gave a padded (missing) joint of a parsed instrument: 100 px, never a TP.
+_ORIGINAL_MISSING_COST = 10000.0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class JointCounts:
+    """Per-joint accumulators; ``a + b`` adds two of them (e.g. over frames or groups).
+
+    Attributes (all ``(num_joints,)``):
+      tp, fp, fn: int64 counts.
+      sq_error: float64 sum of squared TP distances, frame px^2.
+      abs_error: float64 sum of TP distances, frame px.
+    """
+
+    tp: np.ndarray
+    fp: np.ndarray
+    fn: np.ndarray
+    sq_error: np.ndarray
+    abs_error: np.ndarray
+
+    @classmethod
+    def zeros(cls, num_joints: int) -> "JointCounts":
+        i, f = np.zeros(num_joints, np.int64), np.zeros(num_joints, np.float64)
+        return cls(i, i.copy(), i.copy(), f, f.copy())
+
+    def __add__(self, other: "JointCounts") -> "JointCounts":
+        return JointCounts(*(getattr(self, f.name) + getattr(other, f.name)
+                             for f in dataclasses.fields(self)))
+
+    @property
+    def precision(self) -> np.ndarray:
+        return _ratio(self.tp, self.tp + self.fp)
+
+    @property
+    def recall(self) -> np.ndarray:
+        return _ratio(self.tp, self.tp + self.fn)
+
+    @property
+    def f1(self) -> np.ndarray:
+        p, r = self.precision, self.recall
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(p + r == 0, 0.0, 2 * p * r / (p + r))
+
+    @property
+    def rmse(self) -> np.ndarray:
+        return np.sqrt(_ratio(self.sq_error, self.tp))
+
+    @property
+    def mae(self) -> np.ndarray:
+        return _ratio(self.abs_error, self.tp)
+
+
+def _ratio(num, den) -> np.ndarray:
+    num, den = np.asarray(num, np.float64), np.asarray(den, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, num / np.where(den > 0, den, 1), np.nan)
+
+
+def _check_frame(array, num_joints: int, what: str) -> np.ndarray:
+    array = np.asarray(array, dtype=np.float64)
+    if array.ndim != 3 or array.shape[1:] != (num_joints, 2):
+        raise ValueError(f"{what}: expected shape (n_instruments, {num_joints}, 2), got {array.shape}")
+    return array
+
+
+def _match(gt_xy: np.ndarray, pred_xy: np.ndarray, cost: np.ndarray | None = None):
+    """Hungarian match of (n_g, 2) to (n_p, 2) on squared distance: squared cost of each pair."""
+    if cost is None:
+        cost = ((gt_xy[:, None, :] - pred_xy[None, :, :]) ** 2).sum(-1)
+    if cost.size == 0:
+        return np.zeros(0)
+    rows, cols = optimize.linear_sum_assignment(cost)
+    return cost[rows, cols]
+
+
+def _count(counts: JointCounts, j: int, matched_sq: np.ndarray, threshold: float) -> None:
+    dist = np.sqrt(matched_sq)
+    tp = dist < threshold
+    counts.tp[j] += tp.sum()
+    counts.fp[j] += (~tp).sum()
+    counts.sq_error[j] += matched_sq[tp].sum()
+    counts.abs_error[j] += dist[tp].sum()
+
+
+def _paper_frame(pred, gt, spec, strict: bool) -> JointCounts:
+    counts = JointCounts.zeros(spec.num_joints)
+    n_instruments = int(np.isfinite(gt).all(-1).any(-1).sum())
+    for j in range(spec.num_joints):
+        g = gt[np.isfinite(gt[:, j]).all(-1), j]
+        p = pred[np.isfinite(pred[:, j]).all(-1), j]
+        matched = _match(g, p)
+        _count(counts, j, matched, spec.threshold_px)
+        counts.fn[j] += max(0, n_instruments - len(p))
+        if strict:
+            counts.fp[j] += len(p) - len(matched)
+    return counts
+
+
+def _original_gt(gt, spec) -> tuple[list[np.ndarray], int]:
+    """Ground truth as the original saw it: per joint the (x, y) frame px of the present ones,
+    and the instrument count."""
+    count = int(np.isfinite(gt).all(-1).sum()) // spec.num_joints
+    h, w = spec.input_size
+    q = np.rint(coords.frame_to_input(gt[:2], spec.frame_size, spec.input_size))
+    q = np.clip(q, 0, [w - 1, h - 1])
+    present = np.isfinite(gt[:2]).all(-1) & (q != 0).all(-1)
+    xy = coords.input_to_frame(q, spec.frame_size, spec.input_size)
+    return [xy[present[:, j], j] for j in range(spec.num_joints)], count
+
+
+def _original_frame(pred, gt, spec, fallback) -> JointCounts:
+    """One frame under the original evaluate.py's rule.
+
+    Reproduced behaviours (REFERENCE.md section 8):
+      * ground truth: the arg-max of each instrument's resized label map, present only if
+        neither coordinate of that arg-max is 0. Approximated from the keypoints: each joint of
+        the first two instruments (the original's label maps had 10 channels, 2 x 5 joints) is
+        rounded to the nearest input pixel (``frame_to_input``, clipped to the map), dropped if
+        its rounded x or y is 0, and mapped back with ``input_to_frame``;
+      * instrument count = (number of annotated joints in the frame) // num_joints;
+      * parsed instruments: the original only formed one from a chain of the last two limbs
+        (Head, Shaft, End for EndoVis), so predictions lacking any of those joints are dropped;
+        each remaining pose lists its present joints in order, padded at the FRONT with missing
+        entries (a lone right clasper moves into the left clasper's slot...);
+      * one parsed instrument: joint 0 is matched against all num_joints slots of the pose
+        (a missing slot costs 0 px); each joint k >= 1 against a cost matrix whose second
+        column stayed 0, so whenever it is present it can match at 0 px (a TP however far off);
+        FN += count - 1 for k >= 1;
+      * two parsed instruments: joint k is matched against the two poses' slot k; a missing
+        slot costs 100 px (the original's 10000 px^2);
+      * 0 or more than 2 parsed instruments: joint k < num_limbs is predicted by the endpoints
+        of the first kept pair of limb k (``fallback[k][0]``; only the first endpoint when the
+        limb has a single pair), the last joint (End) never; ``fallback=None`` predicts nothing.
+      * FN += max(0, count - number of predictions of the joint); matched pairs are TP if
+        distance < T, else FP; unmatched predictions are not counted.
+    Not reproduced: the original's exception-dependent costs for a two-instrument pose with
+    missing slots in some orders (here always 100 px), its raster-order candidate pick (see
+    ``ssl_pose.postprocess.multi.top_k_candidates``; "first pair" is the pair of the most
+    confident joint_a candidate here), and its MAE over all matched pairs (here over TPs).
+    """
+    counts = JointCounts.zeros(spec.num_joints)
+    gt_joints, count = _original_gt(gt, spec)
+    chain = sorted({j for limb in spec.limbs[-2:] for j in limb})
+    parsed = [row for row in pred if np.isfinite(row[chain]).all()]
+    poses = []
+    for row in parsed:
+        present = row[np.isfinite(row).all(-1)]
+        pad = np.full((spec.num_joints - len(present), 2), np.nan)
+        poses.append(np.concatenate([pad, present]))
+    for j in range(spec.num_joints):
+        g = gt_joints[j]
+        if len(poses) == 1:
+            pose = poses[0]
+            if j == 0:
+                cols = pose
+                missing_cost = 0.0
+            else:
+                cols = pose[j:j + 1] if np.isfinite(pose[j]).all() else np.zeros((0, 2))
+                missing_cost = None
+            n_pred = spec.num_joints if j == 0 else 1
+        elif len(poses) == 2:
+            cols, missing_cost, n_pred = np.stack([poses[0][j], poses[1][j]]), _ORIGINAL_MISSING_COST, 2
+        else:
+            pairs = (fallback[j] if fallback is not None and j < len(fallback)
+                     else np.zeros((0, 2, 2)))
+            cols = pairs[0] if len(pairs) >= 2 else pairs[0, :1] if len(pairs) == 1 else np.zeros((0, 2))
+            missing_cost, n_pred = None, len(cols)
+        cost = ((g[:, None, :] - cols[None, :, :]) ** 2).sum(-1)
+        if missing_cost is not None:
+            cost = np.where(np.isnan(cost), missing_cost, cost)
+        if len(poses) == 1 and j > 0 and len(cols):
+            cost = np.concatenate([cost, np.zeros((len(g), 1))], axis=1)
+        _count(counts, j, _match(g, cols, cost), spec.threshold_px)
+        counts.fn[j] += max(0, count - n_pred)
+    return counts
+
+
+def evaluate_frame(prediction, ground_truth, spec, rule: str = "paper", fallback=None) -> JointCounts:
+    """Counts of one frame.
+
+    Args:
+      prediction: ``(n_pred, num_joints, 2)`` predicted instruments, (x, y) frame px, NaN missing.
+      ground_truth: ``(n_gt, num_joints, 2)`` annotated instruments, same units.
+      spec: the DatasetSpec (``threshold_px``, joints, limbs, sizes).
+      rule: "paper", "strict" or "original" (module docstring).
+      fallback: ``original`` rule only: the frame's kept limb pairs, one ``(n, 2, 2)`` array
+        of (joint_a, joint_b) endpoints per limb (``MultiParse.limb_pairs_xy``), used when the
+        frame has 0 or more than 2 parsed instruments.
+    """
+    if rule not in RULES:
+        raise ValueError(f"unknown evaluation rule {rule!r}; expected one of {RULES}")
+    pred = _check_frame(prediction, spec.num_joints, "prediction")
+    gt = _check_frame(ground_truth, spec.num_joints, "ground truth")
+    if rule == "original":
+        return _original_frame(pred, gt, spec, fallback)
+    return _paper_frame(pred, gt, spec, strict=rule == "strict")
+
+
+def evaluate_frames(predictions, ground_truths, spec, rule: str = "paper", fallbacks=None) -> JointCounts:
+    """Counts summed over frames: ``predictions[i]`` and ``ground_truths[i]`` as in
+    ``evaluate_frame``; ``fallbacks`` (``original`` rule) one entry per frame or None."""
+    if len(predictions) != len(ground_truths):
+        raise ValueError(f"{len(predictions)} predictions for {len(ground_truths)} ground-truth frames")
+    if fallbacks is not None and len(fallbacks) != len(predictions):
+        raise ValueError(f"{len(fallbacks)} fallbacks for {len(predictions)} frames")
+    total = JointCounts.zeros(spec.num_joints)
+    for i, (pred, gt) in enumerate(zip(predictions, ground_truths)):
+        total = total + evaluate_frame(pred, gt, spec, rule, None if fallbacks is None else fallbacks[i])
+    return total
+
+
+def sequence_groups(spec) -> dict[str, tuple[int, ...]]:
+    """Test-sequence groups of the paper's tables: "seen", "unseen" (if any), "all"."""
+    groups = {"seen": spec.seen_test_sequences}
+    if spec.unseen_test_sequences:
+        groups["unseen"] = spec.unseen_test_sequences
+    groups["all"] = spec.test_sequences
+    return groups
+
+
+def evaluate_groups(predictions, ground_truths, sequences, spec, rule: str = "paper",
+                    fallbacks=None) -> dict[str, JointCounts]:
+    """``evaluate_frames`` per ``sequence_groups`` group; ``sequences[i]`` is frame i's sequence."""
+    if len(sequences) != len(predictions):
+        raise ValueError(f"{len(sequences)} sequence numbers for {len(predictions)} frames")
+    per_frame = [evaluate_frame(p, g, spec, rule, None if fallbacks is None else fallbacks[i])
+                 for i, (p, g) in enumerate(zip(predictions, ground_truths))]
+    out = {}
+    for name, members in sequence_groups(spec).items():
+        total = JointCounts.zeros(spec.num_joints)
+        for s, c in zip(sequences, per_frame):
+            if s in members:
+                total = total + c
+        out[name] = total
+    return out
+
+
+def summarize(counts: JointCounts, spec) -> dict[str, dict[str, float]]:
+    """``{joint name: {metric: value}, "Avr": ...}`` with metrics METRIC_NAMES (plus tp/fp/fn
+    per joint). "Avr" is the mean of the per-joint values, as the paper's tables (NaN if any
+    joint's value is NaN)."""
+    table = {}
+    values = {m: getattr(counts, m) for m in METRIC_NAMES}
+    for j, name in enumerate(spec.joint_names):
+        row = {m: float(values[m][j]) for m in METRIC_NAMES}
+        row.update(tp=int(counts.tp[j]), fp=int(counts.fp[j]), fn=int(counts.fn[j]))
+        table[name] = row
+    table[AVERAGE_ROW] = {m: float(np.mean(values[m])) for m in METRIC_NAMES}
+    return table
+
+
+def map_mse(pred_maps, target_maps) -> float:
+    """Tables 4 and 7: mean squared error of raw output maps against target maps, the mean over
+    each frame's pixels and channels, averaged over frames. Arrays ``(N, H, W, C)`` (or one
+    frame ``(H, W, C)``) of equal shape."""
+    pred, target = np.asarray(pred_maps, np.float64), np.asarray(target_maps, np.float64)
+    if pred.shape != target.shape or pred.ndim not in (3, 4):
+        raise ValueError(f"map_mse: expected equal (N, H, W, C) or (H, W, C) shapes, got "
+                         f"{pred.shape} and {target.shape}")
+    if pred.ndim == 3:
+        pred, target = pred[None], target[None]
+    return float(((pred - target) ** 2).mean(axis=(1, 2, 3)).mean())

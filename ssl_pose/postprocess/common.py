@@ -1,0 +1,58 @@
+"""What the single- and multi-instrument parsers share: the result type, input checks, blur."""
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+from ssl_pose import coords
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Instrument:
+    """One parsed instrument.
+
+    Attributes:
+      keypoints: float64 ``(n_joints, 2)`` (x, y) in ORIGINAL-frame pixels, joints in
+        ``DatasetSpec.joint_names`` order, NaN for a joint the parse did not find.
+      score: the parse's confidence (see the parser that made it); larger is better.
+    """
+
+    keypoints: np.ndarray
+    score: float
+
+
+def check_maps(maps, num_channels: int, what: str) -> np.ndarray:
+    """``maps`` as a float32 ``(H, W, num_channels)`` array, or a ValueError saying why not."""
+    maps = np.asarray(maps)
+    if maps.ndim != 3 or maps.shape[-1] != num_channels:
+        raise ValueError(
+            f"{what}: expected maps of shape (height, width, {num_channels}), got {maps.shape}")
+    if not np.issubdtype(maps.dtype, np.number):
+        raise ValueError(f"{what}: expected numeric maps, got dtype {maps.dtype}")
+    maps = maps.astype(np.float32, copy=False)
+    if not np.isfinite(maps).all():
+        raise ValueError(f"{what}: maps contain NaN or Inf ({np.count_nonzero(~np.isfinite(maps))} values)")
+    return maps
+
+
+def resolve_sizes(maps: np.ndarray, spec, input_size, frame_size):
+    """(input_size, frame_size) as (height, width); input_size must be the maps' own size."""
+    if input_size is None:
+        input_size = maps.shape[:2]
+    elif tuple(input_size) != maps.shape[:2]:
+        raise ValueError(f"input_size={tuple(input_size)} does not match the maps' size {maps.shape[:2]}")
+    return tuple(input_size), tuple(spec.frame_size if frame_size is None else frame_size)
+
+
+def gaussian_blur(maps: np.ndarray, ksize: int, sigma: float) -> np.ndarray:
+    """OpenCV Gaussian blur of every channel of ``(H, W, C)`` float32 maps (default border)."""
+    out = cv2.GaussianBlur(np.ascontiguousarray(maps), (ksize, ksize), sigma)
+    return out.reshape(maps.shape)
+
+
+def to_frame(rows_cols: np.ndarray, input_size, frame_size) -> np.ndarray:
+    """Map ``(..., 2)`` (row, col) map pixels to (x, y) original-frame pixels (float64)."""
+    rc = np.asarray(rows_cols, dtype=np.float64)
+    return coords.input_to_frame(rc[..., ::-1], frame_size, input_size)

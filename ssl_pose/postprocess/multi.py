@@ -1,0 +1,352 @@
+"""Multi-instrument parse (EndoVis): joint peaks, limb line integrals, Hungarian, chaining.
+
+REFERENCE.md section 5. One frame's raw network output ``(H, W, num_joints + num_limbs)`` at
+input resolution goes through, in order:
+
+  blur_joint_maps -> peak_thresholds / nms_peaks -> top_k_candidates -> high_boost (only in
+  the uncertain TV band) -> limb_scores -> assign_limbs -> parse_instruments
+
+Each step's docstring says where it departs from the original implementation and why. Candidate
+positions are integer (row, col) pixels of the maps until the very end, where they are mapped
+to (x, y) original-frame pixels with ``ssl_pose.coords.input_to_frame``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import cv2
+import numpy as np
+from scipy import optimize
+
+from ssl_pose.postprocess.common import Instrument, check_maps, gaussian_blur, resolve_sizes, to_frame
+from ssl_pose.postprocess.settings import PostprocessSettings
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Candidates:
+    """Peaks of one joint channel, most confident first.
+
+    Attributes:
+      rows_cols: int64 ``(n, 2)`` (row, col) map pixels.
+      confidence: float32 ``(n,)`` blurred map value at each peak, non-increasing.
+    """
+
+    rows_cols: np.ndarray
+    confidence: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LimbPairs:
+    """The kept Hungarian pairs of one limb ``(joint_a, joint_b)``.
+
+    Attributes:
+      index_a / index_b: int64 ``(n,)`` candidate indices into the two joints' Candidates,
+        ordered by ``index_a`` (the most confident joint_a candidate first).
+      score: float64 ``(n,)`` line-integral score of each pair (>= ``min_limb_score``).
+    """
+
+    index_a: np.ndarray
+    index_b: np.ndarray
+    score: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MultiParse:
+    """Everything ``parse_multi_detailed`` found in one frame.
+
+    Attributes:
+      instruments: the parsed instruments, best first (what ``parse_multi`` returns).
+      candidates: one Candidates per joint channel.
+      limb_pairs: one LimbPairs per limb of ``spec.limbs``.
+      limb_pairs_xy: per limb, float64 ``(n, 2, 2)``: the (joint_a, joint_b) endpoints of each
+        kept pair in (x, y) original-frame pixels, in LimbPairs order (the input of the
+        ``original`` evaluation rule's fallback, ``ssl_pose.metrics``).
+    """
+
+    instruments: list[Instrument]
+    candidates: list[Candidates]
+    limb_pairs: list[LimbPairs]
+    limb_pairs_xy: list[np.ndarray]
+
+
+def blur_joint_maps(joint_maps: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
+    """Gaussian blur (21x21, OpenCV's sigma 3.5 by default) of ``(H, W, J)`` float32 joint maps.
+
+    As the original (its kernel size was written ``T + 1`` with the metric threshold T = 20).
+    """
+    return gaussian_blur(joint_maps, settings.multi_blur_ksize, settings.blur_sigma)
+
+
+def peak_thresholds(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
+    """Per-channel peak thresholds ``min(max(4 * mean(map_c), base_c), 0.3)``, float32 ``(J,)``.
+
+    As the original, on the blurred maps; ``settings.nms_base_thresholds`` needs one value per
+    joint channel.
+    """
+    base = np.asarray(settings.nms_base_thresholds, dtype=np.float32)
+    if base.shape != (blurred.shape[-1],):
+        raise ValueError(
+            f"PostprocessSettings.nms_base_thresholds has {base.size} values; expected one per "
+            f"joint channel ({blurred.shape[-1]})")
+    pixels = blurred.reshape(-1, blurred.shape[-1])
+    means = (np.ones(len(pixels), np.float32) @ pixels) / len(pixels)
+    return np.minimum(np.maximum(settings.nms_mean_factor * means, base), settings.nms_max_threshold)
+
+
+def nms_peaks(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
+    """Boolean ``(H, W, J)`` mask of thresholded local maxima of contiguous blurred joint maps.
+
+    A peak is a pixel equal to the ``nms_window`` x ``nms_window`` maximum filter of its channel
+    (``cv2.dilate`` with a rectangular kernel, identical to the original's
+    ``scipy.ndimage.maximum_filter``; the window spans offsets ``[-w/2, w/2 - 1]``) and at or
+    above its channel's ``peak_thresholds``. As the original.
+    """
+    kernel = np.ones((settings.nms_window, settings.nms_window), np.uint8)
+    local_max = cv2.dilate(blurred, kernel).reshape(blurred.shape)
+    above = np.flatnonzero(blurred >= peak_thresholds(blurred, settings))
+    peaks = np.zeros(blurred.shape, dtype=bool)
+    peaks.flat[above] = blurred.flat[above] == local_max.flat[above]
+    return peaks
+
+
+def top_k_candidates(blurred: np.ndarray, peaks: np.ndarray,
+                     settings: PostprocessSettings) -> list[Candidates]:
+    """Up to ``max_candidates`` peaks per channel, taken by confidence, each position once.
+
+    Departure from the original: it picked candidates from the binary peak mask in raster order
+    (every peak had value 1), zeroing a 10x10 window after each pick and stopping at (0, 0); near
+    the top or left border that window was empty, so one peak could be picked repeatedly, and
+    the k = 5 picks were the top-most peaks rather than the strongest. Here peaks are sorted by
+    their blurred value (ties in raster order) and taken once each. Equal values on a plateau
+    can make several adjacent pixels peaks; a peak closer than ``nms_window // 2`` (Chebyshev
+    distance) to an already-taken one is skipped. Two peaks of different value are never that
+    close (each would lie in the other's window), so this only merges ties.
+    """
+    radius = settings.nms_window // 2
+    num_joints = blurred.shape[-1]
+    flat = np.flatnonzero(peaks)
+    values = blurred.reshape(-1)[flat]
+    channel = flat % num_joints
+    order = np.lexsort((-values, channel))
+    pixel = flat[order] // num_joints
+    rows_cols = np.stack([pixel // blurred.shape[1], pixel % blurred.shape[1]], axis=-1)
+    values, channel = values[order], channel[order]
+    out = []
+    for c in range(num_joints):
+        rc, conf = rows_cols[channel == c], values[channel == c]
+        taken: list[int] = []
+        for i in range(len(rc)):
+            if len(taken) == settings.max_candidates:
+                break
+            if taken and (np.abs(rc[taken] - rc[i]).max(axis=1) < radius).any():
+                continue
+            taken.append(i)
+        out.append(Candidates(rows_cols=rc[taken].reshape(-1, 2).astype(np.int64),
+                              confidence=conf[taken]))
+    return out
+
+
+def high_boost(limb_maps: np.ndarray, tv: float | None, settings: PostprocessSettings) -> np.ndarray:
+    """``m + (m - blur21(m))`` of ``(H, W, L)`` connection maps when ``low < tv < high``.
+
+    ``tv`` is the total variation of the raw output (``ssl_pose.confidence``); ``None`` means no
+    TV gating (the paper's plain post-processing of Table 5); outside the band the maps are
+    returned unchanged. As the original; the band is ``settings.tv_boost_band`` and is given for
+    256 x 320 x 9 outputs (rescale it for other resolutions).
+    """
+    low, high = settings.tv_boost_band
+    if tv is None or not low < tv < high:
+        return limb_maps
+    limb_maps = np.ascontiguousarray(limb_maps)
+    blurred = gaussian_blur(limb_maps, settings.boost_blur_ksize, settings.blur_sigma)
+    return cv2.addWeighted(limb_maps, 2.0, blurred, -1.0, 0.0).reshape(limb_maps.shape)
+
+
+def limb_scores(rows_cols_a: np.ndarray, rows_cols_b: np.ndarray, limb_map: np.ndarray,
+                settings: PostprocessSettings) -> np.ndarray:
+    """Line integral of one connection map between every pair of candidates, ``(n_a, n_b)``.
+
+    The score of pair (a, b) is the mean of ``limb_map`` at ``max(min_limb_samples,
+    ceil(|ab|) + 1)`` evenly spaced points from a to b (both included), bilinearly interpolated
+    at (row, col). Every sample lies inside the map because both endpoints do.
+
+    Departure from the original: it sampled ``|d row| + 1`` points along one axis only (a limb
+    parallel to the other axis got one sample), indexed the map with the (x, y) of OpenCV's
+    minMaxLoc as (row, col), summed instead of averaging (favouring long limbs) and scored a
+    pair -200 as soon as one sample fell outside the map. On clean two-instrument maps that
+    pairs most limbs wrongly.
+    """
+    n_a, n_b = len(rows_cols_a), len(rows_cols_b)
+    if n_a == 0 or n_b == 0:
+        return np.zeros((n_a, n_b), dtype=np.float64)
+    a = np.repeat(rows_cols_a.astype(np.float64), n_b, axis=0)
+    b = np.tile(rows_cols_b.astype(np.float64), (n_a, 1))
+    lengths = np.hypot(*(b - a).T)
+    counts = np.maximum(settings.min_limb_samples, np.ceil(lengths).astype(np.int64) + 1)
+    pair = np.repeat(np.arange(n_a * n_b), counts)
+    step = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    t = (step / (counts[pair] - 1))[:, None]
+    points = a[pair] + t * (b[pair] - a[pair])
+    values = _bilinear(limb_map, points)
+    means = np.bincount(pair, weights=values, minlength=n_a * n_b) / counts
+    return means.reshape(n_a, n_b)
+
+
+def _bilinear(image: np.ndarray, rows_cols: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of a 2-D ``image`` at float ``(n, 2)`` (row, col) inside it."""
+    h, w = image.shape
+    r0 = np.clip(np.floor(rows_cols[:, 0]).astype(np.int64), 0, h - 1)
+    c0 = np.clip(np.floor(rows_cols[:, 1]).astype(np.int64), 0, w - 1)
+    r1, c1 = np.minimum(r0 + 1, h - 1), np.minimum(c0 + 1, w - 1)
+    fr, fc = rows_cols[:, 0] - r0, rows_cols[:, 1] - c0
+    top = image[r0, c0] * (1 - fc) + image[r0, c1] * fc
+    bottom = image[r1, c0] * (1 - fc) + image[r1, c1] * fc
+    return top * (1 - fr) + bottom * fr
+
+
+def assign_limbs(scores: np.ndarray, settings: PostprocessSettings) -> LimbPairs:
+    """Hungarian assignment maximising the total limb score, dropping pairs below the minimum.
+
+    ``scipy.optimize.linear_sum_assignment(scores, maximize=True)`` as the original (which
+    negated the scores); departure: the original kept every assigned pair however low its
+    score, so every candidate was paired with something. Pairs scoring below
+    ``settings.min_limb_score`` are dropped here.
+    """
+    if scores.size == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return LimbPairs(empty, empty, np.zeros(0, dtype=np.float64))
+    rows, cols = optimize.linear_sum_assignment(scores, maximize=True)
+    keep = scores[rows, cols] >= settings.min_limb_score
+    return LimbPairs(rows[keep].astype(np.int64), cols[keep].astype(np.int64),
+                     scores[rows, cols][keep].astype(np.float64))
+
+
+def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
+                      limb_pairs: list[LimbPairs], spec,
+                      settings: PostprocessSettings) -> list[tuple[np.ndarray, float]]:
+    """Chain the kept limb pairs into instruments through their shared candidates.
+
+    1. Every candidate is a node and every kept pair an edge; an instrument is a connected
+       component. Because the skeleton is a tree and each limb's assignment is one-to-one, a
+       component holds at most one candidate per joint (a second one would need a candidate
+       with two partners in one limb). For EndoVis this is the paper's chaining: (Shaft, End)
+       with (Head, Shaft) through the shaft, then the claspers through the head.
+    2. Shared joints: when two instruments touch (closed claspers of crossing instruments, a
+       few px apart), their two peaks merge into one, which the one-to-one assignment gives to
+       one instrument only. So a candidate left unpaired in a limb, whose component has at
+       least two nodes and lacks that limb's other joint, also takes its best-scoring partner
+       of that limb (score ``>= min_limb_score``) even if the partner is already paired: that
+       partner then belongs to both instruments. A copy does not chain any further, and lone
+       candidates never take one (a spurious peak cannot grow a phantom instrument this way).
+    3. Components are ranked by score = sum of their own candidates' confidences + sum of the
+       limb scores of their pairs (shared partners add their limb score only) and the best
+       ``settings.max_instruments or spec.max_instruments`` are kept.
+
+    Departures from the original: it only formed an instrument from a (Shaft, End) pair chained
+    to a (Head, Shaft) pair, so an instrument whose end or shaft was missed vanished with all its
+    other joints; it never shared a joint between two instruments; it fell back to unparsed limb
+    endpoints when it found 0 or more than 2 instruments. Here any component counts, including
+    a joint detected but in no kept pair, which forms a one-joint instrument (ranked low).
+
+    Args:
+      candidates: one Candidates per joint.
+      scores: per limb, the ``(n_a, n_b)`` limb_scores matrix.
+      limb_pairs: per limb, the kept one-to-one pairs (assign_limbs).
+
+    Returns:
+      best first, (joint -> candidate index, int64 ``(J,)``, -1 for missing; score) tuples.
+    """
+    sizes = [len(c.confidence) for c in candidates]
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    parent = np.arange(offsets[-1])
+
+    def root(i):
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for (ja, jb), pairs in zip(spec.limbs, limb_pairs):
+        for ia, ib in zip(pairs.index_a, pairs.index_b):
+            parent[root(offsets[ja] + ia)] = root(offsets[jb] + ib)
+    roots = np.array([root(i) for i in range(offsets[-1])], dtype=np.int64)
+    joint_of = np.repeat(np.arange(len(candidates)), sizes)
+    node_score = np.concatenate([c.confidence for c in candidates]).astype(np.float64)
+    index, total = {}, {}
+    for r in np.unique(roots):
+        members = np.nonzero(roots == r)[0]
+        index[r] = np.full(len(candidates), -1, dtype=np.int64)
+        index[r][joint_of[members]] = members - offsets[joint_of[members]]
+        total[r] = float(node_score[members].sum())
+    for (ja, _), pairs in zip(spec.limbs, limb_pairs):
+        for ia, s in zip(pairs.index_a, pairs.score):
+            total[roots[offsets[ja] + ia]] += float(s)
+    component_size = {r: int((roots == r).sum()) for r in index}
+    for (ja, jb), matrix, pairs in zip(spec.limbs, scores, limb_pairs):
+        for j_self, j_other, m, paired in ((ja, jb, matrix, pairs.index_a),
+                                           (jb, ja, matrix.T, pairs.index_b)):
+            if m.shape[1] == 0:
+                continue
+            for i in np.setdiff1d(np.arange(m.shape[0]), paired):
+                r = roots[offsets[j_self] + i]
+                best = int(np.argmax(m[i]))
+                if (component_size[r] >= 2 and index[r][j_other] < 0
+                        and m[i, best] >= settings.min_limb_score):
+                    index[r][j_other] = best
+                    total[r] += float(m[i, best])
+    limit = settings.max_instruments or spec.max_instruments
+    ranked = sorted(total, key=lambda r: -total[r])[:limit]
+    return [(index[r], total[r]) for r in ranked]
+
+
+def parse_multi_detailed(maps, tv: float | None, spec,
+                         settings: PostprocessSettings = PostprocessSettings(),
+                         input_size=None, frame_size=None) -> MultiParse:
+    """``parse_multi`` plus its intermediate candidates and limb pairs (see MultiParse)."""
+    maps = check_maps(maps, spec.num_maps, f"parse_multi({spec.name})")
+    input_size, frame_size = resolve_sizes(maps, spec, input_size, frame_size)
+    nj = spec.num_joints
+    blurred = blur_joint_maps(maps[..., :nj], settings)
+    candidates = top_k_candidates(blurred, nms_peaks(blurred, settings), settings)
+    limb_maps = high_boost(maps[..., nj:], tv, settings)
+    scores = [limb_scores(candidates[ja].rows_cols, candidates[jb].rows_cols, limb_maps[..., i], settings)
+              for i, (ja, jb) in enumerate(spec.limbs)]
+    limb_pairs = [assign_limbs(m, settings) for m in scores]
+    frame_xy = [to_frame(c.rows_cols, input_size, frame_size) for c in candidates]
+    instruments = []
+    for index, score in parse_instruments(candidates, scores, limb_pairs, spec, settings):
+        keypoints = np.full((nj, 2), np.nan)
+        found = index >= 0
+        keypoints[found] = [frame_xy[j][index[j]] for j in np.nonzero(found)[0]]
+        instruments.append(Instrument(keypoints=keypoints, score=score))
+    pairs_xy = [
+        np.stack([frame_xy[ja][p.index_a], frame_xy[jb][p.index_b]], axis=1).reshape(-1, 2, 2)
+        for (ja, jb), p in zip(spec.limbs, limb_pairs)]
+    return MultiParse(instruments, candidates, limb_pairs, pairs_xy)
+
+
+def parse_multi(maps, tv: float | None, spec, settings: PostprocessSettings = PostprocessSettings(),
+                input_size=None, frame_size=None) -> list[Instrument]:
+    """Instruments of one frame from its raw network output.
+
+    Args:
+      maps: float ``(H, W, spec.num_maps)`` raw network output at input resolution (joint maps
+        then connection maps, ``DatasetSpec`` channel order); finite values.
+      tv: total variation of the raw output (REFERENCE.md section 4), which gates the high-boost
+        of the connection maps (``settings.tv_boost_band``); None: no gating.
+      spec: the DatasetSpec (joints, limbs, frame size, max instruments).
+      settings: the PostprocessSettings.
+      input_size: (height, width) of the maps; defaults to (and must equal) ``maps.shape[:2]``.
+      frame_size: (height, width) the coordinates are mapped to; default ``spec.frame_size``.
+
+    Returns:
+      at most ``settings.max_instruments or spec.max_instruments`` Instruments, best first:
+      keypoints float64 ``(num_joints, 2)`` (x, y) original-frame pixels, NaN for joints not
+      found; score as ``parse_instruments``. An empty list when no joint peak passes its
+      threshold.
+
+    Raises:
+      ValueError: maps not ``(H, W, spec.num_maps)`` or not finite.
+    """
+    return parse_multi_detailed(maps, tv, spec, settings, input_size, frame_size).instruments
