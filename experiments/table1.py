@@ -164,18 +164,32 @@ def write_outputs(rows, sources, summaries, output_dir: str) -> str:
     return markdown
 
 
+def _describe(root: str, plain: str) -> str:
+    """``plain``, or a SYNTHETIC source line when ``root`` holds the stand-in's marker."""
+    from ssl_pose.data.synthetic import is_synthetic_output
+
+    if is_synthetic_output(root):
+        return f"SYNTHETIC stand-in at {root}, not the real data"
+    return plain
+
+
+def _synthetic(dataset: str, profile: str) -> tuple[str, str]:
+    from ssl_pose.data.synthetic import ensure_synthetic
+
+    root = ensure_synthetic(dataset, profile=profile)
+    return root, f"SYNTHETIC stand-in (profile {profile}) at {root}, not the real data"
+
+
 def load_endovis(labels_dir=None, root=None, synthetic_profile="quick"):
     """({split: records}, [summaries], source description) from the first source given."""
     if labels_dir is not None:
-        source = f"labels from {labels_dir}"
+        parent = os.path.dirname(os.path.abspath(labels_dir))
+        source = _describe(parent, f"labels from {labels_dir}")
     elif root is not None:
-        labels_dir, source = layout.endovis_labels_dir(root), f"data at {root}"
+        labels_dir, source = layout.endovis_labels_dir(root), _describe(root, f"data at {root}")
     else:
-        from ssl_pose.data.synthetic import ensure_synthetic
-
-        root = ensure_synthetic(config.ENDOVIS, profile=synthetic_profile)
+        root, source = _synthetic(config.ENDOVIS, synthetic_profile)
         labels_dir = layout.endovis_labels_dir(root)
-        source = f"SYNTHETIC stand-in (profile {synthetic_profile}) at {root}, not the real data"
     loaded = {s: endovis.load_endovis_split(labels_dir, s, root=root) for s in SPLITS}
     return {s: r for s, (r, _) in loaded.items()}, [m for _, m in loaded.values()], source
 
@@ -183,12 +197,9 @@ def load_endovis(labels_dir=None, root=None, synthetic_profile="quick"):
 def load_rmit(root=None, synthetic_profile="quick"):
     """({split: records}, [summaries], source description)."""
     if root is not None:
-        source = f"data at {root}"
+        source = _describe(root, f"data at {root}")
     else:
-        from ssl_pose.data.synthetic import ensure_synthetic
-
-        root = ensure_synthetic(config.RMIT, profile=synthetic_profile)
-        source = f"SYNTHETIC stand-in (profile {synthetic_profile}) at {root}, not the real data"
+        root, source = _synthetic(config.RMIT, synthetic_profile)
     loaded = {s: rmit.load_rmit_split(root, s) for s in SPLITS}
     return {s: r for s, (r, _) in loaded.items()}, [m for _, m in loaded.values()], source
 
