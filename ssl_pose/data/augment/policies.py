@@ -1,0 +1,167 @@
+"""Augmentation policies: the original's staged composition with the paper's op lists.
+
+A policy is a sequence of stages; each stage applies exactly one of its ops, chosen uniformly
+(REFERENCE.md section 7): stage 1 one of {none, hflip, vflip}; stage 2 one of the policy's
+geometric ops; stage 3 (RMIT "heavy") one of the photometric ops.
+
+| policy            | stage 1          | stage 2                                          | stage 3 |
+| ----------------- | ---------------- | ------------------------------------------------ | ------- |
+| "endovis"         | none/hflip/vflip | translate, rotate20, none, swap_sides, random_swap | -     |
+| "endovis_elastic" | none/hflip/vflip | translate, rotate20, none, swap_sides, elastic   | -       |
+| "rmit_heavy"      | none/hflip/vflip | translate, rotate10, none                        | brightness, contrast, saturation, histogram_equalization, blur, gaussian_noise, pepper, salt, speckle, random_erasing, none |
+| "geometric"       | none/hflip/vflip | translate, rotate10, none                        | -       |
+| "none"            | -                | -                                                | -       |
+
+"endovis_elastic" is Table 4's elastic-displacement variant; "geometric" is Table 2's
+"augmentation" rows (RMIT without stage 3). The original's RMIT stage 3 lacked the noise and
+erasing ops; the paper's full list is used.
+
+Randomness: ``seed`` (int32/int64, shape [2]) is split into one choice seed and one op seed per
+stage, so ``stage_choices(policy, seed)`` gives the same choices ``apply_policy`` makes. A
+pipeline that loads random-swap partners lazily does::
+
+    partner = tf.cond(uses_partner(policy, seed), load_partner, lambda: sample)
+    sample = apply_policy(sample, policy, seed, partner)
+"""
+from __future__ import annotations
+
+import tensorflow as tf
+
+from ssl_pose.data.augment import geometric, photometric, swap
+
+RANDOM_SWAP = "random_swap"
+
+OPS = {
+    "none": geometric.identity,
+    "hflip": geometric.hflip,
+    "vflip": geometric.vflip,
+    "translate": geometric.translate,
+    "rotate20": geometric.rotate20,
+    "rotate10": geometric.rotate10,
+    "elastic": geometric.elastic,
+    "swap_sides": swap.swap_sides,
+    "brightness": photometric.brightness,
+    "contrast": photometric.contrast,
+    "saturation": photometric.saturation,
+    "histogram_equalization": photometric.histogram_equalization,
+    "blur": photometric.blur,
+    "gaussian_noise": photometric.gaussian_noise,
+    "pepper": photometric.pepper,
+    "salt": photometric.salt,
+    "speckle": photometric.speckle,
+    "random_erasing": photometric.random_erasing,
+}  # plus RANDOM_SWAP, which also takes the partner sample
+
+_FLIPS = ("none", "hflip", "vflip")
+_PHOTOMETRIC = (
+    "brightness", "contrast", "saturation", "histogram_equalization", "blur", "gaussian_noise",
+    "pepper", "salt", "speckle", "random_erasing", "none",
+)
+
+POLICIES = {
+    "endovis": (_FLIPS, ("translate", "rotate20", "none", "swap_sides", RANDOM_SWAP)),
+    "endovis_elastic": (_FLIPS, ("translate", "rotate20", "none", "swap_sides", "elastic")),
+    "rmit_heavy": (_FLIPS, ("translate", "rotate10", "none"), _PHOTOMETRIC),
+    "geometric": (_FLIPS, ("translate", "rotate10", "none")),
+    "none": (),
+}
+POLICY_NAMES = tuple(POLICIES)
+
+
+def policy_stages(policy: str) -> tuple[tuple[str, ...], ...]:
+    """The op names of each stage of ``policy``; raises ValueError listing the policies."""
+    try:
+        return POLICIES[policy]
+    except KeyError:
+        raise ValueError(
+            f"unknown augmentation policy {policy!r}; expected one of {POLICY_NAMES} "
+            "(see ssl_pose/data/augment/policies.py)"
+        ) from None
+
+
+def policy_needs_partner(policy: str) -> bool:
+    """Whether ``policy`` can draw random swapping (and so needs a partner sample)."""
+    return any(RANDOM_SWAP in stage for stage in policy_stages(policy))
+
+
+def _seeds(seed, n_stages):
+    """(choice seeds, op seeds), each ``(n_stages, 2)``, derived from one shape-[2] seed."""
+    seed = tf.convert_to_tensor(seed)
+    if not seed.dtype.is_integer:
+        raise ValueError(f"seed must be an int32/int64 tensor of shape [2]; got {seed.dtype}")
+    if seed.dtype not in (tf.int32, tf.int64):
+        seed = tf.cast(seed, tf.int64)
+    seed = tf.ensure_shape(seed, [2])
+    keys = tf.random.experimental.stateless_split(seed, 2 * n_stages)
+    return keys[:n_stages], keys[n_stages:]
+
+
+def stage_choices(policy: str, seed) -> dict:
+    """The op index each stage draws for ``seed``: ``{"stage1": int32 scalar, ...}``.
+
+    Index ``k`` of stage ``n`` names ``policy_stages(policy)[n - 1][k]``.
+    """
+    stages = policy_stages(policy)
+    if not stages:
+        return {}
+    choice_seeds, _ = _seeds(seed, len(stages))
+    return {
+        f"stage{n + 1}": tf.random.stateless_uniform(
+            [], choice_seeds[n], minval=0, maxval=len(ops), dtype=tf.int32
+        )
+        for n, ops in enumerate(stages)
+    }
+
+
+def uses_partner(policy: str, seed) -> tf.Tensor:
+    """bool scalar: whether ``apply_policy(..., policy, seed, ...)`` draws random swapping."""
+    if not policy_needs_partner(policy):
+        return tf.constant(False)
+    choices = stage_choices(policy, seed)
+    drawn = [
+        tf.equal(choices[f"stage{n + 1}"], ops.index(RANDOM_SWAP))
+        for n, ops in enumerate(policy_stages(policy))
+        if RANDOM_SWAP in ops
+    ]
+    return tf.reduce_any(tf.stack(drawn))
+
+
+def apply_policy(sample, policy: str, seed, partner=None):
+    """Augment one sample with ``policy``: each stage applies one uniformly chosen op.
+
+    Args:
+      sample: ``{"image": (H, W, 3) in [-1, 1], "maps": (H, W, C), "keypoints": (I, J, 2)}``
+        float32, keypoints in network-input px, NaN padded (other keys pass through).
+      policy: a name of ``POLICY_NAMES``.
+      seed: int32/int64 shape-[2] seed; the same seed gives the same output.
+      partner: a second labelled sample of the same shapes, required when
+        ``policy_needs_partner(policy)`` (used only when random swapping is drawn).
+
+    Returns:
+      The augmented sample, same structure and static shapes. Works eagerly, under
+      ``tf.function`` and in ``tf.data`` maps (stages dispatch with ``tf.switch_case``).
+    """
+    stages = policy_stages(policy)
+    if policy_needs_partner(policy) and partner is None:
+        raise ValueError(
+            f"augmentation policy {policy!r} includes {RANDOM_SWAP!r} and needs a partner "
+            "sample (another labelled training frame); see ssl_pose/data/augment/policies.py"
+        )
+    for key in ("image", "maps", "keypoints"):
+        if key not in sample:
+            raise ValueError(f"sample lacks {key!r}; expected keys image, maps, keypoints")
+    if not stages:
+        return sample
+    choices = stage_choices(policy, seed)
+    _, op_seeds = _seeds(seed, len(stages))
+    for n, ops in enumerate(stages):
+        op_seed = op_seeds[n]
+
+        def branch(name, current=sample, op_seed=op_seed):
+            if name == RANDOM_SWAP:
+                return lambda: swap.random_swap(current, partner, op_seed)
+            return lambda: OPS[name](current, op_seed)
+
+        out = tf.switch_case(choices[f"stage{n + 1}"], [branch(name) for name in ops])
+        sample = {k: tf.ensure_shape(v, sample[k].shape) for k, v in out.items()}
+    return sample
