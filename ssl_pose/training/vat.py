@@ -12,10 +12,13 @@ Per step, with f the student in training mode and x every sample of the batch:
 Our reading of ``normalize()``: per sample and per input channel, divide by the maximum absolute
 value over H, W, then by the L2 norm over H, W. So every (sample, channel) slice of
 ``normalize(d)`` has unit L2 norm over the image plane and ``r_adv`` has norm ``eps`` per slice.
-As in Miyato et al.'s code, small constants guard the divisions (``1e-12`` added to the maximum,
-``1e-6`` under the square root), so an all-zero gradient (a network that ignores its input) gives
-``r_adv = 0`` rather than NaN. The first division rescales the tiny gradient (of order xi) before
-it is squared, which keeps it away from float underflow.
+A slice that is all zero stays zero (``divide_no_nan``), so an all-zero gradient (a network that
+ignores its input) gives ``r_adv = 0`` rather than NaN. Miyato et al.'s code instead adds 1e-12 to
+the maximum and 1e-6 under the square root; those constants shrink the perturbation below
+``eps`` whenever the gradient is small (it is of order xi), so they are not used. The first
+division rescales the tiny gradient before it is squared, which keeps it away from underflow.
+The gradient is taken with respect to the perturbation ``xi * normalize(d)``, as in Miyato et
+al.'s code (the same direction as with respect to d up to the Jacobian of normalize).
 
 f(x) is the same training-mode forward pass that gives the supervised loss; all passes of a
 step share the step's RLReLU slope (one draw per step) and each has its own dropout mask, as in
@@ -28,18 +31,16 @@ import tensorflow as tf
 
 from ssl_pose.training.task import TOTAL, Task, batch_mean, per_sample_mse
 
-MAX_EPSILON = 1e-12
-NORM_EPSILON = 1e-6
-
 
 def normalize(d: tf.Tensor) -> tf.Tensor:
     """Per sample and channel: ``d / (max|d| over H, W)``, then ``/ L2 norm over H, W``.
 
-    (B, H, W, C) float -> same shape, float32; each (b, :, :, c) slice has L2 norm 1 (0 stays 0).
+    (B, H, W, C) float -> same shape, float32; each (b, :, :, c) slice has L2 norm 1 (an
+    all-zero slice stays zero).
     """
     d = tf.cast(d, tf.float32)
-    d = d / (MAX_EPSILON + tf.reduce_max(tf.abs(d), axis=[1, 2], keepdims=True))
-    return d / tf.sqrt(NORM_EPSILON + tf.reduce_sum(tf.square(d), axis=[1, 2], keepdims=True))
+    d = tf.math.divide_no_nan(d, tf.reduce_max(tf.abs(d), axis=[1, 2], keepdims=True))
+    return tf.math.divide_no_nan(d, tf.norm(d, axis=[1, 2], keepdims=True))
 
 
 def adversarial_perturbation(model, images, clean, seed, xi: float, epsilon: float,
