@@ -1,0 +1,114 @@
+"""Converts a TF1 checkpoint of the original implementation into an ssl-pose model directory.
+
+  python -m experiments.convert_checkpoint --original=PATH --output=DIR
+      [--dataset=endovis] [--base_features=N] [--depth=N] [--num_outputs=N] [--ema]
+
+--original is a checkpoint prefix written by the original repo's tf.train.Saver
+(e.g. .../model.ckpt-50000) or a directory holding one (its latest). Variable names are those
+of REFERENCE.md section 3, with or without the "dau-net/" scope; optimizer state is ignored.
+--ema loads the ExponentialMovingAverage copies (the teacher of a mean-teacher run) instead.
+
+--base_features, --depth and --num_outputs default to what the checkpoint's shapes say;
+given, they must match it. --dataset sets the dropout rate recorded for fine-tuning (the
+paper's: 0.1 EndoVis, 0.3 RMIT); the activation is the paper's RLReLU.
+
+Writes to DIR (which must not already hold a model): a tf.train.Checkpoint(model=...) (ckpt-1),
+model_config.json (the build_dau_net arguments, so train / evaluate / export can rebuild the
+network from DIR alone) and conversion.json (source, what was loaded and ignored).
+See README.md.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import tensorflow as tf
+from absl import app, flags, logging
+
+from ssl_pose import config as ssl_config
+from ssl_pose.model import build_dau_net, load_original_checkpoint, save_model_config
+from ssl_pose.model.dau_net import MODEL_CONFIG_FILE
+from ssl_pose.model.original_checkpoint import infer_original_config, open_original_checkpoint
+
+CONVERSION_FILE = "conversion.json"
+
+
+def convert(original: str, output_dir: str, dataset: str = ssl_config.ENDOVIS,
+            base_features: int | None = None, depth: int | None = None,
+            num_outputs: int | None = None, use_ema: bool = False) -> str:
+    """Converts ``original`` into the model directory ``output_dir``; returns the new prefix.
+
+    Raises ValueError (bad dataset, missing / unreadable checkpoint, existing model in
+    ``output_dir``) before any model is built, and CheckpointMismatchError listing every
+    tensor that does not fit.
+    """
+    spec = ssl_config.get_spec(dataset)
+    if os.path.exists(os.path.join(output_dir, MODEL_CONFIG_FILE)):
+        raise ValueError(f"{output_dir!r} already holds a model ({MODEL_CONFIG_FILE}); "
+                         "choose a new --output directory (see README.md)")
+    open_original_checkpoint(original)
+    inferred = infer_original_config(original)
+    model_config = {
+        "base_features": base_features if base_features is not None else inferred["base_features"],
+        "depth": depth if depth is not None else inferred["depth"],
+        "num_outputs": num_outputs if num_outputs is not None else inferred["num_outputs"],
+        "dropout": spec.dropout,
+        "activation": "rlrelu",
+    }
+    if model_config["num_outputs"] != spec.num_maps:
+        logging.warning("%d output maps, but %s has %d channels (%s then limbs)",
+                        model_config["num_outputs"], dataset, spec.num_maps, spec.joint_names)
+    model = build_dau_net(**model_config)
+    report = load_original_checkpoint(model, original, use_ema=use_ema)
+    logging.info("%s", report.summary())
+
+    save_model_config(output_dir, model_config)
+    prefix = tf.train.Checkpoint(model=model).save(os.path.join(output_dir, "ckpt"))
+    with open(os.path.join(output_dir, CONVERSION_FILE), "w") as f:
+        json.dump({"original": os.path.abspath(original), "use_ema": use_ema,
+                   "dataset": dataset, "checkpoint": os.path.basename(prefix),
+                   "loaded": report.loaded,
+                   "ignored": {k: list(v) for k, v in report.ignored.items()}},
+                  f, indent=2, sort_keys=True)
+        f.write("\n")
+    return prefix
+
+
+def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
+    """Defines this command's flags in ``flag_values`` (the global FLAGS when run as a command)."""
+    fv = {"flag_values": flag_values}
+    flags.DEFINE_string("original", None, "Original TF1 checkpoint prefix or directory.", **fv)
+    flags.DEFINE_string("output", None, "New model directory to write.", **fv)
+    flags.DEFINE_enum("dataset", ssl_config.ENDOVIS, list(ssl_config.DATASETS),
+                      "Dataset whose dropout rate is recorded in model_config.json.", **fv)
+    flags.DEFINE_integer("base_features", None, "Base features (default: from the checkpoint).",
+                         lower_bound=1, **fv)
+    flags.DEFINE_integer("depth", None, "Resolution levels (default: from the checkpoint).",
+                         lower_bound=2, **fv)
+    flags.DEFINE_integer("num_outputs", None, "Output maps (default: from the checkpoint).",
+                         lower_bound=1, **fv)
+    flags.DEFINE_bool("ema", False, "Load the ExponentialMovingAverage copies.", **fv)
+    flags.mark_flags_as_required(["original", "output"], **fv)
+
+
+def run(flag_values: flags.FlagValues) -> str:
+    """Runs the conversion the parsed ``flag_values`` ask for; UsageError for bad input."""
+    fv = flag_values
+    try:
+        prefix = convert(fv.original, fv.output, fv.dataset, fv.base_features, fv.depth,
+                         fv.num_outputs, fv.ema)
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+    print(f"wrote {prefix} and {os.path.join(fv.output, MODEL_CONFIG_FILE)}")
+    return prefix
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    run(flags.FLAGS)
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(main)

@@ -1,0 +1,127 @@
+"""SavedModel export and checkpoint conversion (library functions and command lines)."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from absl import app, flags
+
+from experiments import convert_checkpoint
+from experiments import export as export_command
+from experiments.convert_checkpoint import convert
+from experiments.export import EXPORT_CONFIG, export
+from ssl_pose.confidence import total_variation_np
+from ssl_pose.model import build_dau_net, load_model, save_model_config
+from test_original_checkpoint import _images, _original_arrays, _save_tf1
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+CONFIG = dict(base_features=4, depth=3, num_outputs=9, dropout=0.1)
+
+
+def _model_dir(path):
+    save_model_config(str(path), CONFIG)
+    model = build_dau_net(**CONFIG)
+    prefix = tf.train.Checkpoint(model=model).save(os.path.join(str(path), "ckpt"))
+    return model, prefix
+
+
+def _parse(command, *args):
+    """Fresh flags of ``command`` parsed from ``args``."""
+    flag_values = flags.FlagValues()
+    command.define_flags(flag_values)
+    flag_values(["prog", *args])
+    return flag_values
+
+
+def _run(module, *args):
+    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_saved_model_serves_raw_frames_of_any_size(tmp_path):
+    model, prefix = _model_dir(tmp_path / "model")
+    out = str(tmp_path / "saved")
+    export(prefix, out, input_size=(16, 24))
+    serve = tf.saved_model.load(out).signatures["serving_default"]
+    frame = np.random.default_rng(3).integers(0, 256, (20, 30, 3)).astype(np.uint8)
+
+    single = serve(frames=tf.constant(frame))
+    resized = tf.image.resize(frame[np.newaxis].astype(np.float32), (16, 24), "bilinear")
+    expected = model((resized.numpy() - 127.5) / 127.5, training=False).numpy()
+    assert single["maps"].dtype == tf.float32 and single["maps"].shape == (1, 16, 24, 9)
+    np.testing.assert_allclose(single["maps"], expected, atol=1e-5)
+    np.testing.assert_allclose(single["total_variation"], total_variation_np(expected),
+                               rtol=1e-5)
+
+    batch = serve(frames=tf.constant(np.stack([frame, frame[::-1]])))
+    assert batch["maps"].shape == (2, 16, 24, 9) and batch["total_variation"].shape == (2,)
+    np.testing.assert_allclose(batch["maps"][0], expected[0], atol=1e-5)
+
+    with open(os.path.join(out, "saved_model.pb"), "rb") as f:
+        assert b"PyFunc" not in f.read()
+    with open(os.path.join(out, EXPORT_CONFIG)) as f:
+        metadata = json.load(f)
+    assert metadata["input_size"] == [16, 24] and metadata["channels"][5] == "LeftClasper-Head"
+    with pytest.raises(tf.errors.InvalidArgumentError, match=r"\[H, W, 3\] or \[B, H, W, 3\]"):
+        serve(frames=tf.zeros((20, 30, 4), tf.uint8))
+
+
+def test_export_rejects_bad_arguments_before_work(tmp_path):
+    _, prefix = _model_dir(tmp_path / "model")
+    with pytest.raises(ValueError, match=r"15x24 \(height x width\) is not divisible by 4"):
+        export(prefix, str(tmp_path / "a"), input_size=(15, 24))
+    with pytest.raises(ValueError, match=r"checkpoint '.*ckpt-9' does not exist"):
+        export(str(tmp_path / "model" / "ckpt-9"), str(tmp_path / "b"))
+    with pytest.raises(ValueError, match=r"exists and is not empty"):
+        export(prefix, str(tmp_path / "model"))
+    with pytest.raises(ValueError, match=r"unknown dataset 'kitti'"):
+        export(prefix, str(tmp_path / "c"), dataset="kitti")
+    assert not os.path.exists(tmp_path / "a")
+    parsed = _parse(export_command, f"--checkpoint={prefix}", f"--output={tmp_path / 'd'}",
+                    "--input_height=30", "--input_width=40")
+    with pytest.raises(app.UsageError, match=r"30x40 \(height x width\) is not divisible by 4"):
+        export_command.run(parsed)
+    parsed = _parse(export_command, f"--checkpoint={prefix}", f"--output={tmp_path / 'd'}",
+                    "--input_height=32")
+    with pytest.raises(app.UsageError, match=r"both --input_height and --input_width"):
+        export_command.run(parsed)
+    with pytest.raises(flags.IllegalFlagValueError, match="input_width"):
+        _parse(export_command, "--checkpoint=x", "--output=y", "--input_width=0")
+
+
+def test_convert_checkpoint_command_writes_a_model_directory(tmp_path):
+    original = str(tmp_path / "original" / "model.ckpt-50000")
+    expected = _save_tf1(original, _original_arrays(), _images())
+    out = tmp_path / "converted"
+    result = _run("experiments.convert_checkpoint", f"--original={original}", f"--output={out}")
+    assert result.returncode == 0, result.stderr
+    with open(out / "model_config.json") as f:
+        assert json.load(f) == {"activation": "rlrelu", "base_features": 8, "depth": 3,
+                                "dropout": 0.1, "num_outputs": 9}
+    with open(out / "conversion.json") as f:
+        conversion = json.load(f)
+    assert len(conversion["loaded"]) == 58 and len(conversion["ignored"]["optimizer"]) == 5
+    model, _ = load_model(str(out))
+    np.testing.assert_allclose(model(_images(), training=False), expected, atol=1e-4, rtol=1e-4)
+
+
+def test_convert_checkpoint_errors(tmp_path):
+    parsed = _parse(convert_checkpoint, f"--original={tmp_path / 'missing'}",
+                    f"--output={tmp_path / 'out'}")
+    with pytest.raises(app.UsageError, match=r"checkpoint '.*missing' does not exist"):
+        convert_checkpoint.run(parsed)
+    with pytest.raises(flags.IllegalFlagValueError, match="depth"):
+        _parse(convert_checkpoint, "--original=x", "--output=y", "--depth=1")
+    original = str(tmp_path / "model.ckpt")
+    _save_tf1(original, _original_arrays())
+    with pytest.raises(ValueError, match=r"tensors with a different shape"):
+        convert(original, str(tmp_path / "out"), base_features=16)
+    assert not os.path.exists(tmp_path / "out" / "model_config.json")
+    convert(original, str(tmp_path / "out"))
+    with pytest.raises(ValueError, match=r"already holds a model"):
+        convert(original, str(tmp_path / "out"))
