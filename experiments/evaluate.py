@@ -1,0 +1,301 @@
+"""Evaluate a model (or the ground-truth maps) on a test split, as the paper's tables do.
+
+    python -m experiments.evaluate --dataset=endovis --checkpoint=MODEL_DIR \
+        [--data_root=DIR] [--metric_rule=paper|strict|original] [--output_dir=DIR] \
+        [--predictions=FILE] [--overlays=DIR]
+    python -m experiments.evaluate --dataset=endovis --original_checkpoint=PREFIX ...
+    python -m experiments.evaluate --dataset=endovis --oracle --endovis_labels=DIR \
+        [--oracle_noise=0.05]
+
+Runs the network over the labelled test frames (batched), post-processes each frame
+(single-instrument arg-max for RMIT, multi-instrument parsing for EndoVis), and prints per-joint
+tables shaped like the paper's (EndoVis: Table 5, precision / recall / F1 / RMSE for seen and
+unseen instruments; RMIT: Table 3, precision / recall / RMSE). Writes ``metrics.json``,
+``metrics.csv`` and ``tv_report.csv`` (per-frame TV with the frame's error) into
+--output_dir, and prints the mean error per TV quartile (low TV = low confidence).
+
+``--oracle`` replaces the network by the ground-truth maps rendered from the labels (it needs
+only the labels) to check the post-processing and metrics end to end; ``--oracle_noise=S`` adds
+Gaussian noise of standard deviation S to those maps first.
+
+Without --data_root / --endovis_labels the synthetic stand-in (--profile) is used. The paper's
+metric rule does not reproduce the EndoVis numbers the original code computed; use
+--metric_rule=original to compare with those (README.md, "Metric rules").
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import sys
+
+from absl import app, flags, logging
+
+FLAGS = flags.FLAGS
+flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to evaluate on.")
+flags.DEFINE_string("checkpoint", None, "Our checkpoint: a model dir or a checkpoint prefix.")
+flags.DEFINE_string("original_checkpoint", None, "A TF1 checkpoint of the original repository.")
+flags.DEFINE_bool("original_ema", False, "With --original_checkpoint: load the EMA weights.")
+flags.DEFINE_bool("oracle", False, "Evaluate the rendered ground-truth maps instead of a model.")
+flags.DEFINE_float("oracle_noise", 0.0, "Std of Gaussian noise added to the oracle maps.")
+flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default synthetic.")
+flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
+flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without a data root.")
+flags.DEFINE_enum("split", "test", ["train", "test"], "Split to evaluate.")
+flags.DEFINE_enum("metric_rule", "paper", ["paper", "strict", "original"], "Matching rule.")
+flags.DEFINE_integer("input_height", None, "Network input height; default: the model's run "
+                     "settings, else the paper's size for the dataset.")
+flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
+flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
+flags.DEFINE_string("output_dir", None, "Where metrics.json / metrics.csv / tv_report.csv go; "
+                    "default <checkpoint dir>/eval_<split>, or results/eval for --oracle.")
+flags.DEFINE_string("predictions", None, "Write every frame's parsed instruments to this JSON.")
+flags.DEFINE_string("overlays", None, "Write frames with the parsed skeletons drawn here.")
+flags.DEFINE_integer("seed", 0, "Seed of the oracle noise.")
+
+
+def _check_flags():
+    chosen = [n for n in ("checkpoint", "original_checkpoint") if getattr(FLAGS, n)]
+    if FLAGS.oracle:
+        chosen.append("oracle")
+    if len(chosen) != 1:
+        raise app.UsageError("give exactly one of --checkpoint, --original_checkpoint, --oracle "
+                             f"(got {chosen or 'none'})")
+    if FLAGS.oracle_noise < 0:
+        raise app.UsageError(f"--oracle_noise={FLAGS.oracle_noise}: expected >= 0")
+    if FLAGS.batch_size < 1:
+        raise app.UsageError(f"--batch_size={FLAGS.batch_size}: expected >= 1")
+    for name in ("checkpoint", "original_checkpoint"):
+        path = getattr(FLAGS, name)
+        if path and not (os.path.exists(path) or os.path.exists(path + ".index")):
+            raise app.UsageError(f"--{name}={path}: no such checkpoint directory or prefix")
+
+
+def _build_model(spec):
+    """(predict function on (B, H, W, 3) float arrays, model config dict, description)."""
+    import tensorflow as tf
+
+    from ssl_pose.model import build_dau_net, load_model, load_original_checkpoint
+    from ssl_pose.model.original_checkpoint import infer_original_config
+
+    if FLAGS.checkpoint:
+        model, prefix = load_model(FLAGS.checkpoint)
+        described = f"checkpoint {prefix}"
+    else:
+        cfg = infer_original_config(FLAGS.original_checkpoint)
+        model = build_dau_net(**cfg)
+        report = load_original_checkpoint(model, FLAGS.original_checkpoint, FLAGS.original_ema)
+        logging.info("%s", report.summary())
+        described = f"original checkpoint {FLAGS.original_checkpoint}"
+    if model.output_shape[-1] < spec.num_joints:
+        raise app.UsageError(f"the model has {model.output_shape[-1]} output maps; {spec.name} "
+                             f"needs at least {spec.num_joints}")
+
+    @tf.function(reduce_retracing=True)
+    def predict(images):
+        return tf.cast(model(images, training=False), tf.float32)
+
+    return predict, described
+
+
+def _run_settings_input_size(checkpoint):
+    """Input size recorded by the training run of ``checkpoint``, if any."""
+    from ssl_pose.model.dau_net import model_dir_of
+
+    for name in ("settings.json", "run_settings.json", "flags.json"):
+        path = os.path.join(model_dir_of(checkpoint), name)
+        if os.path.isfile(path):
+            with open(path) as f:
+                data = json.load(f)
+            for key in ("input_size",):
+                if key in data:
+                    return tuple(data[key])
+            if "input_height" in data and "input_width" in data:
+                return int(data["input_height"]), int(data["input_width"])
+    return None
+
+
+def _batches(spec, table, input_size, predict):
+    """Yield (index, maps, targets) numpy batches from the network or the oracle."""
+    import numpy as np
+
+    from ssl_pose.data import pipeline
+
+    if predict is None:
+        rng = np.random.default_rng(FLAGS.seed)
+        for batch in pipeline.build_target_dataset(spec, table, input_size, FLAGS.batch_size):
+            target = batch["targets"].numpy()
+            maps = target + rng.normal(0, FLAGS.oracle_noise, target.shape).astype(np.float32) \
+                if FLAGS.oracle_noise else target
+            yield batch["index"].numpy(), maps, target
+        return
+    for batch in pipeline.build_eval_dataset(spec, table, input_size, FLAGS.batch_size):
+        maps = predict(batch["image"]).numpy()[..., : spec.num_maps]
+        yield batch["index"].numpy(), maps, batch["targets"].numpy()
+
+
+def format_table(result, spec) -> str:
+    """The paper's table shape: EndoVis P/R/F1/RMSE per group (Table 5), RMIT P/R/RMSE (Table 3)."""
+    names = list(spec.joint_names) + ["Avr"]
+    pct = lambda v: "  -  " if v != v else f"{100 * v:5.1f}"  # noqa: E731
+    px = lambda v: "  -  " if v != v else f"{v:5.2f}"  # noqa: E731
+    lines = []
+    if spec.max_instruments == 1:
+        table = result.groups["all"]
+        lines.append(f"{'':14} Precision / Recall / Pixel error (RMSE), T = {spec.threshold_px:g} px")
+        for n in names:
+            r = table[n]
+            lines.append(f"{n:14} {pct(r['precision'])} / {pct(r['recall'])} / {px(r['rmse'])}")
+        return "\n".join(lines)
+    groups = [g for g in ("seen", "unseen") if g in result.groups] or ["all"]
+    header = f"{'':14}" + "".join(f"| {g:^31} " for g in groups)
+    lines += [header, f"{'':14}" + "| Prec.  Rec.   F1     RMSE   " * len(groups)]
+    for n in names:
+        row = f"{n:14}"
+        for g in groups:
+            r = result.groups[g][n]
+            row += (f"| {pct(r['precision'])}  {pct(r['recall'])}  {pct(r['f1'])}  "
+                    f"{px(r['rmse'])}  ")
+        lines.append(row)
+    return "\n".join(lines)
+
+
+def _write_outputs(result, spec, source, described, output_dir, report):
+    os.makedirs(output_dir, exist_ok=True)
+    summary = {"dataset": spec.name, "split": FLAGS.split, "source": source.description,
+               "synthetic": source.synthetic, "evaluated": described, "rule": result.rule,
+               "frames": len(result.frames), "skipped_frames": result.skipped,
+               "map_mse": result.map_mse, "groups": result.groups, "tv_report": report}
+    with open(os.path.join(output_dir, "metrics.json"), "w") as f:
+        json.dump(summary, f, indent=1, allow_nan=True)
+    with open(os.path.join(output_dir, "metrics.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["group", "joint", "precision", "recall", "f1", "rmse", "mae"])
+        for group, table in result.groups.items():
+            for joint, r in table.items():
+                w.writerow([group, joint] + [r[m] for m in ("precision", "recall", "f1", "rmse",
+                                                            "mae")])
+    with open(os.path.join(output_dir, "tv_report.csv"), "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["split", "sequence", "frame", "tv", "error_px", "missed_joints",
+                    "instruments"])
+        for fr in result.frames:
+            w.writerow([fr.record.split, fr.record.sequence, fr.record.frame_index,
+                        f"{fr.tv:.3f}", f"{fr.error_px:.3f}", fr.missed, len(fr.instruments)])
+
+
+def _write_predictions(result, spec, path):
+    import numpy as np
+
+    frames = []
+    for fr in result.frames:
+        instruments = []
+        for kp, score in zip(fr.instruments, fr.scores):
+            joints = {n: (None if np.isnan(kp[j]).any() else [float(kp[j, 0]), float(kp[j, 1])])
+                      for j, n in enumerate(spec.joint_names)}
+            instruments.append({"joints": joints, "score": float(score)})
+        frames.append({"split": fr.record.split, "sequence": fr.record.sequence,
+                       "frame": fr.record.frame_index, "image_path": fr.record.image_path,
+                       "tv": fr.tv, "instruments": instruments})
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+        json.dump({"dataset": spec.name, "coordinates": "(x, y) original-frame pixels",
+                   "frames": frames}, f, indent=1)
+
+
+def _write_overlays(result, spec, folder):
+    import cv2
+    import numpy as np
+
+    from ssl_pose import viz
+
+    os.makedirs(folder, exist_ok=True)
+    written = missing = 0
+    for fr in result.frames:
+        image = cv2.imread(fr.record.image_path, cv2.IMREAD_COLOR)
+        if image is None:
+            missing += 1
+            continue
+        rgb = viz.draw_skeleton(image[..., ::-1].copy(), fr.instruments, spec)
+        name = f"{fr.record.split}{fr.record.sequence}_{fr.record.frame_index:06d}.png"
+        cv2.imwrite(os.path.join(folder, name), np.ascontiguousarray(rgb[..., ::-1]))
+        written += 1
+    print(f"overlays: {written} frames written to {folder}"
+          + (f" ({missing} frames had no readable image)" if missing else ""))
+
+
+def main(argv):
+    del argv
+    _check_flags()
+    from ssl_pose import config, evaluation
+    from ssl_pose.data import pipeline, sources
+    from ssl_pose.training.progress import Progress
+
+    spec = config.get_spec(FLAGS.dataset)
+    source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
+                                    FLAGS.profile)
+    if source.root is None and not FLAGS.oracle:
+        raise app.UsageError("evaluating a network needs the frames: give --data_root "
+                             "(see data/README.md), or use --oracle for labels only")
+    records, summary = sources.load_split(source, FLAGS.split)
+    records = [r for r in records if r.labelled]
+    print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from {source.description}")
+    predict, described = (None, "oracle (rendered ground-truth maps"
+                          + (f" + N(0, {FLAGS.oracle_noise}^2) noise)" if FLAGS.oracle_noise
+                             else ")"))
+    if not FLAGS.oracle:
+        predict, described = _build_model(spec)
+    input_size = (FLAGS.input_height, FLAGS.input_width)
+    if None in input_size:
+        recorded = _run_settings_input_size(FLAGS.checkpoint) if FLAGS.checkpoint else None
+        input_size = recorded or spec.input_size
+    from ssl_pose.model import check_input_size
+
+    check_input_size(input_size[0], input_size[1], 3 if FLAGS.oracle else 1)
+    table = pipeline.make_frame_table(records, spec, input_size, f"{FLAGS.split} frames",
+                                      scan=not FLAGS.oracle)
+    progress = Progress(len(table), log_every=max(len(table) // 10, 1))
+    done = [0]
+
+    def on_batch(n):
+        done[0] += n
+        progress.update(done[0], {})
+
+    result = evaluation.evaluate(_batches(spec, table, input_size, predict), list(table.records),
+                                 spec, input_size, evaluation.EvalSettings(rule=FLAGS.metric_rule),
+                                 skipped=len(table.skipped), on_batch=on_batch)
+    progress.close()
+    print(f"\n{spec.name} {FLAGS.split}, {described}, rule '{result.rule}', "
+          f"{'SYNTHETIC data' if source.synthetic else 'real labels'}:")
+    print(format_table(result, spec))
+    print(f"map MSE {result.map_mse:.6f}; frames skipped {result.skipped}")
+    report = evaluation.tv_report(result.frames)
+    print("mean error by TV quartile (low TV = low confidence):")
+    for row in report:
+        print(f"  Q{row['bin']} TV {row['tv_low']:9.1f}..{row['tv_high']:9.1f}: "
+              f"{row['frames']:4d} frames, mean error {row['mean_error_px']:6.2f} px, "
+              f"{row['missed_joints']} joints missed")
+    output_dir = FLAGS.output_dir
+    if output_dir is None:
+        if FLAGS.checkpoint:
+            from ssl_pose.model.dau_net import model_dir_of
+
+            output_dir = os.path.join(model_dir_of(FLAGS.checkpoint), f"eval_{FLAGS.split}")
+        else:
+            output_dir = os.path.join("results", "eval")
+    _write_outputs(result, spec, source, described, output_dir, report)
+    print(f"wrote {output_dir}/metrics.json, metrics.csv, tv_report.csv")
+    if FLAGS.predictions:
+        _write_predictions(result, spec, FLAGS.predictions)
+        print(f"wrote {FLAGS.predictions}")
+    if FLAGS.overlays:
+        _write_overlays(result, spec, FLAGS.overlays)
+    return 0
+
+
+def run():
+    app.run(main)
+
+
+if __name__ == "__main__":
+    sys.exit(run())

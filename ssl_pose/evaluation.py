@@ -1,0 +1,192 @@
+"""Evaluation: output maps of a test split -> parsed instruments -> metrics and a TV report.
+
+``evaluate`` consumes batches of raw output maps (from a network, or the rendered ground-truth
+maps in oracle mode) in record order, post-processes every frame, and returns an
+``EvaluationResult`` holding the per-group metrics under one rule, the map MSE of Tables 4 and
+7, and one ``FrameResult`` per frame (parsed instruments in original-frame pixels, TV and the
+frame's error) for the predictions file and the TV report.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable, Iterable
+
+import numpy as np
+
+from ssl_pose import config, confidence, metrics
+from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed, postprocess
+from ssl_pose.data.records import FrameRecord
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSettings:
+    """How a split is evaluated.
+
+    Attributes:
+      rule: metric rule, one of ``ssl_pose.metrics.RULES``.
+      postprocess: post-processing settings; its TV band is for 256 x 320 outputs and is
+        rescaled to the evaluated resolution with ``confidence.scale_tv_threshold``.
+      scale_postprocess_sizes: also scale the blur kernels and NMS window (pixels of the maps)
+        by the side ratio to 256 x 320, for networks run at reduced resolution (kept odd).
+    """
+
+    rule: str = "paper"
+    postprocess: PostprocessSettings = PostprocessSettings()
+    scale_postprocess_sizes: bool = True
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FrameResult:
+    """One evaluated frame."""
+
+    record: FrameRecord
+    instruments: np.ndarray  # (n_pred, J, 2) frame px, NaN missing
+    scores: np.ndarray  # (n_pred,)
+    tv: float
+    error_px: float  # mean distance of the frame's matched joints (NaN if none matched)
+    missed: int  # annotated joints with no prediction of their type
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class EvaluationResult:
+    """Metrics of a split: ``groups[name]`` is ``metrics.summarize`` of that sequence group."""
+
+    rule: str
+    groups: dict
+    map_mse: float
+    frames: list
+    skipped: int
+
+
+def scaled_postprocess(settings: PostprocessSettings, spec: config.DatasetSpec, input_size,
+                       scale_sizes: bool) -> PostprocessSettings:
+    """``settings`` moved from the paper's 256 x 320 outputs to ``input_size`` outputs.
+
+    The TV band always follows ``confidence.scale_tv_threshold``; with ``scale_sizes`` the
+    kernel sizes and NMS window (pixels of the maps) shrink by the same side ratio.
+    """
+    if tuple(input_size) == confidence.PAPER_OUTPUT_SIZE:
+        return settings
+    low, high = settings.tv_boost_band
+    band = tuple(confidence.scale_tv_threshold(t, to_size=tuple(input_size)) for t in (low, high))
+    changes = {"tv_boost_band": band}
+    if scale_sizes:
+        ratio = math.sqrt(input_size[0] * input_size[1] / (256 * 320))
+        odd = lambda k: max(1, int(round(k * ratio)) // 2 * 2 + 1)  # noqa: E731
+        changes.update(multi_blur_ksize=odd(settings.multi_blur_ksize),
+                       boost_blur_ksize=odd(settings.boost_blur_ksize),
+                       nms_window=max(2, int(round(settings.nms_window * ratio))))
+        if spec.max_instruments == 1:
+            changes["single_blur_ksize"] = odd(settings.single_blur_ksize)
+    return dataclasses.replace(settings, **changes)
+
+
+def frame_error(prediction: np.ndarray, ground_truth: np.ndarray) -> tuple[float, int]:
+    """(mean matched distance in frame px, number of annotated joints without a prediction).
+
+    Per joint type, annotated joints are matched to predicted ones by the Hungarian algorithm
+    (as the paper's metric, without its threshold); the error is the mean over all matches.
+    """
+    from scipy import optimize
+
+    distances, missed = [], 0
+    for j in range(ground_truth.shape[1]):
+        g = ground_truth[:, j][~np.isnan(ground_truth[:, j]).any(axis=1)]
+        p = prediction[:, j][~np.isnan(prediction[:, j]).any(axis=1)] if len(prediction) else []
+        if not len(g):
+            continue
+        if not len(p):
+            missed += len(g)
+            continue
+        d = np.linalg.norm(g[:, None] - p[None], axis=-1)
+        rows, cols = optimize.linear_sum_assignment(d ** 2)
+        distances.extend(d[rows, cols])
+        missed += len(g) - len(rows)
+    return (float(np.mean(distances)) if distances else float("nan")), missed
+
+
+def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
+             records: list[FrameRecord], spec: config.DatasetSpec, input_size,
+             settings: EvalSettings = EvalSettings(), skipped: int = 0,
+             on_batch: Callable[[int], None] | None = None) -> EvaluationResult:
+    """Evaluate batches of output maps against the records' labels.
+
+    Args:
+      batches: iterable of ``(index (B,), maps (B, H, W, C), targets (B, H, W, C) or None)``
+        numpy arrays: ``records[index[i]]`` is the frame of ``maps[i]``; maps at
+        ``input_size``, raw network output (or oracle maps).
+      records: the evaluated (labelled) frames.
+      spec: the dataset spec.
+      input_size: (height, width) of the maps.
+      settings: EvalSettings.
+      skipped: frames of ``records`` known to be unreadable (reported, and their labels count
+        as misses since no batch covers them).
+      on_batch: called with the batch size after each batch (progress).
+    """
+    if settings.rule not in metrics.RULES:
+        raise ValueError(f"unknown metric rule {settings.rule!r}; expected one of {metrics.RULES}")
+    post = scaled_postprocess(settings.postprocess, spec, input_size,
+                              settings.scale_postprocess_sizes)
+    by_index: dict[int, FrameResult] = {}
+    fallbacks: dict[int, list] = {}
+    sq_sum, mse_frames = 0.0, 0
+    for index, maps, target_maps in batches:
+        tvs = confidence.total_variation_np(maps)
+        for i, row in enumerate(np.asarray(index)):
+            record = records[int(row)]
+            if spec.num_limbs and spec.max_instruments > 1:
+                parse = parse_multi_detailed(maps[i], float(tvs[i]), spec, post, input_size)
+                instruments, fallbacks[int(row)] = parse.instruments, parse.limb_pairs_xy
+            else:
+                instruments = postprocess(maps[i][..., : spec.num_joints], spec, post,
+                                          input_size=input_size)
+            pred = np.stack([x.keypoints for x in instruments]) if instruments else np.zeros(
+                (0, spec.num_joints, 2))
+            error, missed = frame_error(pred, record.keypoints)
+            by_index[int(row)] = FrameResult(record, pred, np.array([x.score for x in instruments]),
+                                             float(tvs[i]), error, missed)
+        if target_maps is not None:
+            sq_sum += float(((maps.astype(np.float64) - target_maps) ** 2).mean(axis=(1, 2, 3)).sum())
+            mse_frames += len(maps)
+        if on_batch is not None:
+            on_batch(len(maps))
+    frames = [by_index[i] for i in sorted(by_index)]
+    covered = set(by_index)
+    empty = np.zeros((0, spec.num_joints, 2))
+    preds = [by_index[i].instruments if i in covered else empty for i in range(len(records))]
+    gts = [r.keypoints for r in records]
+    seqs = [r.sequence for r in records]
+    fb = None
+    if settings.rule == "original":
+        fb = [fallbacks.get(i, [np.zeros((0, 2, 2))] * spec.num_limbs) for i in range(len(records))]
+    counts = metrics.evaluate_groups(preds, gts, seqs, spec, settings.rule, fb)
+    groups = {name: metrics.summarize(c, spec) for name, c in counts.items()
+              if any(s in metrics.sequence_groups(spec)[name] for s in seqs)}
+    skipped += len(records) - len(covered)
+    mse = sq_sum / mse_frames if mse_frames else float("nan")
+    return EvaluationResult(settings.rule, groups, mse, frames, skipped)
+
+
+def tv_report(frames: list[FrameResult], bins: int = 4) -> list[dict]:
+    """Mean frame error and miss count per TV quantile bin, lowest TV first.
+
+    The paper's claim is that low TV means low confidence: the error should fall (and misses
+    drop) from the first bin to the last.
+    """
+    if not frames:
+        return []
+    tv = np.array([f.tv for f in frames])
+    edges = np.quantile(tv, np.linspace(0, 1, bins + 1))
+    which = np.clip(np.searchsorted(edges, tv, side="right") - 1, 0, bins - 1)
+    rows = []
+    for b in range(bins):
+        members = [f for f, w in zip(frames, which) if w == b]
+        errors = np.array([f.error_px for f in members], dtype=np.float64)
+        rows.append({
+            "bin": b + 1, "tv_low": float(edges[b]), "tv_high": float(edges[b + 1]),
+            "frames": len(members),
+            "mean_error_px": float(np.nanmean(errors)) if np.isfinite(errors).any() else float("nan"),
+            "missed_joints": int(sum(f.missed for f in members)),
+        })
+    return rows
