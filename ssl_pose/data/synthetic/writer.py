@@ -160,6 +160,28 @@ def read_marker(root: str) -> dict | None:
         return json.load(f)
 
 
+def write_endovis_labels(root: str, profile: str, seed: int) -> None:
+    """Writes only the ten EndoVis label files of ``profile``/``seed`` under ``root``."""
+    check_profile(profile)
+    labels_dir = layout.endovis_labels_dir(root)
+    for split, sequences in ENDOVIS_SIZES[profile].items():
+        os.makedirs(os.path.join(labels_dir, f"{split}_labels"), exist_ok=True)
+        for sequence in sequences:
+            entries = endovis_label_entries(split, sequence, profile, seed)
+            with open(layout.endovis_label_file(labels_dir, split, sequence), "w") as f:
+                f.write(json.dumps(entries, indent=4, sort_keys=True) + "\n")
+
+
+def write_rmit_annotations(root: str, profile: str, seed: int) -> None:
+    """Writes only the three RMIT annotation files of ``profile``/``seed`` under ``root``."""
+    check_profile(profile)
+    os.makedirs(root, exist_ok=True)
+    for sequence in RMIT_SIZES[profile]:
+        lines = rmit_annotation_lines(sequence, profile, seed)
+        with open(layout.rmit_annotation_file(root, sequence), "w") as f:
+            f.write("\n".join(lines) + "\n")
+
+
 def generate_endovis(root: str, profile: str = "quick", seed: int = 0,
                      workers: int | None = None) -> str:
     """Writes the synthetic EndoVis stand-in (all 4 training and 6 test sequences) into ``root``.
@@ -169,16 +191,11 @@ def generate_endovis(root: str, profile: str = "quick", seed: int = 0,
     and the marker file last. ``workers``: rendering processes (default 2, 1 for tiny jobs).
     Returns ``root``.
     """
-    check_profile(profile)
-    labels_dir = layout.endovis_labels_dir(root)
+    write_endovis_labels(root, profile, seed)
     jobs = []
     for split, sequences in ENDOVIS_SIZES[profile].items():
-        os.makedirs(os.path.join(labels_dir, f"{split}_labels"), exist_ok=True)
         for sequence, (frames, _) in sequences.items():
             os.makedirs(layout.endovis_frame_dir(root, split, sequence), exist_ok=True)
-            entries = endovis_label_entries(split, sequence, profile, seed)
-            with open(layout.endovis_label_file(labels_dir, split, sequence), "w") as f:
-                f.write(json.dumps(entries, indent=4, sort_keys=True) + "\n")
             jobs += _chunks(ENDOVIS, profile, seed, split, sequence, frames, root)
     _render_all(jobs, workers, f"synthetic EndoVis ({profile})")
     write_marker(root, ENDOVIS, profile, seed)
@@ -193,13 +210,10 @@ def generate_rmit(root: str, profile: str = "quick", seed: int = 0,
     (``layout.rmit_annotation_file``), sizes from ``profiles.RMIT_SIZES[profile]``, and the
     marker file last. Returns ``root``.
     """
-    check_profile(profile)
+    write_rmit_annotations(root, profile, seed)
     jobs = []
     for sequence, (frames, _, _) in RMIT_SIZES[profile].items():
         os.makedirs(layout.rmit_frame_dir(root, sequence), exist_ok=True)
-        lines = rmit_annotation_lines(sequence, profile, seed)
-        with open(layout.rmit_annotation_file(root, sequence), "w") as f:
-            f.write("\n".join(lines) + "\n")
         jobs += _chunks(RMIT, profile, seed, "train", sequence, frames, root)
     _render_all(jobs, workers, f"synthetic RMIT ({profile})")
     write_marker(root, RMIT, profile, seed)
