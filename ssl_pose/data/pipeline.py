@@ -1,0 +1,322 @@
+"""tf.data input pipelines: decode -> resize -> targets -> augment -> label noise -> batch.
+
+Three training streams (REFERENCE.md section 6), each a dataset of batch dicts
+``{"image": (B, H, W, 3) float32 in [-1, 1], "targets": (B, H, W, C) float32,
+"label_mask": (B,) float32}``:
+
+- ``labelled``: every sample labelled (supervised training);
+- ``mixed``: ``int(labelled_fraction * B)`` labelled + the rest unlabelled (mask 0, zero
+  targets), for mean teacher and VAT;
+- ``pseudo``: the same split, the rest pseudo-labelled (mask 1, soft targets read from a
+  pseudo-label folder, see ``ssl_pose.data.pseudo_labels``), for pseudo-labelling.
+
+Resumable by construction: sample ``i`` of a stream is a pure function of ``(seed, i)`` (its
+record comes from a seeded per-epoch permutation, its augmentation from stateless random ops
+seeded with ``(seed, i)``), so ``build_train_dataset(..., start_step=N)`` yields exactly the
+batches of steps N, N+1, ... of an uninterrupted run. A checkpoint needs only the step.
+
+Evaluation and prediction streams keep record order and carry each sample's record ``index``.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import tensorflow as tf
+from absl import logging
+
+from ssl_pose import config, coords
+from ssl_pose.data import augment, images, pseudo_labels, targets
+from ssl_pose.data.records import FrameRecord
+
+STREAMS = ("labelled", "mixed", "pseudo")
+_LABELLED, _UNLABELLED = 0, 1  # stream ids, part of each sample's random seed
+
+
+@dataclasses.dataclass(frozen=True)
+class PipelineSettings:
+    """Parameters of the input pipelines.
+
+    Attributes:
+      input_size: network input (height, width).
+      batch_size: samples per batch (paper: 5).
+      augment_policy: name of an ``ssl_pose.data.augment`` policy; "none" for evaluation.
+      label_noise: half-width of the per-sample uniform label noise (paper: 0.01); 0 disables.
+      labelled_fraction: share of labelled samples in mixed / pseudo batches (paper: 0.8).
+      seed: base seed of every random choice in the pipeline.
+      parallel_calls: parallelism of the per-sample map (``tf.data.AUTOTUNE`` by default).
+      zero_pseudo_targets: the original's pseudo-labelling behaviour (REFERENCE.md section 6):
+        every unlabelled frame is used, with all-zero targets, instead of the confident
+        pseudo labels.
+    """
+
+    input_size: tuple[int, int]
+    batch_size: int = 5
+    augment_policy: str = "none"
+    label_noise: float = 0.01
+    labelled_fraction: float = 0.8
+    seed: int = 0
+    parallel_calls: int = tf.data.AUTOTUNE
+    zero_pseudo_targets: bool = False
+
+    def split_batch(self) -> tuple[int, int]:
+        """(labelled, other) sample counts of a mixed / pseudo batch; raises if either is 0."""
+        n_labelled = int(self.labelled_fraction * self.batch_size)
+        n_other = self.batch_size - n_labelled
+        if n_labelled < 1 or n_other < 1:
+            raise ValueError(
+                f"batch_size={self.batch_size} with labelled_fraction={self.labelled_fraction} "
+                f"gives {n_labelled} labelled + {n_other} unlabelled samples per batch; both "
+                "must be at least 1 (the paper uses batch 5 = 4 + 1)"
+            )
+        return n_labelled, n_other
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameTable:
+    """Records as arrays the pipeline can index: paths, keypoints in input pixels.
+
+    ``records[i]`` is the record of row i; rows whose image failed the integrity scan are
+    not in the table and are listed in ``skipped``.
+    """
+
+    records: tuple[FrameRecord, ...]
+    paths: np.ndarray  # (N,) str
+    keypoints: np.ndarray  # (N, MAX_ANNOTATED_INSTRUMENTS, J, 2) float32 input px, NaN padded
+    skipped: tuple[images.ImageProblem, ...]
+
+    def __len__(self) -> int:
+        return len(self.records)
+
+
+def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames",
+                     scan: bool = True) -> FrameTable:
+    """Scan the records' images and convert their keypoints to input pixels.
+
+    Frames whose file fails :func:`ssl_pose.data.images.scan_images` are skipped with a
+    warning and a count (``scan=False``: labels only, images never read, e.g. oracle
+    evaluation). Raises ValueError when no frame is left, naming ``what``.
+    """
+    records = list(records)
+    problems = images.scan_images([r.image_path for r in records]) if scan else []
+    if problems:
+        shown = "; ".join(f"{p.path}: {p.reason}" for p in problems[:5])
+        logging.warning("skipping %d of %d %s with unreadable images (%s%s)", len(problems),
+                        len(records), what, shown, " ..." if len(problems) > 5 else "")
+    bad = {p.path for p in problems}
+    kept = tuple(r for r in records if r.image_path not in bad)
+    if not kept:
+        raise ValueError(f"no readable {what}: all {len(records)} images failed the scan "
+                         f"(first: {problems[0].path if problems else 'none given'})")
+    max_inst = config.MAX_ANNOTATED_INSTRUMENTS
+    kp = np.full((len(kept), max_inst, spec.num_joints, 2), np.nan, np.float32)
+    for i, record in enumerate(kept):
+        if record.num_instruments > max_inst:
+            raise ValueError(f"{record.image_path}: {record.num_instruments} instruments, "
+                             f"more than the {max_inst} the pipeline pads to")
+        if record.num_instruments:
+            kp[i, : record.num_instruments] = coords.frame_to_input(
+                record.keypoints, spec.frame_size, input_size)
+    paths = np.array([r.image_path for r in kept])
+    return FrameTable(kept, paths, kp, tuple(problems))
+
+
+def _sample_seed(base: int, stream: int, index: tf.Tensor) -> tf.Tensor:
+    """The stateless seed of sample ``index`` of a stream: shape [2] int64."""
+    return tf.stack([tf.constant(base * 8 + stream, tf.int64), tf.cast(index, tf.int64)])
+
+
+def _record_index(i: tf.Tensor, n: int, base: int, stream: int) -> tf.Tensor:
+    """Record of sample ``i``: position ``i % n`` of epoch ``i // n``'s seeded permutation."""
+    epoch, pos = i // n, i % n
+    seed = tf.stack([tf.constant(base * 8 + stream + 4, tf.int64), epoch])
+    return tf.gather(tf.random.experimental.stateless_shuffle(tf.range(n, dtype=tf.int64), seed),
+                     pos)
+
+
+def _label_noise(maps: tf.Tensor, amplitude: float, seed: tf.Tensor) -> tf.Tensor:
+    """Add one u ~ U(-amplitude, amplitude) to every pixel of a sample's maps."""
+    if amplitude <= 0:
+        return maps
+    u = tf.random.stateless_uniform((), seed, -amplitude, amplitude)
+    return maps + u
+
+
+class _Loader:
+    """Builds per-sample tensors from one FrameTable (closure over its arrays)."""
+
+    def __init__(self, table: FrameTable, spec: config.DatasetSpec, input_size):
+        self.spec, self.input_size = spec, tuple(input_size)
+        self.paths = tf.constant(table.paths)
+        self.keypoints = tf.constant(table.keypoints)
+
+    def sample(self, index: tf.Tensor) -> dict:
+        """{"image", "maps", "keypoints"} of table row ``index``, maps rendered from keypoints."""
+        kp = tf.gather(self.keypoints, index)
+        return {
+            "image": images.load_frame(tf.gather(self.paths, index), self.input_size),
+            "maps": targets.render_targets(kp, self.spec, self.input_size),
+            "keypoints": kp,
+        }
+
+
+def _augmented(loader: _Loader, n: int, settings: PipelineSettings, stream: int):
+    """Map function: sample index i -> augmented labelled sample with label noise.
+
+    ``n`` is the table size; a random-swap partner is another row drawn from the sample's
+    seed and loaded only when the policy draws random swapping for this sample.
+    """
+    policy = settings.augment_policy
+    needs_partner = augment.policy_needs_partner(policy)
+
+    def fn(i):
+        seed = _sample_seed(settings.seed, stream, i)
+        aug_seed, partner_seed, noise_seed = tf.unstack(
+            tf.random.experimental.stateless_split(seed, 3))
+        sample = loader.sample(_record_index(i, n, settings.seed, stream))
+        partner = None
+        if needs_partner:
+            partner_index = tf.random.stateless_uniform(
+                (), partner_seed, 0, n, dtype=tf.int64)
+            partner = augment.lazy_partner(policy, aug_seed, lambda: loader.sample(partner_index),
+                                           sample)
+        sample = augment.apply_policy(sample, policy, aug_seed, partner=partner)
+        return {
+            "image": sample["image"],
+            "targets": _label_noise(sample["maps"], settings.label_noise, noise_seed),
+            "label_mask": tf.constant(1.0),
+        }
+
+    return fn
+
+
+def _unlabelled(paths: tf.Tensor, n: int, spec, settings: PipelineSettings, stream: int,
+                maps_fn=None):
+    """Map function for samples without keypoints (unlabelled or pseudo-labelled frames).
+
+    ``maps_fn(row) -> (H, W, C)`` supplies soft targets (pseudo labels); without it the
+    targets are zeros and the mask 0, unless ``settings.zero_pseudo_targets`` asks for the
+    original's zero-target supervision.
+    """
+    policy = augment.policy_without_keypoint_ops(settings.augment_policy)
+    input_size = tuple(settings.input_size)
+    empty_kp = tf.fill((config.MAX_ANNOTATED_INSTRUMENTS, spec.num_joints, 2), np.nan)
+    supervised = maps_fn is not None or settings.zero_pseudo_targets
+
+    def fn(i):
+        seed = _sample_seed(settings.seed, stream, i)
+        aug_seed, noise_seed = tf.unstack(tf.random.experimental.stateless_split(seed, 2))
+        row = _record_index(i, n, settings.seed, stream)
+        if maps_fn is not None:
+            maps = maps_fn(row)
+        else:
+            maps = tf.zeros(input_size + (spec.num_maps,), tf.float32)
+        sample = {"image": images.load_frame(tf.gather(paths, row), input_size), "maps": maps,
+                  "keypoints": empty_kp}
+        sample = augment.apply_policy(sample, policy, aug_seed)
+        maps = sample["maps"]
+        if maps_fn is not None:
+            maps = _label_noise(maps, settings.label_noise, noise_seed)
+        return {"image": sample["image"], "targets": maps,
+                "label_mask": tf.constant(1.0 if supervised else 0.0)}
+
+    return fn
+
+
+def _pseudo_maps_fn(folder: str, labels, header, input_size):
+    """Row -> float32 soft target maps at ``input_size``, read with TF ops only."""
+    files = tf.constant([f"{folder}/{label.file}" for label in labels])
+    shape = tuple(header["map_shape"])
+
+    def fn(row):
+        raw = tf.io.decode_compressed(tf.io.read_file(tf.gather(files, row)), "ZLIB")
+        maps = tf.cast(tf.reshape(tf.io.decode_raw(raw, tf.float16), shape), tf.float32)
+        if shape[:2] != tuple(input_size):
+            maps = images.resize(maps, input_size)
+        return maps
+
+    return fn
+
+
+def _stream(n: int, start: int, fn, batch: int, parallel: int) -> tf.data.Dataset:
+    """Samples start, start+1, ... mapped by ``fn`` in order and batched."""
+    ds = tf.data.Dataset.range(start, np.iinfo(np.int64).max)
+    ds = ds.map(fn, num_parallel_calls=parallel, deterministic=True)
+    ds = ds.ignore_errors(log_warning=True)
+    return ds.batch(batch, drop_remainder=True)
+
+
+def build_train_dataset(stream: str, spec: config.DatasetSpec, labelled: FrameTable,
+                        settings: PipelineSettings, start_step: int = 0,
+                        unlabelled: FrameTable | None = None,
+                        pseudo_folder: str | None = None) -> tf.data.Dataset:
+    """The infinite training stream ``stream`` (one of STREAMS), from global step ``start_step``.
+
+    Element k is the batch of step ``start_step + k``. ``unlabelled`` is needed by "mixed" and
+    by "pseudo" with ``settings.zero_pseudo_targets``; ``pseudo_folder`` by "pseudo" otherwise.
+    """
+    if stream not in STREAMS:
+        raise ValueError(f"unknown stream {stream!r}; expected one of {STREAMS}")
+    loader = _Loader(labelled, spec, settings.input_size)
+    if stream == "labelled":
+        fn = _augmented(loader, len(labelled), settings, _LABELLED)
+        ds = _stream(len(labelled), start_step * settings.batch_size, fn, settings.batch_size,
+                     settings.parallel_calls)
+        return ds.prefetch(tf.data.AUTOTUNE)
+
+    n_lab, n_other = settings.split_batch()
+    lab = _stream(len(labelled), start_step * n_lab,
+                  _augmented(loader, len(labelled), settings, _LABELLED), n_lab,
+                  settings.parallel_calls)
+    if stream == "pseudo" and not settings.zero_pseudo_targets:
+        if pseudo_folder is None:
+            raise ValueError("the pseudo stream needs pseudo_folder (written by "
+                             "`python -m experiments.pseudo_label`)")
+        labels, header = pseudo_labels.read_index(pseudo_folder)
+        if not labels:
+            raise ValueError(f"{pseudo_folder}: the pseudo-label index lists no frames")
+        paths = tf.constant([label.image_path for label in labels])
+        maps_fn = _pseudo_maps_fn(pseudo_folder, labels, header, settings.input_size)
+        other_fn = _unlabelled(paths, len(labels), spec, settings, _UNLABELLED, maps_fn)
+        n_rows = len(labels)
+    else:
+        if unlabelled is None:
+            raise ValueError(f"the {stream!r} stream needs unlabelled frames")
+        other_fn = _unlabelled(tf.constant(unlabelled.paths), len(unlabelled), spec, settings,
+                               _UNLABELLED)
+        n_rows = len(unlabelled)
+    other = _stream(n_rows, start_step * n_other, other_fn, n_other, settings.parallel_calls)
+    ds = tf.data.Dataset.zip(lab, other).map(
+        lambda a, b: {k: tf.concat([a[k], b[k]], axis=0) for k in a})
+    return ds.prefetch(tf.data.AUTOTUNE)
+
+
+def build_eval_dataset(spec: config.DatasetSpec, table: FrameTable, input_size,
+                       batch_size: int, with_targets: bool = True) -> tf.data.Dataset:
+    """Frames in table order, no augmentation or noise: {"image", "index"[, "targets"]}."""
+    loader = _Loader(table, spec, input_size)
+
+    def fn(i):
+        out = {"image": images.load_frame(tf.gather(loader.paths, i), loader.input_size),
+               "index": i}
+        if with_targets:
+            out["targets"] = targets.render_targets(tf.gather(loader.keypoints, i), spec,
+                                                    loader.input_size)
+        return out
+
+    ds = tf.data.Dataset.range(len(table)).map(fn, num_parallel_calls=tf.data.AUTOTUNE,
+                                               deterministic=True)
+    return ds.ignore_errors(log_warning=True).batch(batch_size).prefetch(tf.data.AUTOTUNE)
+
+
+def build_target_dataset(spec: config.DatasetSpec, table: FrameTable, input_size,
+                         batch_size: int) -> tf.data.Dataset:
+    """Rendered ground-truth maps in table order, no images read: {"index", "targets"}."""
+    kp = tf.constant(table.keypoints)
+    size = tuple(input_size)
+
+    def fn(i):
+        return {"index": i, "targets": targets.render_targets(tf.gather(kp, i), spec, size)}
+
+    ds = tf.data.Dataset.range(len(table)).batch(batch_size)
+    return ds.map(fn, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True).prefetch(2)

@@ -1,0 +1,128 @@
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+import tensorflow as tf
+
+from ssl_pose import config
+from ssl_pose.data import pipeline, pseudo_labels, sources, targets
+
+SPEC = config.ENDOVIS_SPEC
+SIZE = (32, 40)
+
+
+@pytest.fixture(scope="module")
+def train_records(smoke_endovis_root):
+    source = sources.resolve_source("endovis", data_root=smoke_endovis_root)
+    records, _ = sources.load_split(source, "train")
+    return records
+
+
+@pytest.fixture(scope="module")
+def tables(train_records):
+    labelled = pipeline.make_frame_table([r for r in train_records if r.labelled], SPEC, SIZE)
+    unlabelled = pipeline.make_frame_table([r for r in train_records if not r.labelled], SPEC,
+                                           SIZE)
+    return labelled, unlabelled
+
+
+def _take(ds, n):
+    return [{k: v.numpy() for k, v in batch.items()} for batch in ds.take(n)]
+
+
+def test_resumed_stream_yields_the_same_batches_as_an_uninterrupted_one(tables):
+    labelled, unlabelled = tables
+    settings = pipeline.PipelineSettings(SIZE, augment_policy="endovis", seed=3)
+    full = _take(pipeline.build_train_dataset("mixed", SPEC, labelled, settings,
+                                              unlabelled=unlabelled), 4)
+    resumed = _take(pipeline.build_train_dataset("mixed", SPEC, labelled, settings, start_step=2,
+                                                 unlabelled=unlabelled), 2)
+    for a, b in zip(full[2:], resumed):
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key])
+    # Another seed gives other batches.
+    other = _take(pipeline.build_train_dataset(
+        "mixed", SPEC, labelled, dataclasses.replace(settings, seed=4), unlabelled=unlabelled), 1)
+    assert not np.array_equal(other[0]["image"], full[0]["image"])
+
+
+def test_mixed_batch_is_four_labelled_then_one_unlabelled_with_zero_targets(tables):
+    labelled, unlabelled = tables
+    settings = pipeline.PipelineSettings(SIZE, augment_policy="none")
+    batch = _take(pipeline.build_train_dataset("mixed", SPEC, labelled, settings,
+                                               unlabelled=unlabelled), 1)[0]
+    assert batch["image"].shape == (5, 32, 40, 3)
+    assert batch["targets"].shape == (5, 32, 40, 9)
+    np.testing.assert_array_equal(batch["label_mask"], [1, 1, 1, 1, 0])
+    assert not batch["targets"][4].any()
+    assert batch["targets"][:4].max() > 0.5
+    assert -1.0 <= batch["image"].min() and batch["image"].max() <= 1.0
+
+
+def test_label_noise_is_one_uniform_value_per_sample(tables):
+    labelled, _ = tables
+    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.01)
+    clean = dataclasses.replace(settings, label_noise=0.0)
+    noisy = _take(pipeline.build_train_dataset("labelled", SPEC, labelled, settings), 1)[0]
+    exact = _take(pipeline.build_train_dataset("labelled", SPEC, labelled, clean), 1)[0]
+    diff = (noisy["targets"] - exact["targets"]).reshape(5, -1)
+    np.testing.assert_allclose(diff, diff[:, :1] * np.ones_like(diff), atol=1e-6)
+    assert np.all(np.abs(diff[:, 0]) <= 0.01) and len(np.unique(diff[:, 0].round(7))) == 5
+
+
+def test_targets_follow_the_record_keypoints(tables):
+    labelled, _ = tables
+    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.0)
+    ds = pipeline.build_eval_dataset(SPEC, labelled, SIZE, batch_size=len(labelled))
+    batch = next(iter(ds))
+    np.testing.assert_array_equal(batch["index"].numpy(), np.arange(len(labelled)))
+    expected = targets.render_targets(tf.constant(labelled.keypoints), SPEC, SIZE).numpy()
+    np.testing.assert_allclose(batch["targets"].numpy(), expected, atol=1e-6)
+    assert settings.split_batch() == (4, 1)
+
+
+def test_unreadable_frames_are_skipped_and_counted(train_records, tmp_path):
+    records = [r for r in train_records if r.labelled][:3]
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(open(records[1].image_path, "rb").read()[:100])
+    records[1] = dataclasses.replace(records[1], image_path=str(broken))
+    table = pipeline.make_frame_table(records, SPEC, SIZE)
+    assert len(table) == 2
+    assert [p.path for p in table.skipped] == [str(broken)]
+    assert "truncated" in table.skipped[0].reason
+
+
+def test_pseudo_stream_reads_the_soft_targets_of_a_pseudo_label_folder(tables, train_records,
+                                                                        tmp_path):
+    labelled, _ = tables
+    frames = [r for r in train_records if not r.labelled][:2]
+    entries = []
+    for k, record in enumerate(frames):
+        maps = np.full(SIZE + (9,), 0.25 * (k + 1), np.float32)
+        name = pseudo_labels.map_file_name(record.split, record.sequence, record.frame_index)
+        os.makedirs(tmp_path / os.path.dirname(name), exist_ok=True)
+        (tmp_path / name).write_bytes(pseudo_labels.encode_maps(maps))
+        entries.append(pseudo_labels.PseudoLabel("endovis", record.split, record.sequence,
+                                                 record.frame_index, record.image_path,
+                                                 2000.0, name))
+    pseudo_labels.write_index(str(tmp_path), entries, SIZE + (9,), SIZE, {})
+    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.0)
+    batches = _take(pipeline.build_train_dataset("pseudo", SPEC, labelled, settings,
+                                                 pseudo_folder=str(tmp_path)), 2)
+    values = sorted(float(b["targets"][4].mean()) for b in batches)
+    np.testing.assert_allclose(values, [0.25, 0.5])
+    assert all(b["label_mask"].tolist() == [1, 1, 1, 1, 1] for b in batches)
+
+
+def test_bad_stream_settings_are_refused_before_work(tables):
+    labelled, _ = tables
+    with pytest.raises(ValueError, match="batch_size=1 .* 0 labelled \\+ 1 unlabelled"):
+        pipeline.PipelineSettings(SIZE, batch_size=1).split_batch()
+    with pytest.raises(ValueError, match="unknown stream 'both'"):
+        pipeline.build_train_dataset("both", SPEC, labelled, pipeline.PipelineSettings(SIZE))
+    with pytest.raises(ValueError, match="needs pseudo_folder"):
+        pipeline.build_train_dataset("pseudo", SPEC, labelled, pipeline.PipelineSettings(SIZE))
+    with pytest.raises(FileNotFoundError, match="not a pseudo-label folder"):
+        pipeline.build_train_dataset("pseudo", SPEC, labelled, pipeline.PipelineSettings(SIZE),
+                                     pseudo_folder="/nonexistent/pseudo")
