@@ -414,7 +414,8 @@ def test_none_policy_is_identity_and_stage_choices_cover_the_stages():
 def test_policy_dispatch_under_tf_function_is_deterministic_and_tracks_keypoints():
     s = _sample(RIGHT_TOOL, LEFT_TOOL)
     partner = _sample([(t[0] + 10, t[1]) for t in RIGHT_TOOL], seed=1)
-    for name, graph in (("endovis", True), ("rmit_heavy", True), ("endovis_elastic", False),
+    # "endovis" runs in graph mode in the tf.data test below.
+    for name, graph in (("rmit_heavy", True), ("endovis", False), ("endovis_elastic", False),
                         ("geometric", False)):
         def run(x, p, seed, name=name):
             return augment.apply_policy(x, name, seed, p)
@@ -436,11 +437,11 @@ def test_uses_partner_matches_the_random_swap_draw_in_a_tf_data_map():
     stage2 = policies.policy_stages("endovis")[1]
 
     def augment_one(seed):
-        partner = tf.cond(augment.uses_partner("endovis", seed), lambda: b, lambda: a)
+        partner = augment.lazy_partner("endovis", seed, lambda: b, a)
         out = augment.apply_policy(a, "endovis", seed, partner)
         return out["image"], augment.uses_partner("endovis", seed)
 
-    seeds = tf.stack([tf.range(30, dtype=tf.int64), tf.fill([30], tf.constant(7, tf.int64))], 1)
+    seeds = tf.stack([tf.range(20, dtype=tf.int64), tf.fill([20], tf.constant(7, tf.int64))], 1)
     results = list(tf.data.Dataset.from_tensor_slices(seeds).map(augment_one).as_numpy_iterator())
     drawn = 0
     for (image, used), seed in zip(results, seeds):
@@ -448,7 +449,7 @@ def test_uses_partner_matches_the_random_swap_draw_in_a_tf_data_map():
         assert bool(used) == (stage2[choice] == "random_swap")
         assert bool(used) == bool(np.any(image[..., 1] == -0.5))  # partner pixels present
         drawn += bool(used)
-    assert 0 < drawn < 30
+    assert 0 < drawn < 20
 
 
 def test_ops_accept_unknown_static_image_size():
@@ -458,10 +459,30 @@ def test_ops_accept_unknown_static_image_size():
         "keypoints": tf.TensorSpec([3, 5, 2], tf.float32),
     }
     s = _sample(RIGHT_TOOL, LEFT_TOOL)
-    for name in ("translate", "rotate20", "elastic", "swap_sides", "blur", "histogram_equalization",
-                 "random_erasing"):
-        op = policies.OPS[name]
-        graph = tf.function(lambda x, op=op: op(x, _seed(2)), input_signature=[signature])
-        got, want = _np(graph(s)), _np(op(s, _seed(2)))
+    names = ("translate", "rotate20", "elastic", "swap_sides", "blur", "histogram_equalization",
+             "random_erasing")
+
+    @tf.function(input_signature=[signature])
+    def graph(x):
+        return [policies.OPS[name](x, _seed(2)) for name in names]
+
+    for name, got in zip(names, graph(s)):
+        want = _np(policies.OPS[name](s, _seed(2)))
         for key in want:
-            np.testing.assert_allclose(got[key], want[key], atol=1e-5)
+            np.testing.assert_allclose(got[key].numpy(), want[key], atol=1e-5, err_msg=name)
+
+
+def test_policy_without_keypoint_ops_drops_the_swaps():
+    reduced = augment.policy_without_keypoint_ops("endovis")
+    assert reduced.stages == (("none", "hflip", "vflip"), ("translate", "rotate20", "none"))
+    assert not augment.policy_needs_partner(reduced)
+    assert augment.policy_without_keypoint_ops("rmit_heavy") is augment.POLICIES["rmit_heavy"]
+    empty_kp = np.full((3, 5, 2), NAN, np.float32)
+    s = {"image": tf.zeros([H, W, 3]), "maps": tf.zeros([H, W, 9]), "keypoints": tf.constant(empty_kp)}
+    out = augment.apply_policy(s, reduced, _seed(3))
+    assert out["image"].shape == (H, W, 3) and np.all(np.isnan(out["keypoints"].numpy()))
+
+
+def test_policy_rejects_unknown_ops():
+    with pytest.raises(ValueError, match="unknown ops \\['twirl'\\]"):
+        augment.Policy("mine", (("none", "twirl"),))

@@ -29,12 +29,17 @@ from ssl_pose.data.augment.photometric import (
     speckle,
 )
 from ssl_pose.data.augment.policies import (
+    KEYPOINT_OPS,
     OPS,
     POLICIES,
     POLICY_NAMES,
+    Policy,
     apply_policy,
+    get_policy,
+    lazy_partner,
     policy_needs_partner,
     policy_stages,
+    policy_without_keypoint_ops,
     stage_choices,
     uses_partner,
 )

@@ -14,16 +14,19 @@ geometric ops; stage 3 (RMIT "heavy") one of the photometric ops.
 
 "endovis_elastic" is Table 4's elastic-displacement variant; "geometric" is Table 2's
 "augmentation" rows (RMIT without stage 3). The original's RMIT stage 3 lacked the noise and
-erasing ops; the paper's full list is used.
+erasing ops; the paper's full list is used. Functions taking a policy accept its name or a
+``Policy`` value (e.g. from ``policy_without_keypoint_ops``, for frames without keypoints).
 
 Randomness: ``seed`` (int32/int64, shape [2]) is split into one choice seed and one op seed per
 stage, so ``stage_choices(policy, seed)`` gives the same choices ``apply_policy`` makes. A
 pipeline that loads random-swap partners lazily does::
 
-    partner = tf.cond(uses_partner(policy, seed), load_partner, lambda: sample)
+    partner = lazy_partner(policy, seed, load_partner, sample)  # tf.cond on uses_partner
     sample = apply_policy(sample, policy, seed, partner)
 """
 from __future__ import annotations
+
+import dataclasses
 
 import tensorflow as tf
 
@@ -58,30 +61,78 @@ _PHOTOMETRIC = (
     "pepper", "salt", "speckle", "random_erasing", "none",
 )
 
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    """A named sequence of stages; each stage is a tuple of op names (keys of ``OPS`` or
+    ``RANDOM_SWAP``), one of which is applied, chosen uniformly."""
+
+    name: str
+    stages: tuple[tuple[str, ...], ...]
+
+    def __post_init__(self):
+        for stage in self.stages:
+            if not stage:
+                raise ValueError(f"policy {self.name!r} has an empty stage")
+            unknown = [op for op in stage if op not in OPS and op != RANDOM_SWAP]
+            if unknown:
+                raise ValueError(
+                    f"policy {self.name!r} names unknown ops {unknown}; expected names of "
+                    f"{sorted(OPS) + [RANDOM_SWAP]}"
+                )
+
+
 POLICIES = {
-    "endovis": (_FLIPS, ("translate", "rotate20", "none", "swap_sides", RANDOM_SWAP)),
-    "endovis_elastic": (_FLIPS, ("translate", "rotate20", "none", "swap_sides", "elastic")),
-    "rmit_heavy": (_FLIPS, ("translate", "rotate10", "none"), _PHOTOMETRIC),
-    "geometric": (_FLIPS, ("translate", "rotate10", "none")),
-    "none": (),
+    p.name: p
+    for p in (
+        Policy("endovis", (_FLIPS, ("translate", "rotate20", "none", "swap_sides", RANDOM_SWAP))),
+        Policy(
+            "endovis_elastic", (_FLIPS, ("translate", "rotate20", "none", "swap_sides", "elastic"))
+        ),
+        Policy("rmit_heavy", (_FLIPS, ("translate", "rotate10", "none"), _PHOTOMETRIC)),
+        Policy("geometric", (_FLIPS, ("translate", "rotate10", "none"))),
+        Policy("none", ()),
+    )
 }
 POLICY_NAMES = tuple(POLICIES)
+# Ops that place their cut from the keypoints: meaningless on frames without annotations.
+KEYPOINT_OPS = ("swap_sides", RANDOM_SWAP)
 
 
-def policy_stages(policy: str) -> tuple[tuple[str, ...], ...]:
-    """The op names of each stage of ``policy``; raises ValueError listing the policies."""
+def get_policy(policy) -> Policy:
+    """``policy`` itself if a ``Policy``, else the named one; raises ValueError listing names."""
+    if isinstance(policy, Policy):
+        return policy
     try:
         return POLICIES[policy]
-    except KeyError:
+    except (KeyError, TypeError):
         raise ValueError(
             f"unknown augmentation policy {policy!r}; expected one of {POLICY_NAMES} "
             "(see ssl_pose/data/augment/policies.py)"
         ) from None
 
 
-def policy_needs_partner(policy: str) -> bool:
+def policy_stages(policy) -> tuple[tuple[str, ...], ...]:
+    """The op names of each stage of ``policy`` (a name or a ``Policy``)."""
+    return get_policy(policy).stages
+
+
+def policy_needs_partner(policy) -> bool:
     """Whether ``policy`` can draw random swapping (and so needs a partner sample)."""
     return any(RANDOM_SWAP in stage for stage in policy_stages(policy))
+
+
+def policy_without_keypoint_ops(policy) -> Policy:
+    """``policy`` with ``KEYPOINT_OPS`` (swap sides, random swap) removed from every stage.
+
+    For frames without annotations (unlabelled or pseudo-labelled), whose split column cannot
+    be found: each stage then chooses uniformly among its remaining ops.
+    """
+    base = get_policy(policy)
+    stages = tuple(tuple(op for op in stage if op not in KEYPOINT_OPS) for stage in base.stages)
+    if stages == base.stages:
+        return base
+    return Policy(f"{base.name}_without_keypoint_ops", stages)
 
 
 def _seeds(seed, n_stages):
@@ -96,7 +147,7 @@ def _seeds(seed, n_stages):
     return keys[:n_stages], keys[n_stages:]
 
 
-def stage_choices(policy: str, seed) -> dict:
+def stage_choices(policy, seed) -> dict:
     """The op index each stage draws for ``seed``: ``{"stage1": int32 scalar, ...}``.
 
     Index ``k`` of stage ``n`` names ``policy_stages(policy)[n - 1][k]``.
@@ -113,7 +164,7 @@ def stage_choices(policy: str, seed) -> dict:
     }
 
 
-def uses_partner(policy: str, seed) -> tf.Tensor:
+def uses_partner(policy, seed) -> tf.Tensor:
     """bool scalar: whether ``apply_policy(..., policy, seed, ...)`` draws random swapping."""
     if not policy_needs_partner(policy):
         return tf.constant(False)
@@ -126,13 +177,22 @@ def uses_partner(policy: str, seed) -> tf.Tensor:
     return tf.reduce_any(tf.stack(drawn))
 
 
-def apply_policy(sample, policy: str, seed, partner=None):
+def lazy_partner(policy, seed, load_partner, sample):
+    """The random-swap partner, loaded only when ``seed`` draws random swapping.
+
+    ``load_partner() -> sample`` runs inside a ``tf.cond``; otherwise ``sample`` stands in
+    (unused by the op then drawn). Pass the result as ``apply_policy``'s ``partner``.
+    """
+    return tf.cond(uses_partner(policy, seed), load_partner, lambda: sample)
+
+
+def apply_policy(sample, policy, seed, partner=None):
     """Augment one sample with ``policy``: each stage applies one uniformly chosen op.
 
     Args:
       sample: ``{"image": (H, W, 3) in [-1, 1], "maps": (H, W, C), "keypoints": (I, J, 2)}``
         float32, keypoints in network-input px, NaN padded (other keys pass through).
-      policy: a name of ``POLICY_NAMES``.
+      policy: a name of ``POLICY_NAMES`` or a ``Policy``.
       seed: int32/int64 shape-[2] seed; the same seed gives the same output.
       partner: a second labelled sample of the same shapes, required when
         ``policy_needs_partner(policy)`` (used only when random swapping is drawn).
@@ -144,7 +204,7 @@ def apply_policy(sample, policy: str, seed, partner=None):
     stages = policy_stages(policy)
     if policy_needs_partner(policy) and partner is None:
         raise ValueError(
-            f"augmentation policy {policy!r} includes {RANDOM_SWAP!r} and needs a partner "
+            f"augmentation policy {get_policy(policy).name!r} includes {RANDOM_SWAP!r} and needs a partner "
             "sample (another labelled training frame); see ssl_pose/data/augment/policies.py"
         )
     for key in ("image", "maps", "keypoints"):
