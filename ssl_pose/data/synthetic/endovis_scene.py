@@ -37,7 +37,7 @@ TRAINING_TOOL = ToolGeometry(
     name="needle_driver", shaft_radius=22.0, shaft_taper=0.06,
     shaft_color=(0.55, 0.56, 0.59), shaft_gloss=0.55, ring_length=16.0,
     wrist_length=52.0, wrist_radius=16.0, wrist_color=(0.70, 0.70, 0.72),
-    jaw_length=58.0, jaw_base_radius=9.0, jaw_tip_radius=3.5, jaw_curve=0.0,
+    jaw_length=58.0, jaw_base_radius=10.5, jaw_tip_radius=4.0, jaw_curve=0.0,
     jaw_color=(0.66, 0.66, 0.68), max_opening=0.8,
 )
 UNSEEN_TOOL = ToolGeometry(
@@ -163,7 +163,7 @@ def plan_sequence(split: str, sequence: int, profile: str, seed: int) -> Sequenc
         smoke += rng.uniform(0.3, 0.6) * np.exp(-(((np.arange(timeline) - centre) / width) ** 2))
     smoke = sample(np.clip(smoke, 0.0, 0.7), times)
     defocus = np.where(rng.random(frames) < 0.05, rng.uniform(1.2, 2.5, frames), 0.0)
-    defocus = np.maximum(defocus, 3.0 * smoke)
+    defocus = np.maximum(defocus, np.where(smoke > 0.05, 3.0 * smoke, 0.0))
     gain = 1.0 + 0.03 * sample(textures.smooth_process(rng, timeline, 5.0)[0], times)
     order = tuple(int(i) for i in rng.permutation(n_tools))
     return SequencePlan(

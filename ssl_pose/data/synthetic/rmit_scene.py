@@ -244,6 +244,17 @@ def _grow_vessel(rng, vessels, reflex, start, heading, width, depth):
             width *= 0.92
 
 
+@functools.lru_cache(maxsize=4)
+def _view(centre: tuple[float, float], radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Illumination falloff inside the field of view and the anti-aliased circular aperture,
+    both float32 (H, W, 1)."""
+    falloff = textures.radial_falloff((HEIGHT, WIDTH), centre, radius * 1.05, 3.0)
+    ys = np.arange(HEIGHT, dtype=np.float32)[:, None] - np.float32(centre[1])
+    xs = np.arange(WIDTH, dtype=np.float32)[None, :] - np.float32(centre[0])
+    aperture = np.clip((radius - np.sqrt(xs * xs + ys * ys)) / 6.0, 0.0, 1.0)
+    return (0.35 + 0.75 * falloff)[..., None], aperture[..., None]
+
+
 def render_frame(plan: SequencePlan, frame: int, seed: int) -> np.ndarray:
     """Renders frame ``frame`` (0-based) of ``plan``: uint8 RGB (480, 640, 3)."""
     rng = _rng(seed, plan.sequence, frame + 1)
@@ -254,8 +265,8 @@ def render_frame(plan: SequencePlan, frame: int, seed: int) -> np.ndarray:
     image = canvas[y0:y0 + HEIGHT, x0:x0 + WIDTH].copy()
 
     gx, gy, strength = plan.glare[frame]
-    view = textures.radial_falloff((HEIGHT, WIDTH), plan.fov_centre, plan.fov_radius * 1.05, 3.0)
-    image *= (0.35 + 0.75 * view)[..., None]
+    view, aperture = _view(plan.fov_centre, plan.fov_radius)
+    image *= view
     if frame not in set(plan.unlabelled.tolist()):
         layer = Layer(HEIGHT, WIDTH)
         pose, previous = _pose(plan, frame), _pose(plan, frame, previous=True)
@@ -267,14 +278,12 @@ def render_frame(plan: SequencePlan, frame: int, seed: int) -> np.ndarray:
             (0, 0), 6.0)
         image *= 1.0 - 0.5 * shadow[..., None]
         image = layer.composite_onto(image)
-    glare = textures.radial_falloff((HEIGHT, WIDTH), (gx, gy), 90.0, 2.0)
+    glare = cv2.resize(textures.radial_falloff((HEIGHT // 4, WIDTH // 4), (gx / 4, gy / 4), 22.5),
+                       (WIDTH, HEIGHT), interpolation=cv2.INTER_LINEAR)
     image += (strength * glare)[..., None] * np.array([1.0, 0.92, 0.75], np.float32)
     image *= (plan.brightness[frame] * plan.tint[frame]).astype(np.float32)
 
-    ys = np.arange(HEIGHT, dtype=np.float32)[:, None] - np.float32(plan.fov_centre[1])
-    xs = np.arange(WIDTH, dtype=np.float32)[None, :] - np.float32(plan.fov_centre[0])
-    aperture = np.clip((plan.fov_radius - np.sqrt(xs * xs + ys * ys)) / 6.0, 0.0, 1.0)
-    image = image * aperture[..., None] + 0.015 * (1.0 - aperture[..., None])
+    image = image * aperture + 0.015 * (1.0 - aperture)
     image = cv2.GaussianBlur(image, (0, 0), 0.8)
     image = textures.sensor_noise(rng, image, 0.014, 0.01)
     return textures.to_uint8(image)

@@ -31,7 +31,7 @@ from ssl_pose.data import layout
 from ssl_pose.data.synthetic import endovis_scene, rmit_scene
 from ssl_pose.data.synthetic.profiles import ENDOVIS_SIZES, RMIT_SIZES, check_profile
 
-GENERATOR_VERSION = 1
+GENERATOR_VERSION = 2
 MARKER_FILE = ".ssl_pose_synthetic.json"
 FILENAME_PREFIX = "/synthetic/MICCAI_tool"
 JSON_CLASSES = ("LeftClasperPoint", "RightClasperPoint", "HeadPoint", "ShaftPoint", "EndPoint")
