@@ -1,8 +1,6 @@
 """SavedModel export and checkpoint conversion (library functions and command lines)."""
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -18,8 +16,7 @@ from ssl_pose.confidence import total_variation_np
 from ssl_pose.model import build_dau_net, load_model, save_model_config
 from test_original_checkpoint import _images, _original_arrays, _save_tf1
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-CONFIG = dict(base_features=4, depth=3, num_outputs=9, dropout=0.1)
+CONFIG = dict(base_features=4, depth=2, num_outputs=9, dropout=0.1)
 
 
 def _model_dir(path):
@@ -35,12 +32,6 @@ def _parse(command, *args):
     command.define_flags(flag_values)
     flag_values(["prog", *args])
     return flag_values
-
-
-def _run(module, *args):
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3")
-    return subprocess.run([sys.executable, "-m", module, *args], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=120)
 
 
 def test_saved_model_serves_raw_frames_of_any_size(tmp_path):
@@ -73,7 +64,7 @@ def test_saved_model_serves_raw_frames_of_any_size(tmp_path):
 
 def test_export_rejects_bad_arguments_before_work(tmp_path):
     _, prefix = _model_dir(tmp_path / "model")
-    with pytest.raises(ValueError, match=r"15x24 \(height x width\) is not divisible by 4"):
+    with pytest.raises(ValueError, match=r"15x24 \(height x width\) is not divisible by 2"):
         export(prefix, str(tmp_path / "a"), input_size=(15, 24))
     with pytest.raises(ValueError, match=r"checkpoint '.*ckpt-9' does not exist"):
         export(str(tmp_path / "model" / "ckpt-9"), str(tmp_path / "b"))
@@ -83,8 +74,8 @@ def test_export_rejects_bad_arguments_before_work(tmp_path):
         export(prefix, str(tmp_path / "c"), dataset="kitti")
     assert not os.path.exists(tmp_path / "a")
     parsed = _parse(export_command, f"--checkpoint={prefix}", f"--output={tmp_path / 'd'}",
-                    "--input_height=30", "--input_width=40")
-    with pytest.raises(app.UsageError, match=r"30x40 \(height x width\) is not divisible by 4"):
+                    "--input_height=30", "--input_width=41")
+    with pytest.raises(app.UsageError, match=r"30x41 \(height x width\) is not divisible by 2"):
         export_command.run(parsed)
     parsed = _parse(export_command, f"--checkpoint={prefix}", f"--output={tmp_path / 'd'}",
                     "--input_height=32")
@@ -98,8 +89,7 @@ def test_convert_checkpoint_command_writes_a_model_directory(tmp_path):
     original = str(tmp_path / "original" / "model.ckpt-50000")
     expected = _save_tf1(original, _original_arrays(), _images())
     out = tmp_path / "converted"
-    result = _run("experiments.convert_checkpoint", f"--original={original}", f"--output={out}")
-    assert result.returncode == 0, result.stderr
+    convert_checkpoint.run(_parse(convert_checkpoint, f"--original={original}", f"--output={out}"))
     with open(out / "model_config.json") as f:
         assert json.load(f) == {"activation": "rlrelu", "base_features": 8, "depth": 3,
                                 "dropout": 0.1, "num_outputs": 9}

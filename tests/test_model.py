@@ -50,6 +50,7 @@ def test_output_shape_and_dtype_on_any_divisible_size():
 
 def test_order_of_operations():
     model = build_dau_net(base_features=8, depth=3, num_outputs=9, dropout=0.1)
+    assert _source(model, "down_0.conv1") == ["input_check"]
     assert _source(model, "down_0.dropout1") == ["down_0.conv1"]
     assert _source(model, "down_0.norm1") == ["down_0.dropout1"]
     assert _source(model, "down_0.act1") == ["down_0.norm1"]
@@ -148,6 +149,9 @@ def test_check_input_size():
         check_input_size(16, 20, 4)
     with pytest.raises(ValueError, match="input height must be an integer >= 1"):
         check_input_size(0, 320, 3)
+    model = build_dau_net(base_features=4, depth=3, num_outputs=4)
+    with pytest.raises(ValueError, match=r"15x24 \(height x width\) is not divisible by 4"):
+        model(np.zeros((1, 15, 24, 3), np.float32))
 
 
 def _activation_probe(model):

@@ -22,8 +22,10 @@ Layer names are stable and readable, ``<block>.<layer>`` (Keras forbids "/" in n
 ``up_{l}.conv1|norm1|...``, ``output``.
 
 The model accepts (batch, H, W, 3) float inputs of any H, W divisible by ``2**(depth-1)``; its
-input shape is (None, None, None, 3), so it cannot check H, W itself: call
-``check_input_size`` wherever the input size is known statically (data pipeline, export).
+input shape is (None, None, None, 3). Its first layer (``input_check``) raises the ValueError of
+``check_input_size`` when it is called on a tensor whose H, W are static and unsuitable; with
+dynamic H, W (e.g. a SavedModel signature) nothing is checked at run time, so call
+``check_input_size`` wherever the input size is known (data pipeline, export).
 
 Model directories: ``save_model_config`` writes ``model_config.json`` (the ``build_dau_net``
 keyword arguments) into a directory; ``build_from_model_dir`` rebuilds the network from it;
@@ -41,18 +43,21 @@ import os
 import keras
 import tensorflow as tf
 
-from ssl_pose.model.layers import ACTIVATIONS, RLRELU_MODES, RLReLUSlope, make_activation
+from ssl_pose.model.layers import (
+    ACTIVATIONS,
+    RLRELU_MODES,
+    InputSizeCheck,
+    RLReLUSlope,
+    check_input_size,
+    check_int as _check_int,
+    make_activation,
+)
 
 MODEL_CONFIG_FILE = "model_config.json"
 GROUP_NORM_MAX_GROUPS = 32
 GROUP_NORM_EPSILON = 1e-6
 BIAS_INIT = 0.1
 _DOC = "see README.md"
-
-
-def _check_int(name: str, value, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r} ({_DOC})")
 
 
 def _validate(base_features, depth, num_outputs, dropout, activation, dilation, l2, rlrelu_mode):
@@ -75,22 +80,6 @@ def _validate(base_features, depth, num_outputs, dropout, activation, dilation, 
                 f"base_features={base_features} gives {channels} channels at level {level}, "
                 f"which {GROUP_NORM_MAX_GROUPS} group-norm groups do not divide; expected "
                 f"channels <= {GROUP_NORM_MAX_GROUPS} or a multiple of it ({_DOC})")
-
-
-def check_input_size(height, width, depth: int) -> None:
-    """Raises ValueError unless ``height`` and ``width`` (network-input pixels) suit ``depth``.
-
-    Both must be positive integers divisible by ``2**(depth-1)`` (the max-pools halve the size
-    ``depth - 1`` times and the transposed convs must restore the skip sizes exactly).
-    """
-    _check_int("depth", depth, 2)
-    factor = 2 ** (depth - 1)
-    for name, value in (("height", height), ("width", width)):
-        _check_int(f"input {name}", value, 1)
-    if height % factor or width % factor:
-        raise ValueError(
-            f"input size {height}x{width} (height x width) is not divisible by "
-            f"{factor} = 2**(depth-1) for depth {depth}; expected multiples of {factor} ({_DOC})")
 
 
 def _he_truncated(features: int):
@@ -198,7 +187,7 @@ def build_dau_net(base_features: int = 64, depth: int = 3, num_outputs: int = 9,
                        rlrelu_mode)
 
     inputs = keras.Input(shape=(None, None, 3), name="image")
-    x = inputs
+    x = InputSizeCheck(depth, name="input_check")(inputs)
     skips = []
     for level in range(depth):
         features = base_features * 2**level
@@ -295,8 +284,11 @@ def restore_weights(model: keras.Model, checkpoint: str) -> str:
     """Restores ``model`` from the ``model`` attribute of a ``tf.train.Checkpoint``.
 
     ``checkpoint`` is a prefix or a directory (latest checkpoint). Other saved objects
-    (optimizer, step, teacher, ...) are ignored; every variable of ``model`` must be found in
-    the checkpoint, else an AssertionError from TF names the unmatched ones. Returns the prefix.
+    (optimizer, step, teacher, ...) are ignored. TF2 checkpoints of Keras 3 functional models
+    match layers by position, not by name, so ``model`` must be built from the same config
+    (``model_config.json`` beside the checkpoint; ``load_model`` does that). A variable with a
+    different shape raises ValueError; a model variable absent from the checkpoint raises
+    AssertionError naming it. Returns the prefix.
     """
     prefix = resolve_checkpoint(checkpoint)
     status = tf.train.Checkpoint(model=model).restore(prefix).expect_partial()

@@ -23,6 +23,8 @@ Leaky ReLU (Table 2's "+ lrelu") uses the fixed slope 0.2, the default of TF1's
 """
 from __future__ import annotations
 
+import numbers
+
 import keras
 import tensorflow as tf
 
@@ -33,6 +35,49 @@ LRELU_SLOPE = 0.2
 
 ACTIVATIONS = ("relu", "lrelu", "rlrelu")
 RLRELU_MODES = ("shared", "per_element")
+_DOC = "see README.md"
+
+
+def check_int(name: str, value, minimum: int) -> None:
+    """Raises ValueError naming ``name`` unless ``value`` is an integer (not bool) >= minimum."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r} ({_DOC})")
+
+
+def check_input_size(height, width, depth: int) -> None:
+    """Raises ValueError unless ``height`` and ``width`` (network-input pixels) suit ``depth``.
+
+    Both must be positive integers divisible by ``2**(depth-1)`` (the max-pools halve the size
+    ``depth - 1`` times and the transposed convs must restore the skip sizes exactly).
+    """
+    check_int("depth", depth, 2)
+    factor = 2 ** (depth - 1)
+    for name, value in (("height", height), ("width", width)):
+        check_int(f"input {name}", value, 1)
+    if height % factor or width % factor:
+        raise ValueError(
+            f"input size {height}x{width} (height x width) is not divisible by "
+            f"{factor} = 2**(depth-1) for depth {depth}; expected multiples of {factor} ({_DOC})")
+
+
+class InputSizeCheck(keras.layers.Layer):
+    """Identity that applies ``check_input_size`` to the static H, W of its input, if known."""
+
+    def __init__(self, depth: int, **kwargs):
+        super().__init__(**kwargs)
+        self.depth = depth
+
+    def call(self, inputs):
+        height, width = inputs.shape[1], inputs.shape[2]
+        if height is not None and width is not None:
+            check_input_size(height, width, self.depth)
+        return inputs
+
+    def compute_output_shape(self, input_shape):
+        return input_shape
+
+    def get_config(self):
+        return {**super().get_config(), "depth": self.depth}
 
 
 class RLReLUSlope(tf.Module):
