@@ -235,7 +235,7 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
             if loop.best_metric and evaluate_fn is not None else None)
     summaries = TrainingSummaries(model_dir, model, settings.spec, enabled=chief)
 
-    @tf.function
+    @tf.function(autograph=False)
     def train_step(batch):
         step = step_var.read_value()
         slope = 1.0 / generator.uniform([], RLRELU_LOWER, RLRELU_UPPER)
