@@ -96,13 +96,16 @@ def test_vflip_mirrors_rows_and_keypoints_and_is_an_involution():
         np.testing.assert_array_equal(twice[key], value)
 
 
-def test_shift_moves_pixels_right_and_down_with_zero_fill():
+def test_shift_moves_pixels_right_and_down_with_black_and_zero_fill():
     image = np.arange(H * W * 3, dtype=np.float32).reshape(H, W, 3) / (H * W * 3)
     s = _sample(RIGHT_TOOL, image=image)
     out = augment.shift(s, 3, -2)
     got = out["image"].numpy()
     np.testing.assert_array_equal(got[0:H - 2, 3:], image[2:, :W - 3])
-    assert np.all(got[:, :3] == 0.0) and np.all(got[H - 2:] == 0.0)
+    assert np.all(got[:, :3] == -1.0) and np.all(got[H - 2:] == -1.0)  # black
+    maps = out["maps"].numpy()
+    np.testing.assert_array_equal(maps[0:H - 2, 3:], s["maps"].numpy()[2:, :W - 3])
+    assert np.all(maps[:, :3] == 0.0) and np.all(maps[H - 2:] == 0.0)
     np.testing.assert_array_equal(out["keypoints"].numpy()[0, 0], [33, 8])
     assert_peaks_follow(out, min_joints=5)
 
@@ -170,7 +173,7 @@ def test_warp_by_constant_displacement_is_a_shift():
     out = augment.warp_by_displacement(s, field)
     # Output q shows the input at q + d: everything moves one pixel left.
     np.testing.assert_allclose(out["image"].numpy()[:, :-1], s["image"].numpy()[:, 1:], atol=1e-6)
-    assert np.all(out["image"].numpy()[:, -1] == 0.0)
+    assert np.all(out["image"].numpy()[:, -1] == -1.0) and np.all(out["maps"].numpy()[:, -1] == 0)
     np.testing.assert_allclose(out["keypoints"].numpy()[0, 0], [29, 10], atol=1e-6)
 
 
@@ -278,7 +281,7 @@ def test_random_swap_joins_complementary_parts_crop_and_pad():
     img, maps = out["image"].numpy(), out["maps"].numpy()
     np.testing.assert_allclose(img[0, :20, 0], cols[:20])
     assert np.all(img[:, :20, 1:] == -0.5)
-    assert np.all(img[:, 20:22] == 0.0) and np.all(maps[:, 20:22] == 0.0)
+    assert np.all(img[:, 20:22] == -1.0) and np.all(maps[:, 20:22] == 0.0)  # black, zero maps
     np.testing.assert_allclose(img[0, 22:, 0], cols[22:])
     assert np.all(img[:, 22:, 1:] == 0.5)
     np.testing.assert_array_equal(maps[:, 22:], a["maps"].numpy()[:, 22:])
@@ -294,7 +297,7 @@ def test_random_swap_zero_pads_the_middle_when_parts_are_short():
     out = _swap_cases(a, b)["sample_left"]  # [0, 10) + zeros(24) + [34, 64)
     img = out["image"].numpy()
     assert np.all(img[:, :10, 1:] == 0.5)
-    assert np.all(img[:, 10:34] == 0.0)
+    assert np.all(img[:, 10:34] == -1.0) and np.all(out["maps"].numpy()[:, 10:34] == 0.0)
     assert np.all(img[:, 34:, 1:] == -0.5)
     # Both tools were cut away (a's lies right of 10, b's left of 34): no keypoint survives.
     assert np.all(np.isnan(out["keypoints"].numpy()))
@@ -433,7 +436,8 @@ def test_policy_dispatch_under_tf_function_is_deterministic_and_tracks_keypoints
 
 def test_uses_partner_matches_the_random_swap_draw_in_a_tf_data_map():
     a = _sample(RIGHT_TOOL, image=np.full((H, W, 3), 0.5, np.float32))
-    b = _sample(LEFT_TOOL, image=np.full((H, W, 3), -0.5, np.float32))
+    # Interpolating a's 0.5 with the black fill never exceeds 0.5: values > 0.6 are b's.
+    b = _sample(LEFT_TOOL, image=np.full((H, W, 3), 0.9, np.float32))
     stage2 = policies.policy_stages("endovis")[1]
 
     def augment_one(seed):
@@ -447,7 +451,7 @@ def test_uses_partner_matches_the_random_swap_draw_in_a_tf_data_map():
     for (image, used), seed in zip(results, seeds):
         choice = int(augment.stage_choices("endovis", seed)["stage2"])
         assert bool(used) == (stage2[choice] == "random_swap")
-        assert bool(used) == bool(np.any(image[..., 1] == -0.5))  # partner pixels present
+        assert bool(used) == bool(np.any(image > 0.6))  # partner pixels present
         drawn += bool(used)
     assert 0 < drawn < 20
 
@@ -486,3 +490,19 @@ def test_policy_without_keypoint_ops_drops_the_swaps():
 def test_policy_rejects_unknown_ops():
     with pytest.raises(ValueError, match="unknown ops \\['twirl'\\]"):
         augment.Policy("mine", (("none", "twirl"),))
+
+
+@pytest.mark.parametrize("name", ["translate", "rotate20", "rotate10", "elastic", "random_swap"])
+def test_random_geometric_ops_are_deterministic_given_the_seed(name):
+    s = _sample(RIGHT_TOOL, LEFT_TOOL)
+    partner = _sample([(t[0] + 10, t[1]) for t in RIGHT_TOOL], seed=1)
+
+    def run(n):
+        if name == "random_swap":
+            return _np(augment.random_swap(s, partner, _seed(n)))
+        return _np(policies.OPS[name](s, _seed(n)))
+
+    first = run(1)
+    for key, value in run(1).items():
+        np.testing.assert_array_equal(value, first[key])
+    assert any(not np.array_equal(run(n)["image"], first["image"]) for n in (2, 3, 4))

@@ -8,6 +8,9 @@ stateless random ops (deterministic given the seed); the ops that draw nothing i
 random op draws its parameters and calls a deterministic core (``shift``, ``rotate_by``,
 ``warp_by_displacement``) that is public for reuse and testing.
 
+Fill: where an op exposes pixels from outside the frame, the image is black (-1 here, i.e.
+8-bit 0: the original augmented 8-bit images before scaling them to [-1, 1]) and the maps 0.
+
 A keypoint is inside the frame while its nearest pixel is, i.e. ``-0.5 <= x < W - 0.5`` and
 ``-0.5 <= y < H - 0.5``; a joint moved outside becomes NaN (both coordinates). The maps are
 transformed as images (never re-rendered), so a Gaussian whose centre left the frame keeps its
@@ -24,6 +27,7 @@ ELASTIC_ALPHA = 34.0
 ELASTIC_SIGMA = 4.0
 ELASTIC_TRUNCATE = 4.0  # Gaussian kernel radius in sigmas (scipy.ndimage's default)
 ELASTIC_INVERSE_STEPS = 10
+BLACK = -1.0  # image fill value: 8-bit black in [-1, 1] units
 
 
 def replace(sample, image=None, maps=None, keypoints=None):
@@ -89,7 +93,7 @@ def vflip(sample, seed=None):
 
 
 def shift(sample, dx, dy):
-    """Translate by integer ``(dx, dy)`` px (right, down) with zero fill.
+    """Translate by integer ``(dx, dy)`` px (right, down), filling black / zero maps.
 
     Output pixel ``(x, y)`` shows input pixel ``(x - dx, y - dy)``; keypoints move by
     ``(dx, dy)`` and become NaN when they leave the frame.
@@ -98,14 +102,15 @@ def shift(sample, dx, dy):
     dy = tf.cast(dy, tf.int32)
     height, width = frame_size(sample)
 
-    def move(t):
+    def move(t, fill):
         pad_y, pad_x = tf.abs(dy), tf.abs(dx)
-        padded = tf.pad(t, [[pad_y, pad_y], [pad_x, pad_x], [0, 0]])
+        padded = tf.pad(t, [[pad_y, pad_y], [pad_x, pad_x], [0, 0]], constant_values=fill)
         return tf.slice(padded, [pad_y - dy, pad_x - dx, 0], [height, width, -1])
 
     offset = tf.cast(tf.stack([dx, dy]), tf.float32)
     kp = nan_outside(sample["keypoints"] + offset, height, width)
-    return replace(sample, image=move(sample["image"]), maps=move(sample["maps"]), keypoints=kp)
+    image = move(sample["image"], BLACK)
+    return replace(sample, image=image, maps=move(sample["maps"], 0.0), keypoints=kp)
 
 
 def translate(sample, seed):
@@ -142,11 +147,15 @@ def bilinear_sample(values, src_x, src_y):
 
 
 def _warp(sample, src_x, src_y):
-    """Resample image and maps together at ``(src_x, src_y)`` (H, W) source positions."""
+    """Resample image and maps together at ``(src_x, src_y)`` (H, W) source positions.
+
+    Outside the frame the image is black and the maps zero (the image is sampled as
+    ``image - BLACK``, whose fill is 0).
+    """
     image, maps = sample["image"], sample["maps"]
     channels = tf.shape(image)[-1]
-    both = bilinear_sample(tf.concat([image, maps], axis=-1), src_x, src_y)
-    return both[..., :channels], both[..., channels:]
+    both = bilinear_sample(tf.concat([image - BLACK, maps], axis=-1), src_x, src_y)
+    return both[..., :channels] + BLACK, both[..., channels:]
 
 
 def _pixel_grid(height, width):
@@ -160,7 +169,7 @@ def rotate_by(sample, degrees):
     """Rotate by ``degrees`` about the image centre ``((W - 1) / 2, (H - 1) / 2)``.
 
     Positive angles turn the content counter-clockwise as displayed (y down), like OpenCV's
-    ``getRotationMatrix2D``. Image and maps are resampled bilinearly with zero fill; keypoints
+    ``getRotationMatrix2D``. Image and maps are resampled bilinearly (black / zero fill); keypoints
     are rotated analytically and become NaN when they leave the frame.
     """
     theta = tf.cast(degrees, tf.float32) * (math.pi / 180.0)
@@ -221,7 +230,8 @@ def elastic_displacement(seed, height, width, alpha=ELASTIC_ALPHA, sigma=ELASTIC
 def warp_by_displacement(sample, displacement):
     """Warp with a dense field: output pixel ``q`` shows the input at ``q + d(q)``.
 
-    Image and maps share the field and are sampled bilinearly with zero fill. A keypoint ``p``
+    Image and maps share the field and are sampled bilinearly (black / zero fill), the field in
+    network-input px (the original warped after the resize too). A keypoint ``p``
     moves to the ``q`` solving ``q + d(q) = p``, approximated by ``ELASTIC_INVERSE_STEPS``
     fixed-point steps ``q <- p - d(q)`` from ``q = p`` (the first step is the usual first-order
     inverse ``p - d(p)``). The iteration contracts where the warp is locally invertible (for
@@ -236,11 +246,17 @@ def warp_by_displacement(sample, displacement):
     target = tf.where(missing, 0.0, kp)
     wmax = tf.cast(width - 1, tf.float32)
     hmax = tf.cast(height - 1, tf.float32)
-    moved = target
-    for _ in range(ELASTIC_INVERSE_STEPS):
+
+    def step(moved):
         qx = tf.clip_by_value(moved[..., 0], 0.0, wmax)
         qy = tf.clip_by_value(moved[..., 1], 0.0, hmax)
-        moved = target - bilinear_sample(displacement, qx, qy)
+        return target - bilinear_sample(displacement, qx, qy)
+
+    _, moved = tf.while_loop(
+        lambda i, _: i < ELASTIC_INVERSE_STEPS,
+        lambda i, moved: (i + 1, step(moved)),
+        (tf.constant(0), target),
+    )
     moved = tf.where(missing, float("nan"), moved)
     return replace(sample, image=image, maps=maps, keypoints=nan_outside(moved, height, width))
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import tensorflow as tf
 
 from ssl_pose.config import ENDOVIS_SPEC
-from ssl_pose.data.augment.geometric import frame_size, replace
+from ssl_pose.data.augment.geometric import BLACK, frame_size, replace
 
 SINGLE_INSTRUMENT_OFFSET = 20.0
 CLASPER_JOINTS = tuple(ENDOVIS_SPEC.joint_index(n) for n in ("LeftClasper", "RightClasper"))
@@ -107,7 +107,8 @@ def random_swap(sample, partner, seed):
     Both frames are split at their own split column (``sa``, ``sb``). With probability 1/2 the
     left part of ``sample`` is joined to the right part of ``partner``, else the left part of
     ``partner`` to the right part of ``sample``. With left part ``[0, sl)`` and right part
-    ``[sr, W)``: if ``sl < sr`` the ``sr - sl`` missing columns are zeros in the middle; if
+    ``[sr, W)``: if ``sl < sr`` the ``sr - sl`` missing columns are zero-padded in the middle (black image,
+    zero maps, as the original padded 8-bit images); if
     ``sl > sr`` the ``sl - sr`` extra columns are cropped at the outer edges,
     ``(sl - sr) // 2`` from the left part's left edge and the rest from the right part's right
     edge. The maps undergo the identical cut and join (the original's index bugs are not
@@ -138,7 +139,7 @@ def random_swap(sample, partner, seed):
     pad = tf.maximum(right_split - left_split, 0)
     right_dest = left_width + pad
 
-    def join(a, b):
+    def join(a, b, fill):
         left_src = tf.where(sample_left, a, b)
         right_src = tf.where(sample_left, b, a)
         both = tf.concat([left_src, right_src], axis=1)
@@ -147,8 +148,8 @@ def random_swap(sample, partner, seed):
         in_right = c >= right_dest
         index = tf.where(in_left, c + left_crop, width + right_split + c - right_dest)
         index = tf.clip_by_value(index, 0, 2 * width - 1)
-        keep = tf.cast(in_left | in_right, a.dtype)[None, :, None]
-        return tf.gather(both, index, axis=1) * keep
+        keep = (in_left | in_right)[None, :, None]
+        return tf.where(keep, tf.gather(both, index, axis=1), fill)
 
     kp_a, kp_b = sample["keypoints"], partner["keypoints"]
     right_stop = width - right_crop
@@ -162,7 +163,7 @@ def random_swap(sample, partner, seed):
     keypoints = _present_first(tf.concat([left_kp, right_kp], axis=0), rows)
     return replace(
         sample,
-        image=join(sample["image"], partner["image"]),
-        maps=join(sample["maps"], partner["maps"]),
+        image=join(sample["image"], partner["image"], BLACK),
+        maps=join(sample["maps"], partner["maps"], 0.0),
         keypoints=keypoints,
     )
