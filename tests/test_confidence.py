@@ -32,8 +32,8 @@ def test_matches_tf_image_total_variation():
     expected = tf.image.total_variation(tf.constant(maps)).numpy()
     np.testing.assert_allclose(total_variation(maps).numpy(), expected, rtol=1e-6)
     np.testing.assert_allclose(total_variation_np(maps), expected, rtol=1e-5)
-    np.testing.assert_allclose(
-        float(total_variation(maps[1])), float(tf.image.total_variation(tf.constant(maps[1]))), rtol=1e-6)
+    expected_one = float(tf.image.total_variation(tf.constant(maps[1])))
+    assert float(total_variation(maps[1])) == pytest.approx(expected_one, rel=1e-6)
 
 
 def test_works_in_tf_function():

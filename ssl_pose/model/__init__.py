@@ -3,14 +3,13 @@ from ssl_pose.model.dau_net import (
     attention_model,
     build_dau_net,
     build_from_model_dir,
-    check_input_size,
     load_model,
     load_model_config,
     resolve_checkpoint,
     restore_weights,
     save_model_config,
 )
-from ssl_pose.model.layers import RLReLU, sample_rlrelu_slope, set_rlrelu_slope
+from ssl_pose.model.layers import RLReLU, check_input_size, sample_rlrelu_slope, set_rlrelu_slope
 from ssl_pose.model.original_checkpoint import LoadReport, load_original_checkpoint
 
 __all__ = [

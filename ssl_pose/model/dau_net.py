@@ -48,7 +48,6 @@ from ssl_pose.model.layers import (
     RLRELU_MODES,
     InputSizeCheck,
     RLReLUSlope,
-    check_input_size,
     check_int as _check_int,
     make_activation,
 )
@@ -213,7 +212,8 @@ def attention_model(model: keras.Model) -> keras.Model:
     gates = {layer.name.split(".")[0]: layer.output for layer in model.layers
              if layer.name.endswith(".attention.gate")}
     if not gates:
-        raise ValueError(f"model {model.name!r} has no attention gates (built with attention=False?)")
+        raise ValueError(
+            f"model {model.name!r} has no attention gates (built with attention=False?)")
     return keras.Model(model.input, gates, name=f"{model.name}_attention")
 
 

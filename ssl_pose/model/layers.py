@@ -103,7 +103,7 @@ class RLReLUSlope(tf.Module):
         return self.value.assign(tf.cast(value, tf.float32))
 
     def sample(self, rng: tf.random.Generator | None = None) -> tf.Tensor:
-        """Draws ``a = 1 / U(3, 8)`` from ``rng`` (global TF RNG when None), stores and returns it."""
+        """Draws ``a = 1 / U(3, 8)`` from ``rng`` (global RNG when None); stores and returns it."""
         if rng is None:
             u = tf.random.uniform([], RLRELU_LOWER, RLRELU_UPPER)
         else:
@@ -166,7 +166,7 @@ def make_activation(kind: str, name: str, slope: RLReLUSlope | None = None,
 
 
 def rlrelu_slopes(model: keras.Model) -> list[RLReLUSlope]:
-    """The distinct shared ``RLReLUSlope`` objects used by RLReLU layers of ``model`` (nested too)."""
+    """The distinct ``RLReLUSlope`` objects of the RLReLU layers of ``model`` (nested too)."""
     found: dict[int, RLReLUSlope] = {}
     stack = list(model.layers)
     while stack:
