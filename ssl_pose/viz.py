@@ -119,3 +119,40 @@ def contact_sheet(
             sheet[y:y + tile.shape[0], x:x + tile_width] = tile
         y += height + gap
     return sheet
+
+
+def overlay_maps(image: np.ndarray, maps: np.ndarray, spec: DatasetSpec,
+                 alpha: float = 0.7) -> np.ndarray:
+    """Blends target / output maps over an RGB image, each joint channel in its joint colour.
+
+    Args:
+      image: uint8 (H, W, 3) RGB.
+      maps: float (H, W, C) at the image's size, joint maps first (``spec`` channel order);
+        connection maps (if any) are drawn in white, fainter.
+      spec: the dataset spec.
+      alpha: opacity of a map value of 1.
+    Returns:
+      A new uint8 RGB image.
+    """
+    maps = np.clip(np.asarray(maps, np.float32), 0.0, 1.0)
+    if maps.shape[:2] != image.shape[:2] or maps.shape[-1] < spec.num_joints:
+        raise ValueError(f"maps of shape {maps.shape} do not fit an image of shape "
+                         f"{image.shape} and {spec.num_joints} joints")
+    colours = np.array([JOINT_COLOURS[spec.name][n] for n in spec.joint_names], np.float32)
+    layers = [maps[..., : spec.num_joints, None] * colours]  # (H, W, J, 3)
+    weights = [maps[..., : spec.num_joints]]
+    if maps.shape[-1] > spec.num_joints:
+        limbs = 0.5 * maps[..., spec.num_joints:].max(axis=-1, keepdims=True)
+        layers.append(limbs[..., None] * np.full(3, 255.0, np.float32))
+        weights.append(limbs)
+    weight = np.clip(np.concatenate(weights, -1).sum(-1, keepdims=True), 0, 1) * alpha
+    colour = np.concatenate(layers, axis=2).sum(axis=2)
+    total = np.concatenate(weights, -1).sum(-1, keepdims=True)
+    colour = np.where(total > 0, colour / np.maximum(total, 1e-6), 0.0)
+    out = image.astype(np.float32) * (1 - weight) + colour * weight
+    return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+
+
+def to_uint8_rgb(image: np.ndarray) -> np.ndarray:
+    """A network input in [-1, 1] (H, W, 3) back to uint8 RGB."""
+    return np.clip((np.asarray(image) * 127.5 + 127.5) + 0.5, 0, 255).astype(np.uint8)
