@@ -63,7 +63,8 @@ def assert_peaks_follow(sample, min_joints=1):
         window = maps[r0:r + 4, c0:c + 4, j]
         pr, pc = np.unravel_index(np.argmax(window), window.shape)
         assert window[pr, pc] > 0.5, (i, j, kp[i, j])
-        assert abs(pc + c0 - x) <= 1.0 and abs(pr + r0 - y) <= 1.0, (i, j, kp[i, j], pc + c0, pr + r0)
+        peak = (pc + c0, pr + r0)
+        assert abs(peak[0] - x) <= 1.0 and abs(peak[1] - y) <= 1.0, (i, j, kp[i, j], peak)
         checked += 1
     assert checked >= min_joints
     return checked
@@ -230,7 +231,8 @@ def test_swap_sides_rolls_the_right_part_first():
     s = _sample(RIGHT_TOOL, LEFT_TOOL)  # split 22
     out = augment.swap_sides(s)
     img = s["image"].numpy()
-    np.testing.assert_array_equal(out["image"].numpy(), np.concatenate([img[:, 22:], img[:, :22]], 1))
+    rolled = np.concatenate([img[:, 22:], img[:, :22]], axis=1)
+    np.testing.assert_array_equal(out["image"].numpy(), rolled)
     kp = out["keypoints"].numpy()
     np.testing.assert_array_equal(kp[0, :, 0], np.array(RIGHT_TOOL)[:, 0] - 22)
     np.testing.assert_array_equal(kp[1, :, 0], np.array(LEFT_TOOL)[:, 0] + W - 22)
@@ -249,7 +251,8 @@ def _swap_cases(sample, partner):
     cases = {}
     for n in range(20):
         out = augment.random_swap(sample, partner, _seed(n))
-        cases.setdefault("sample_left" if out["image"].numpy()[0, 0, 1] == 0.5 else "partner_left", out)
+        left = "sample_left" if out["image"].numpy()[0, 0, 1] == 0.5 else "partner_left"
+        cases.setdefault(left, out)
     assert set(cases) == {"sample_left", "partner_left"}
     return cases
 
@@ -482,7 +485,8 @@ def test_policy_without_keypoint_ops_drops_the_swaps():
     assert not augment.policy_needs_partner(reduced)
     assert augment.policy_without_keypoint_ops("rmit_heavy") is augment.POLICIES["rmit_heavy"]
     empty_kp = np.full((3, 5, 2), NAN, np.float32)
-    s = {"image": tf.zeros([H, W, 3]), "maps": tf.zeros([H, W, 9]), "keypoints": tf.constant(empty_kp)}
+    s = {"image": tf.zeros([H, W, 3]), "maps": tf.zeros([H, W, 9]),
+         "keypoints": tf.constant(empty_kp)}
     out = augment.apply_policy(s, reduced, _seed(3))
     assert out["image"].shape == (H, W, 3) and np.all(np.isnan(out["keypoints"].numpy()))
 

@@ -104,7 +104,9 @@ def test_two_instruments_limbs_join_only_joints_of_the_same_instrument():
 
 def test_missing_joint_map_zero_and_other_limbs_still_drawn():
     maps = _render(
-        _instrument(LeftClasper=(1.0, 2.0), RightClasper=(1.0, 6.0), Shaft=(5.0, 4.0), End=(9.0, 4.0))
+        _instrument(
+            LeftClasper=(1.0, 2.0), RightClasper=(1.0, 6.0), Shaft=(5.0, 4.0), End=(9.0, 4.0)
+        )
     )
     assert np.all(maps[..., HEAD] == 0.0)
     assert np.all(maps[..., 5:8] == 0.0)  # the three limbs touching the Head
@@ -148,7 +150,8 @@ def test_scale_argument_overrides_frame_over_input():
     assert aniso[4, 4, 0] == pytest.approx(math.exp(-1.0), rel=1e-5)
     assert aniso[5, 3, 0] == pytest.approx(math.exp(-0.25), rel=1e-5)
     # One scale per batch element.
-    both = render_targets(np.stack([kp[None], kp[None]]), SPEC, SIZE, scale=[[1.0, 1.0], [2.0, 1.0]])
+    scales = [[1.0, 1.0], [2.0, 1.0]]
+    both = render_targets(np.stack([kp[None], kp[None]]), SPEC, SIZE, scale=scales)
     np.testing.assert_allclose(both.numpy(), np.stack([unit, aniso]), atol=1e-6)
 
 

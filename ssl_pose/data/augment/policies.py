@@ -4,13 +4,14 @@ A policy is a sequence of stages; each stage applies exactly one of its ops, cho
 (REFERENCE.md section 7): stage 1 one of {none, hflip, vflip}; stage 2 one of the policy's
 geometric ops; stage 3 (RMIT "heavy") one of the photometric ops.
 
-| policy            | stage 1          | stage 2                                          | stage 3 |
-| ----------------- | ---------------- | ------------------------------------------------ | ------- |
-| "endovis"         | none/hflip/vflip | translate, rotate20, none, swap_sides, random_swap | -     |
-| "endovis_elastic" | none/hflip/vflip | translate, rotate20, none, swap_sides, elastic   | -       |
-| "rmit_heavy"      | none/hflip/vflip | translate, rotate10, none                        | brightness, contrast, saturation, histogram_equalization, blur, gaussian_noise, pepper, salt, speckle, random_erasing, none |
-| "geometric"       | none/hflip/vflip | translate, rotate10, none                        | -       |
-| "none"            | -                | -                                                | -       |
+Stage 1 of every policy but "none" is {none, hflip, vflip}; the policies differ in the rest:
+  * "endovis": stage 2 {translate, rotate20, none, swap_sides, random_swap};
+  * "endovis_elastic": stage 2 {translate, rotate20, none, swap_sides, elastic};
+  * "rmit_heavy": stage 2 {translate, rotate10, none}; stage 3 {brightness, contrast,
+    saturation, histogram_equalization, blur, gaussian_noise, pepper, salt, speckle,
+    random_erasing, none};
+  * "geometric": stage 2 {translate, rotate10, none};
+  * "none": no stage at all.
 
 "endovis_elastic" is Table 4's elastic-displacement variant; "geometric" is Table 2's
 "augmentation" rows (RMIT without stage 3). The original's RMIT stage 3 lacked the noise and
@@ -204,8 +205,9 @@ def apply_policy(sample, policy, seed, partner=None):
     stages = policy_stages(policy)
     if policy_needs_partner(policy) and partner is None:
         raise ValueError(
-            f"augmentation policy {get_policy(policy).name!r} includes {RANDOM_SWAP!r} and needs a partner "
-            "sample (another labelled training frame); see ssl_pose/data/augment/policies.py"
+            f"augmentation policy {get_policy(policy).name!r} includes {RANDOM_SWAP!r} and needs "
+            "a partner sample (another labelled training frame); see "
+            "ssl_pose/data/augment/policies.py"
         )
     for key in ("image", "maps", "keypoints"):
         if key not in sample:

@@ -57,7 +57,8 @@ def split_column(keypoints, width):
     side = tf.where(tf.reduce_any(side_known), tf.sign(first_side - single_x), 0.0)
     beside = single_x - side * SINGLE_INSTRUMENT_OFFSET
 
-    split = tf.where(n_present >= 2, between, tf.where(n_present == 1, beside, width_f / 2.0))
+    centre = tf.cast(width // 2, tf.float32)
+    split = tf.where(n_present >= 2, between, tf.where(n_present == 1, beside, centre))
     return tf.cast(tf.clip_by_value(tf.round(split), 0.0, width_f), tf.int32)
 
 
@@ -76,7 +77,8 @@ def swap_sides(sample, seed=None):
     s = split_column(sample["keypoints"], width)
     kp = sample["keypoints"]
     s_f = tf.cast(s, tf.float32)
-    x = tf.where(_columns(kp) >= s_f, kp[..., 0] - s_f, kp[..., 0] + tf.cast(width, tf.float32) - s_f)
+    wrapped = kp[..., 0] + tf.cast(width, tf.float32) - s_f
+    x = tf.where(_columns(kp) >= s_f, kp[..., 0] - s_f, wrapped)
     return replace(
         sample,
         image=tf.roll(sample["image"], -s, axis=1),
@@ -107,18 +109,17 @@ def random_swap(sample, partner, seed):
     Both frames are split at their own split column (``sa``, ``sb``). With probability 1/2 the
     left part of ``sample`` is joined to the right part of ``partner``, else the left part of
     ``partner`` to the right part of ``sample``. With left part ``[0, sl)`` and right part
-    ``[sr, W)``: if ``sl < sr`` the ``sr - sl`` missing columns are zero-padded in the middle (black image,
-    zero maps, as the original padded 8-bit images); if
-    ``sl > sr`` the ``sl - sr`` extra columns are cropped at the outer edges,
-    ``(sl - sr) // 2`` from the left part's left edge and the rest from the right part's right
-    edge. The maps undergo the identical cut and join (the original's index bugs are not
-    reproduced).
+    ``[sr, W)``: if ``sl < sr`` the ``sr - sl`` missing columns are zero-padded in the middle
+    (black image, zero maps, as the original padded 8-bit images); if ``sl > sr`` the
+    ``sl - sr`` extra columns are cropped at the outer edges, ``(sl - sr) // 2`` from the left
+    part's left edge and the rest from the right part's right edge. The maps undergo the
+    identical cut and join (the original's index bugs are not reproduced).
 
     Keypoints: joints of both frames that survive in a kept part move with it, the others
     become NaN; instruments with any surviving joint come first (those of the left part, then
-    those of the right part, each in their original order), and the result keeps ``I`` rows (NaN padded; should
-    more than ``I`` instruments survive, the last are dropped from the keypoints, though the
-    maps still show them).
+    those of the right part, each in their original order), and the result keeps ``I`` rows
+    (NaN padded; should more than ``I`` instruments survive, the last are dropped from the
+    keypoints, though the maps still show them).
 
     Args:
       sample, partner: samples of the same image / maps / keypoints shapes (the partner is
