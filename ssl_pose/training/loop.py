@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
 import os
 import signal
@@ -36,7 +35,7 @@ from ssl_pose.model import build_dau_net, save_model_config, set_rlrelu_slope
 from ssl_pose.model.layers import RLRELU_LOWER, RLRELU_UPPER
 from ssl_pose.training import checkpointing
 from ssl_pose.training.ema import WeightEMA
-from ssl_pose.training.progress import Progress
+from ssl_pose.training.progress import Progress, format_losses
 from ssl_pose.training.schedules import current_learning_rate, learning_rate_schedule
 from ssl_pose.training.settings import TrainSettings, resolve
 from ssl_pose.training.summaries import TrainingSummaries
@@ -316,7 +315,7 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
                     summaries.images(step, local)
                 if evaluate_fn is not None and loop.eval_every and step % loop.eval_every == 0:
                     metrics = evaluate(step)
-                    progress.message(f"step {step} evaluation: " + json.dumps(metrics))
+                    progress.message(f"step {step} evaluation: {format_losses(metrics)}")
                 if step % loop.checkpoint_every == 0 or step == end or flag:
                     saver.save(step)
                 if flag:

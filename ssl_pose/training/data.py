@@ -1,0 +1,70 @@
+"""The training input of a run: which stream of ``ssl_pose.data.pipeline`` each method reads.
+
+supervised -> "labelled" (every sample labelled); mean teacher and VAT -> "mixed"
+(``int(0.8 * batch)`` labelled + the rest unlabelled, mask 0); pseudo-labelling -> "pseudo"
+(the rest pseudo-labelled from ``pseudo_label.folder``, mask 1, or, with
+``pseudo_label.zero_unlabelled_targets``, every unlabelled frame with all-zero targets, mask 1:
+the original code's behaviour).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import tensorflow as tf
+
+from ssl_pose.data import pipeline, sources
+from ssl_pose.training.settings import MEAN_TEACHER, PSEUDO_LABEL, VAT, TrainSettings
+
+STREAM_OF_METHOD = {"supervised": "labelled", MEAN_TEACHER: "mixed", VAT: "mixed",
+                    PSEUDO_LABEL: "pseudo"}
+
+
+def pipeline_settings(settings: TrainSettings) -> pipeline.PipelineSettings:
+    """The input-pipeline settings of resolved training ``settings`` (seed = the run's)."""
+    return pipeline.PipelineSettings(
+        input_size=tuple(settings.data.input_size), batch_size=settings.loop.batch_size,
+        augment_policy=settings.data.augment, label_noise=settings.data.label_noise,
+        labelled_fraction=settings.data.labelled_fraction, seed=settings.loop.seed,
+        zero_pseudo_targets=settings.pseudo_label.zero_unlabelled_targets)
+
+
+def training_dataset_fn(settings: TrainSettings, source: sources.DataSource
+                        ) -> tuple[Callable[[int], tf.data.Dataset], dict]:
+    """``(dataset_fn, info)`` for the training split of ``source``.
+
+    ``dataset_fn(start_step)`` is ``pipeline.build_train_dataset`` of the method's stream from
+    that step. ``info`` counts the frames used (``labelled``, ``unlabelled``, ``skipped``) for
+    the run's log. Raises ValueError before any training when the split has no labelled frames,
+    or a semi-supervised method finds no unlabelled ones (RMIT has none: the paper trains it
+    supervised only).
+    """
+    spec = settings.spec
+    size = tuple(settings.data.input_size)
+    records, _ = sources.load_split(source, "train")
+    labelled = pipeline.make_frame_table([r for r in records if r.labelled], spec, size,
+                                         "labelled training frames")
+    stream = STREAM_OF_METHOD[settings.method]
+    needs_unlabelled = stream == "mixed" or (
+        stream == "pseudo" and settings.pseudo_label.zero_unlabelled_targets)
+    unlabelled = None
+    if needs_unlabelled:
+        others = [r for r in records if not r.labelled]
+        if not others:
+            raise ValueError(
+                f"method {settings.method!r} needs unlabelled training frames, but "
+                f"{source.description} has none (RMIT has none: train it with "
+                "--method=supervised; see README.md, 'Training')")
+        unlabelled = pipeline.make_frame_table(others, spec, size, "unlabelled training frames")
+    folder = settings.pseudo_label.folder if stream == "pseudo" else None
+    ps = pipeline_settings(settings)
+    info = {"labelled": len(labelled), "unlabelled": len(unlabelled) if unlabelled else 0,
+            "skipped": len(labelled.skipped) + (len(unlabelled.skipped) if unlabelled else 0),
+            "stream": stream}
+
+    def dataset_fn(start_step: int) -> tf.data.Dataset:
+        return pipeline.build_train_dataset(stream, spec, labelled, ps, start_step=start_step,
+                                            unlabelled=unlabelled, pseudo_folder=folder)
+
+    # Fail now, not at the first step, when the stream cannot be built (e.g. a bad folder).
+    dataset_fn(0)
+    return dataset_fn, info
