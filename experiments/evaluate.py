@@ -72,17 +72,20 @@ def _check_flags():
 
 
 def _build_model(spec):
-    """(predict function on (B, H, W, 3) float arrays, model config dict, description)."""
+    """(predict function on (B, H, W, 3) float arrays, description, network depth)."""
     import tensorflow as tf
 
-    from ssl_pose.model import build_dau_net, load_model, load_original_checkpoint
+    from ssl_pose.model import build_dau_net, load_model, load_model_config, load_original_checkpoint
+    from ssl_pose.model.dau_net import model_dir_of
     from ssl_pose.model.original_checkpoint import infer_original_config
 
     if FLAGS.checkpoint:
         model, prefix = load_model(FLAGS.checkpoint)
+        depth = load_model_config(model_dir_of(FLAGS.checkpoint))["depth"]
         described = f"checkpoint {prefix}"
     else:
         cfg = infer_original_config(FLAGS.original_checkpoint)
+        depth = cfg["depth"]
         model = build_dau_net(**cfg)
         report = load_original_checkpoint(model, FLAGS.original_checkpoint, FLAGS.original_ema)
         logging.info("%s", report.summary())
@@ -95,24 +98,19 @@ def _build_model(spec):
     def predict(images):
         return tf.cast(model(images, training=False), tf.float32)
 
-    return predict, described
+    return predict, described, depth
 
 
 def _run_settings_input_size(checkpoint):
-    """Input size recorded by the training run of ``checkpoint``, if any."""
+    """Input size recorded by the training run of ``checkpoint`` (its settings.json), if any."""
     from ssl_pose.model.dau_net import model_dir_of
 
-    for name in ("settings.json", "run_settings.json", "flags.json"):
-        path = os.path.join(model_dir_of(checkpoint), name)
-        if os.path.isfile(path):
-            with open(path) as f:
-                data = json.load(f)
-            for key in ("input_size",):
-                if key in data:
-                    return tuple(data[key])
-            if "input_height" in data and "input_width" in data:
-                return int(data["input_height"]), int(data["input_width"])
-    return None
+    path = os.path.join(model_dir_of(checkpoint), "settings.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        size = json.load(f).get("data", {}).get("input_size")
+    return tuple(size) if size else None
 
 
 def _batches(spec, table, input_size, predict):
@@ -240,18 +238,19 @@ def main(argv):
     records, summary = sources.load_split(source, FLAGS.split)
     records = [r for r in records if r.labelled]
     print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from {source.description}")
-    predict, described = (None, "oracle (rendered ground-truth maps"
-                          + (f" + N(0, {FLAGS.oracle_noise}^2) noise)" if FLAGS.oracle_noise
-                             else ")"))
+    predict, depth = None, None
+    described = "oracle (rendered ground-truth maps" + (
+        f" + N(0, {FLAGS.oracle_noise}^2) noise)" if FLAGS.oracle_noise else ")")
     if not FLAGS.oracle:
-        predict, described = _build_model(spec)
+        predict, described, depth = _build_model(spec)
     input_size = (FLAGS.input_height, FLAGS.input_width)
     if None in input_size:
         recorded = _run_settings_input_size(FLAGS.checkpoint) if FLAGS.checkpoint else None
         input_size = recorded or spec.input_size
-    from ssl_pose.model import check_input_size
+    if depth is not None:
+        from ssl_pose.model import check_input_size
 
-    check_input_size(input_size[0], input_size[1], 3 if FLAGS.oracle else 1)
+        check_input_size(input_size[0], input_size[1], depth)
     table = pipeline.make_frame_table(records, spec, input_size, f"{FLAGS.split} frames",
                                       scan=not FLAGS.oracle)
     progress = Progress(len(table), log_every=max(len(table) // 10, 1))

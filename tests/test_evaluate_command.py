@@ -1,0 +1,88 @@
+"""The evaluate command end to end, in subprocesses as a user runs it."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ssl_pose import config, metrics
+from ssl_pose.data import sources
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _evaluate(args, data_dir, expect_ok=True):
+    env = dict(os.environ, SSL_POSE_DATA_DIR=data_dir, TF_CPP_MIN_LOG_LEVEL="2")
+    proc = subprocess.run([sys.executable, "-m", "experiments.evaluate", *args], cwd=REPO,
+                          env=env, capture_output=True, text=True, timeout=300)
+    if expect_ok:
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    import tensorflow as tf
+
+    from ssl_pose.model import build_dau_net, save_model_config
+
+    folder = tmp_path_factory.mktemp("model")
+    cfg = dict(base_features=4, depth=2, num_outputs=9)
+    model = build_dau_net(**cfg)
+    save_model_config(str(folder), cfg)
+    tf.train.Checkpoint(model=model).save(str(folder / "ckpt"))
+    return str(folder)
+
+
+def test_oracle_predictions_file_recomputes_the_printed_metrics(synthetic_data_dir, tmp_path):
+    out, pred = tmp_path / "eval", tmp_path / "pred.json"
+    proc = _evaluate(["--dataset=endovis", "--oracle", "--profile=smoke", f"--output_dir={out}",
+                      f"--predictions={pred}", "--input_height=64", "--input_width=80"],
+                     synthetic_data_dir)
+    assert "Prec.  Rec.   F1     RMSE" in proc.stdout and "SYNTHETIC data" in proc.stdout
+    assert "mean error by TV quartile" in proc.stdout
+    summary = json.loads((out / "metrics.json").read_text())
+    assert set(summary["groups"]) == {"seen", "unseen", "all"} and summary["synthetic"]
+    assert (out / "metrics.csv").read_text().startswith("group,joint,precision")
+    # Recompute from the predictions file and the labels alone.
+    spec = config.ENDOVIS_SPEC
+    frames = json.loads(pred.read_text())["frames"]
+    source = sources.resolve_source("endovis", data_root=os.path.join(
+        synthetic_data_dir, "synthetic", "endovis-smoke"))
+    records = {(r.sequence, r.frame_index): r for r in sources.load_split(source, "test")[0]
+               if r.labelled}
+    assert len(frames) == len(records)
+    preds, gts, seqs = [], [], []
+    for f in frames:
+        joints = [[[np.nan, np.nan] if inst["joints"][n] is None else inst["joints"][n]
+                   for n in spec.joint_names] for inst in f["instruments"]]
+        preds.append(np.array(joints, np.float64).reshape(-1, spec.num_joints, 2))
+        gts.append(records[(f["sequence"], f["frame"])].keypoints)
+        seqs.append(f["sequence"])
+    counts = metrics.evaluate_groups(preds, gts, seqs, spec)
+    for group, c in counts.items():
+        recomputed = metrics.summarize(c, spec)
+        for joint in spec.joint_names:
+            assert recomputed[joint]["f1"] == pytest.approx(summary["groups"][group][joint]["f1"])
+
+
+def test_checkpoint_evaluation_writes_overlays_and_tv_report(synthetic_data_dir, tiny_checkpoint,
+                                                             tmp_path):
+    out, overlays = tmp_path / "eval", tmp_path / "overlays"
+    proc = _evaluate(["--dataset=endovis", f"--checkpoint={tiny_checkpoint}", "--profile=smoke",
+                      "--input_height=32", "--input_width=40", f"--output_dir={out}",
+                      f"--overlays={overlays}", "--metric_rule=strict"], synthetic_data_dir)
+    assert "rule 'strict'" in proc.stdout
+    n_frames = json.loads((out / "metrics.json").read_text())["frames"]
+    assert len(os.listdir(overlays)) == n_frames > 0
+    rows = (out / "tv_report.csv").read_text().splitlines()
+    assert rows[0].startswith("split,sequence,frame,tv,error_px") and len(rows) == n_frames + 1
+
+
+def test_bad_flags_fail_before_work_with_the_reason(synthetic_data_dir, tmp_path):
+    proc = _evaluate(["--oracle", f"--checkpoint={tmp_path}"], synthetic_data_dir, False)
+    assert proc.returncode != 0 and "exactly one of --checkpoint" in proc.stderr
+    proc = _evaluate([f"--checkpoint={tmp_path / 'nope'}"], synthetic_data_dir, False)
+    assert proc.returncode != 0 and "no such checkpoint" in proc.stderr
