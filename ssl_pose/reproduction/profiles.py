@@ -1,0 +1,136 @@
+"""Profiles of the paper-table runs: how big every run is, per dataset, in one small table.
+
+``paper``
+    The paper's settings (section "Training Details", REFERENCE.md sections 3 and 6): inputs
+    256 x 320 (EndoVis) and 288 x 384 (RMIT), 128 x 128 RMIT bounding-box crops (Table 2),
+    DAU-Net-64-3 or DAU-Net-32-3 as each table says, 50,000 iterations of batch 5, float32,
+    the methods' own checkpoint interval (200, VAT 250). Runs on the real data only.
+``quick`` (the default)
+    The synthetic stand-in at reduced scale, sized for a 2-core CPU: half the paper's input
+    side, DAU-Net-16-3 in place of DAU-Net-64-3 (DAU-Net-8-3 for DAU-Net-32-3), a few thousand
+    iterations, bfloat16 mixed precision. Its numbers show the pipeline works; they are not the
+    paper's experiment.
+``smoke``
+    Tiny settings (32 x 40 inputs, DAU-Net-4-3, 3 iterations) on the smoke stand-in, so that
+    every table's whole path (train -> evaluate -> render) runs in about a minute; tests.
+
+A table names its model by the paper's name ("DAU-Net-64-3"); ``DatasetProfile.base_features``
+maps that name to the width actually trained at this profile. Everything here is a train
+flag value: ``DatasetProfile.train_flags`` is what every run of the dataset passes to
+``python -m experiments.train`` before the run's own flags.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+from ssl_pose import config
+
+PAPER, QUICK, SMOKE = "paper", "quick", "smoke"
+PROFILES = (QUICK, SMOKE, PAPER)
+DEFAULT_PROFILE = QUICK
+MODELS = ("DAU-Net-64-3", "DAU-Net-32-3")
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetProfile:
+    """Run sizes of one dataset at one profile.
+
+    Attributes:
+      input_size: network input (height, width), pixels.
+      crop_size: side of the square RMIT bounding-box crops of Table 2, pixels (None: EndoVis).
+      base_features: paper model name -> base feature count trained at this profile.
+      depth: DAU-Net depth (resolution levels).
+      iterations, batch_size: optimizer steps and samples per step.
+      precision: Keras dtype policy ("float32", "mixed_bfloat16", "mixed_float16").
+      checkpoint_every: checkpoint interval; None leaves the train command's default.
+    """
+
+    input_size: tuple[int, int]
+    crop_size: int | None
+    base_features: dict[str, int]
+    depth: int
+    iterations: int
+    batch_size: int
+    precision: str
+    checkpoint_every: int | None = None
+
+    def model_name(self, model: str) -> str:
+        """The name of what ``model`` becomes at this profile, e.g. "DAU-Net-16-3"."""
+        return f"DAU-Net-{self.features(model)}-{self.depth}"
+
+    def features(self, model: str) -> int:
+        """Base features of the paper model ``model``; ValueError naming the known models."""
+        if model not in self.base_features:
+            raise ValueError(
+                f"unknown model {model!r}; expected one of {tuple(self.base_features)}")
+        return self.base_features[model]
+
+    def train_flags(self, model: str, crops: bool = False) -> dict[str, object]:
+        """Train-command flags of a run of ``model`` at this profile (``crops``: Table 2)."""
+        height, width = (self.crop_size, self.crop_size) if crops else self.input_size
+        flags = {"base_features": self.features(model), "depth": self.depth,
+                 "input_height": height, "input_width": width, "iterations": self.iterations,
+                 "batch_size": self.batch_size, "precision": self.precision}
+        if self.checkpoint_every is not None:
+            flags["checkpoint_every"] = self.checkpoint_every
+        return flags
+
+
+@dataclasses.dataclass(frozen=True)
+class Profile:
+    """A named set of run sizes.
+
+    Attributes:
+      name: "paper", "quick" or "smoke".
+      real_data: True when the runs need the real datasets (--data_root); False when they use
+        the synthetic stand-in of ``synthetic_profile``.
+      synthetic_profile: profile of the synthetic stand-in (ssl_pose.data.synthetic).
+      datasets: dataset name -> DatasetProfile.
+    """
+
+    name: str
+    real_data: bool
+    synthetic_profile: str | None
+    datasets: dict[str, DatasetProfile]
+
+    def dataset(self, name: str) -> DatasetProfile:
+        config.get_spec(name)
+        return self.datasets[name]
+
+
+_PAPER_FEATURES = {"DAU-Net-64-3": 64, "DAU-Net-32-3": 32}
+
+# The values the lead tunes live here, one row per dataset and profile.
+_TABLE = {
+    PAPER: {
+        config.ENDOVIS: DatasetProfile((256, 320), None, _PAPER_FEATURES, 3, 50_000, 5, "float32"),
+        config.RMIT: DatasetProfile((288, 384), 128, _PAPER_FEATURES, 3, 50_000, 5, "float32"),
+    },
+    QUICK: {
+        config.ENDOVIS: DatasetProfile((128, 160), None, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
+                                       3, 2500, 5, "mixed_bfloat16", 500),
+        config.RMIT: DatasetProfile((144, 192), 64, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
+                                    3, 2000, 5, "mixed_bfloat16", 500),
+    },
+    SMOKE: {
+        config.ENDOVIS: DatasetProfile((32, 40), None, {"DAU-Net-64-3": 4, "DAU-Net-32-3": 4},
+                                       3, 3, 5, "float32", 3),
+        config.RMIT: DatasetProfile((24, 32), 32, {"DAU-Net-64-3": 4, "DAU-Net-32-3": 4},
+                                    3, 3, 5, "float32", 3),
+    },
+}
+
+PROFILE_TABLE: dict[str, Profile] = {
+    PAPER: Profile(PAPER, True, None, _TABLE[PAPER]),
+    QUICK: Profile(QUICK, False, "quick", _TABLE[QUICK]),
+    SMOKE: Profile(SMOKE, False, "smoke", _TABLE[SMOKE]),
+}
+
+
+def get_profile(name: str) -> Profile:
+    """The Profile called ``name``; ValueError listing the profiles otherwise."""
+    try:
+        return PROFILE_TABLE[name]
+    except KeyError:
+        raise ValueError(f"unknown profile {name!r}; expected one of {PROFILES} "
+                         "(README.md, 'Paper tables')") from None

@@ -1,0 +1,437 @@
+"""Runs of the paper tables: a declarative spec, and a runner with a settings-hash cache.
+
+A :class:`RunSpec` says what one trained model of a table is, by what differs from the paper's
+defaults (dataset, method, paper model name, a few train flags). The :class:`Runner` turns it
+into exactly the commands a user would type, runs them as subprocesses with their output
+streamed through, and caches the result::
+
+    python -m experiments.pseudo_label --checkpoint=<teacher dir> --output=<dir>/pseudo_labels ...
+    python -m experiments.train --dataset=... --method=... --model_dir=<dir> ...
+    python -m experiments.evaluate --dataset=... --checkpoint=<dir> --output_dir=<dir>/eval-<rule>
+
+(the first only for pseudo-labelling, whose teacher is another run, trained first).
+
+Cache: a run lives in ``<results_dir>/runs/<key>/`` with ``key = <dataset>-<method>-<name>-
+<hash>``; the hash (12 hex digits of SHA-256) covers the run's resolved settings: every flag
+passed to the train command except its output folders, the profile, the data source (the
+synthetic stand-in's profile and generator version, or the real data folders), the package
+version, and, for pseudo-labelling, the teacher's hash and the pseudo-label flags. Source code
+is not hashed: after changing training code, pass ``--force``. Each step writes a marker
+(``train_done.json``, ``pseudo_labels_done.json``, ``eval-*/eval_done.json``) holding the
+settings it ran with, last; a step whose marker holds the same settings is reused by every
+table (the supervised EndoVis model serves Tables 5, 6, 9 and the pseudo labels), and a step
+without one is run again (training resumes from the folder's latest checkpoint). Changed
+settings give another hash and so another folder: a model is never reused after its settings
+change.
+"""
+from __future__ import annotations
+
+import dataclasses
+import glob
+import hashlib
+import json
+import os
+import re
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from typing import Any
+
+import ssl_pose
+from ssl_pose import config
+from ssl_pose.reproduction.profiles import Profile
+
+TRAIN_MODULE = "experiments.train"
+EVALUATE_MODULE = "experiments.evaluate"
+PSEUDO_LABEL_MODULE = "experiments.pseudo_label"
+TRAIN_MARKER = "train_done.json"
+PSEUDO_LABEL_MARKER = "pseudo_labels_done.json"
+EVAL_MARKER = "eval_done.json"
+METRICS_FILE = "metrics.json"
+PSEUDO_LABEL_DIR = "pseudo_labels"
+PSEUDO_LABEL_DIR_FLAG = "pseudo_label_dir"  # train flag naming the pseudo-label folder
+CROPS_FLAG = "rmit_crops"  # train / evaluate flag selecting Table 2's bounding-box crops
+HASH_LENGTH = 12
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+class CommandError(RuntimeError):
+    """A child command failed; the message names the command and its exit code."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One trained model of a paper table.
+
+    Attributes:
+      name: readable variant name, part of the cache key (e.g. "baseline", "vat-eps0.1").
+      dataset: "endovis" or "rmit".
+      method: "supervised", "mean_teacher", "vat" or "pseudo_label".
+      model: the paper's model name ("DAU-Net-64-3", "DAU-Net-32-3"); the profile maps it to
+        the width trained.
+      flags: train flags that differ from the train command's defaults, ``(name, value)``
+        pairs sorted by name.
+      crops: train and evaluate on RMIT bounding-box crops (Table 2).
+      teacher: pseudo-labelling only: the supervised run whose predictions become the labels.
+      pseudo_label_flags: extra flags of the pseudo-label command, ``(name, value)`` pairs.
+    """
+
+    name: str
+    dataset: str
+    method: str = "supervised"
+    model: str = "DAU-Net-64-3"
+    flags: tuple[tuple[str, Any], ...] = ()
+    crops: bool = False
+    teacher: "RunSpec | None" = None
+    pseudo_label_flags: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self):
+        config.get_spec(self.dataset)
+        if (self.method == "pseudo_label") != (self.teacher is not None):
+            raise ValueError(f"run {self.name!r}: a teacher run is given exactly when the method "
+                             f"is pseudo_label (method {self.method!r})")
+        if self.crops and self.dataset != config.RMIT:
+            raise ValueError(f"run {self.name!r}: bounding-box crops exist for RMIT only")
+
+
+def run(name: str, dataset: str, method: str = "supervised", model: str = "DAU-Net-64-3", *,
+        crops: bool = False, teacher: RunSpec | None = None, pseudo_label_flags=None,
+        **flags) -> RunSpec:
+    """A RunSpec in one line: ``run("dropout", "rmit", model="DAU-Net-32-3", dropout=0.3)``."""
+    return RunSpec(name, dataset, method, model, tuple(sorted(flags.items())), crops, teacher,
+                   tuple(sorted((pseudo_label_flags or {}).items())))
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalSpec:
+    """How a run is evaluated: the metric rule and any extra evaluate flags."""
+
+    rule: str = "paper"
+    flags: tuple[tuple[str, Any], ...] = ()
+
+    @property
+    def folder(self) -> str:
+        """Name of the run's sub-folder holding this evaluation, e.g. "eval-paper"."""
+        extra = "".join(f"-{_slug(k)}={_slug(_flag_value(v))}" for k, v in self.flags)
+        return f"eval-{self.rule}{extra}"
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the runs' data come from: the real folders, or the synthetic stand-in.
+
+    ``profile.real_data`` requires ``endovis_root`` / ``rmit_root`` for the datasets used
+    (checked by :meth:`check`); otherwise the stand-in of ``profile.synthetic_profile`` is used
+    and the folders must be None.
+    """
+
+    profile: Profile
+    endovis_root: str | None = None
+    endovis_labels: str | None = None
+    rmit_root: str | None = None
+
+    def root(self, dataset: str) -> str | None:
+        return self.endovis_root if dataset == config.ENDOVIS else self.rmit_root
+
+    @property
+    def synthetic(self) -> bool:
+        return not self.profile.real_data
+
+    def check(self, datasets) -> None:
+        """ValueError naming the missing flag when a real-data profile lacks a dataset's root."""
+        if self.synthetic:
+            return
+        for dataset in datasets:
+            if self.root(dataset) is None:
+                raise ValueError(
+                    f"profile {self.profile.name!r} runs on the real data, but no {dataset} "
+                    f"folder was given: pass --data_root (holding {dataset}/) or "
+                    f"--{dataset}_root (layouts: data/README.md)")
+
+    def flags(self, dataset: str) -> dict[str, Any]:
+        """Data flags of the train / evaluate / pseudo-label commands for ``dataset``."""
+        if self.synthetic:
+            return {"profile": self.profile.synthetic_profile}
+        flags = {"data_root": os.path.abspath(self.root(dataset))}
+        if dataset == config.ENDOVIS and self.endovis_labels:
+            flags["endovis_labels"] = os.path.abspath(self.endovis_labels)
+        return flags
+
+    def identity(self, dataset: str) -> dict[str, Any]:
+        """What of the data source enters the cache key."""
+        if self.synthetic:
+            from ssl_pose.data.synthetic import GENERATOR_VERSION
+
+            return {"synthetic_profile": self.profile.synthetic_profile,
+                    "generator_version": GENERATOR_VERSION}
+        return {"real": self.flags(dataset)}
+
+    def description(self, dataset: str) -> str:
+        """One line for table headers: says SYNTHETIC for the stand-in."""
+        if self.synthetic:
+            return (f"SYNTHETIC stand-in (profile {self.profile.synthetic_profile}), "
+                    "not the real data")
+        flags = self.flags(dataset)
+        return "real data at " + ", ".join(f"{k}={v}" for k, v in flags.items())
+
+
+@dataclasses.dataclass(frozen=True)
+class ResolvedRun:
+    """A RunSpec made concrete for one profile and data source.
+
+    Attributes:
+      spec: the RunSpec.
+      key: cache key, also the folder name under ``<results_dir>/runs``.
+      digest: the settings hash ending the key.
+      directory: the run folder (the train command's --model_dir).
+      settings: what the key hashes (JSON-serialisable).
+      train_flags: every train flag, in order (model_dir and pseudo_label_dir included).
+      teacher: the resolved teacher run (pseudo-labelling), else None.
+      pseudo_label_flags: every flag of the pseudo-label command (pseudo-labelling), else None.
+      model_name: what the paper model becomes at this profile (e.g. "DAU-Net-16-3").
+      input_size: network input (height, width) of the run.
+    """
+
+    spec: RunSpec
+    key: str
+    digest: str
+    directory: str
+    settings: dict
+    train_flags: dict
+    teacher: "ResolvedRun | None"
+    pseudo_label_flags: dict | None
+    model_name: str
+    input_size: tuple[int, int]
+
+
+def _flag_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (tuple, list)):
+        return ",".join(_flag_value(v) for v in value)
+    return str(value)
+
+
+def command_argv(module: str, flags: dict[str, Any], python: str = sys.executable) -> list[str]:
+    """``[python, -m, module, --name=value, ...]`` (booleans as true / false)."""
+    return [python, "-m", module] + [f"--{k}={_flag_value(v)}" for k, v in flags.items()]
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9.=_-]+", "_", str(text)).strip("_")
+
+
+def settings_hash(settings: dict) -> str:
+    """12 hex digits of the SHA-256 of ``settings`` as canonical JSON (sorted keys)."""
+    text = json.dumps(settings, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:HASH_LENGTH]
+
+
+def resolve(spec: RunSpec, data: DataConfig, results_dir: str) -> ResolvedRun:
+    """The concrete run of ``spec``: flags, settings, key and folder (nothing is run)."""
+    dataset_profile = data.profile.dataset(spec.dataset)
+    teacher = resolve(spec.teacher, data, results_dir) if spec.teacher is not None else None
+    flags: dict[str, Any] = {"dataset": spec.dataset, "method": spec.method}
+    flags.update(data.flags(spec.dataset))
+    flags.update(dataset_profile.train_flags(spec.model, crops=spec.crops))
+    if spec.crops:
+        flags[CROPS_FLAG] = True
+    flags.update(dict(spec.flags))
+    pl_flags = None
+    settings = {
+        "train_flags": {k: v for k, v in flags.items() if k not in ("data_root", "endovis_labels")},
+        "profile": data.profile.name,
+        "data": data.identity(spec.dataset),
+        "package_version": ssl_pose.__version__,
+    }
+    if teacher is not None:
+        pl_flags = {"dataset": spec.dataset, "checkpoint": teacher.directory}
+        pl_flags.update(data.flags(spec.dataset))
+        pl_flags.update(input_height=teacher.input_size[0], input_width=teacher.input_size[1])
+        pl_flags.update(dict(spec.pseudo_label_flags))
+        settings["teacher"] = teacher.digest
+        settings["pseudo_label_flags"] = dict(spec.pseudo_label_flags)
+    digest = settings_hash(settings)
+    runs_dir = os.path.join(os.path.abspath(results_dir), "runs")
+    same = sorted(glob.glob(os.path.join(glob.escape(runs_dir), f"*-{digest}")))
+    key = (os.path.basename(same[0]) if same
+           else f"{_slug(f'{spec.dataset}-{spec.method}-{spec.name}')}-{digest}")
+    directory = os.path.join(runs_dir, key)
+    if pl_flags is not None:
+        pl_flags["output"] = os.path.join(directory, PSEUDO_LABEL_DIR)
+        flags[PSEUDO_LABEL_DIR_FLAG] = pl_flags["output"]
+    flags["model_dir"] = directory
+    input_size = (int(flags["input_height"]), int(flags["input_width"]))
+    return ResolvedRun(spec, key, digest, directory, settings, flags, teacher, pl_flags,
+                       dataset_profile.model_name(spec.model), input_size)
+
+
+def git_commit() -> str:
+    """``git rev-parse HEAD`` of the repository (with "+dirty" for local changes), or
+    "unknown" when git or the repository is unavailable."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True,
+                              text=True, timeout=30)
+        if head.returncode != 0:
+            return "unknown"
+        status = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                                cwd=REPO_ROOT, capture_output=True, text=True, timeout=30)
+        dirty = status.returncode == 0 and status.stdout.strip()
+        return head.stdout.strip() + ("+dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def command_flags(module: str) -> set[str]:
+    """Flag names an absl command module defines, read from its source without running it.
+
+    Every call ``flags.DEFINE_<kind>("name", ...)`` (or ``DEFINE_<kind>`` imported bare) with a
+    literal name counts; flags defined in other modules the command imports do not (the
+    commands here define their own). CommandError when the module cannot be found.
+    """
+    import ast
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(module)
+    except (ImportError, ValueError):
+        found = None
+    if found is None or not found.origin or not os.path.isfile(found.origin):
+        raise CommandError(f"the command `python -m {module}` does not exist (no module "
+                           f"{module!r} is importable)")
+    with open(found.origin, encoding="utf-8") as f:
+        tree = ast.parse(f.read(), filename=found.origin)
+    names = set()
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Call) or not node.args:
+            continue
+        func = node.func
+        called = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+        first = node.args[0]
+        if called.startswith("DEFINE_") and isinstance(first, ast.Constant) \
+                and isinstance(first.value, str):
+            names.add(first.value)
+    return names
+
+
+def _read_json(path: str) -> dict | None:
+    try:
+        with open(path, encoding="utf-8") as f:
+            return json.load(f)
+    except (OSError, ValueError):
+        return None
+
+
+def _write_json(path: str, doc: dict) -> None:
+    tmp = path + ".tmp"
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(doc, f, indent=1, sort_keys=True, allow_nan=True)
+    os.replace(tmp, path)
+
+
+@dataclasses.dataclass
+class StepRecord:
+    """One step of a run as the table's JSON reports it."""
+
+    step: str
+    command: str
+    reused: bool
+    wall_time_s: float
+
+
+class Runner:
+    """Trains and evaluates RunSpecs through the commands, caching under ``results_dir``.
+
+    Args:
+      results_dir: the results folder; runs go to ``<results_dir>/runs/<key>/``.
+      data: the DataConfig.
+      force: train (and evaluate) every run again once in this Runner's life, even when a
+        finished one with the same settings exists.
+      python: interpreter of the child commands (default: this one).
+      env: environment of the child commands (default: this process's).
+    """
+
+    def __init__(self, results_dir: str, data: DataConfig, force: bool = False,
+                 python: str = sys.executable, env: dict | None = None):
+        self.results_dir = os.path.abspath(results_dir)
+        self.data = data
+        self.force = force
+        self.python = python
+        self.env = env
+        self._refreshed: set[str] = set()
+        self.steps: dict[str, list[StepRecord]] = {}
+
+    def resolve(self, spec: RunSpec) -> ResolvedRun:
+        return resolve(spec, self.data, self.results_dir)
+
+    def _step(self, run_key: str, name: str, marker: str, settings: dict, argv: list[str]) -> None:
+        done = _read_json(marker)
+        command = shlex.join(argv)
+        if done is not None and done.get("settings") == settings:
+            self.steps.setdefault(run_key, []).append(
+                StepRecord(name, command, True, float(done.get("wall_time_s", 0.0))))
+            print(f"[cache] {name} of {run_key}: reusing {os.path.dirname(marker)}", flush=True)
+            return
+        print(f"[run] {name} of {run_key}:\n  {command}", flush=True)
+        start = time.monotonic()
+        code = subprocess.call(argv, env=self.env, cwd=REPO_ROOT)
+        elapsed = time.monotonic() - start
+        if code != 0:
+            raise CommandError(f"{name} of run {run_key} failed with exit code {code} (its "
+                               f"output is above): {command}")
+        _write_json(marker, {"settings": settings, "command": command, "wall_time_s": elapsed,
+                             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        self.steps.setdefault(run_key, []).append(StepRecord(name, command, False, elapsed))
+
+    def _refresh(self, resolved: ResolvedRun) -> None:
+        """With ``force``, delete the run folder the first time this Runner meets the run."""
+        if self.force and resolved.key not in self._refreshed:
+            self._refreshed.add(resolved.key)
+            if os.path.isdir(resolved.directory):
+                shutil.rmtree(resolved.directory)
+
+    def train(self, spec: RunSpec) -> ResolvedRun:
+        """Make sure ``spec`` is trained (its teacher and pseudo labels first); returns it."""
+        resolved = self.resolve(spec)
+        self._refresh(resolved)
+        if resolved.teacher is not None:
+            self.train(spec.teacher)
+        os.makedirs(resolved.directory, exist_ok=True)
+        if resolved.pseudo_label_flags is not None:
+            self._step(resolved.key, "pseudo-labelling",
+                       os.path.join(resolved.directory, PSEUDO_LABEL_MARKER),
+                       {"run": resolved.settings, "teacher": resolved.teacher.digest},
+                       command_argv(PSEUDO_LABEL_MODULE, resolved.pseudo_label_flags,
+                                    self.python))
+        self._step(resolved.key, "training", os.path.join(resolved.directory, TRAIN_MARKER),
+                   resolved.settings, command_argv(TRAIN_MODULE, resolved.train_flags,
+                                                   self.python))
+        return resolved
+
+    def evaluate(self, spec: RunSpec, evaluation: EvalSpec = EvalSpec()) -> dict:
+        """Train ``spec`` if needed, evaluate it (cached), and return its metrics.json."""
+        resolved = self.train(spec)
+        out = os.path.join(resolved.directory, evaluation.folder)
+        flags = {"dataset": spec.dataset, "checkpoint": resolved.directory, "output_dir": out,
+                 "metric_rule": evaluation.rule, "input_height": resolved.input_size[0],
+                 "input_width": resolved.input_size[1]}
+        flags.update(self.data.flags(spec.dataset))
+        if spec.crops:
+            flags[CROPS_FLAG] = True
+        flags.update(dict(evaluation.flags))
+        os.makedirs(out, exist_ok=True)
+        trained = _read_json(os.path.join(resolved.directory, TRAIN_MARKER)) or {}
+        settings = {"run": resolved.settings, "trained": trained.get("finished"),
+                    "eval_flags": {k: v for k, v in flags.items()
+                                   if k not in ("checkpoint", "output_dir", "data_root",
+                                                "endovis_labels")}}
+        self._step(resolved.key, f"evaluation ({evaluation.folder})",
+                   os.path.join(out, EVAL_MARKER), settings,
+                   command_argv(EVALUATE_MODULE, flags, self.python))
+        metrics = _read_json(os.path.join(out, METRICS_FILE))
+        if metrics is None:
+            raise CommandError(f"the evaluate command finished but wrote no readable "
+                               f"{os.path.join(out, METRICS_FILE)}")
+        return metrics

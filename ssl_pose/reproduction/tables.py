@@ -1,0 +1,478 @@
+"""The paper's Tables 2-12, each defined declaratively: its runs, evaluations and layout.
+
+A table is a grid of :class:`Axis` rows x columns. Each cell takes its coordinates from its
+row and its column: the run (a ``RunSpec``), the test-sequence group ("seen" = EndoVis test
+sequences 1-4, "unseen" = 5-6, "all"), the joint, the metrics, and where the paper's number
+sits in ``paper_numbers``. Every run is evaluated with the table's metric rules (one panel per
+rule); Tables 4 and 7 read the test-set map MSE (metrics.json "map_mse"). Adding a variant to
+a sweep table is one line (a row with its run).
+
+Interpretations of the paper (its text is the source; where it is silent, the choice is named):
+
+- Table 2: eight cumulative variants on RMIT bounding-box crops (128 x 128 at the paper
+  profile), DAU-Net-32-3, 3 points (tips and shaft), MAE over the detected joints. "U-Net +
+  augmentation" is the geometric policy without attention, with ReLU, no dropout and no label
+  noise; "+ dropout" is 30% (the paper's RMIT rate) and replaces L2; the L2 weight is not in
+  the paper (``T2_L2``); activations are ReLU until the "lrelu" / "rlrelu" rows.
+- Table 4: the paper's cumulative story. "30% dropout" is the RMIT setup (heavy augmentation,
+  30% dropout); "Dilated Conv" adds dilation 2 to it; "10% dropout" reverts the dilation (it
+  "does not improve"), lowers dropout to 10% and removes the colour augmentations (geometric
+  policy); "Random Swap" adds random swapping (the EndoVis policy: this is the supervised
+  EndoVis baseline of Tables 5, 6, 9); "Elastic Disp." replaces random swapping by elastic
+  displacement.
+- Table 8 uses VAT eps = 0.1 and mean teacher xi = 0.1, the settings the paper picked from
+  Table 7 by test-set loss; we do not re-select them from our Table 7.
+- Table 10: DAU-Net-32-3 trained end to end on full RMIT frames (all 4 points: the train
+  command has no point subset), evaluated on the 3 points (tip1, tip2, shaft) at T = 15 px;
+  its "Avr" is the mean over those three.
+- "Avr" is always the mean of the table's per-joint values (as the paper's tables and
+  ``ssl_pose.metrics.summarize``).
+
+Checkpoints: every table reports each run's final checkpoint. The paper chose the checkpoints of
+Tables 4 and 7 by test-set loss (REFERENCE.md section 6); those tables say so.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+from ssl_pose import config
+from ssl_pose.reproduction import paper_numbers as pn
+from ssl_pose.reproduction.render import Column, Panel, TableResult
+from ssl_pose.reproduction.runs import (
+    CROPS_FLAG, EVALUATE_MODULE, PSEUDO_LABEL_MODULE, TRAIN_MODULE, EvalSpec, Runner, RunSpec,
+    command_flags, git_commit, run)
+
+ENDOVIS, RMIT = config.ENDOVIS, config.RMIT
+D64, D32 = "DAU-Net-64-3", "DAU-Net-32-3"
+MEAN = "Avr"  # a joint coordinate meaning "the mean over the table's joints"
+PERCENT_METRICS = ("precision", "recall", "f1")
+PRF1 = ("precision", "recall", "f1", "rmse")
+PR_RMSE = ("precision", "recall", "rmse")
+F1_RMSE = ("f1", "rmse")
+RULE_TITLES = {
+    "paper": "metric rule: paper (REFERENCE.md section 8)",
+    "original": "metric rule: original (the original code's evaluate.py)",
+}
+FINAL_CHECKPOINT = "Checkpoint: the final one of each run (not selected by test-set loss)."
+TEST_LOSS_NOTE = ("The paper chose this table's checkpoints by test-set loss; ours are the final "
+                  "checkpoints (REFERENCE.md section 6).")
+ORIGINAL_RULE_NOTE = ("The paper's metric rule does not reproduce the numbers the original code "
+                      "computed (REFERENCE.md section 8); both are shown.")
+
+
+@dataclasses.dataclass(frozen=True)
+class Axis:
+    """A row or a column of a table; the coordinates it gives its cells (None: the other
+    axis gives them).
+
+    Attributes:
+      title: the label printed.
+      run: the RunSpec of the cells.
+      group: test-sequence group of metrics.json ("seen", "unseen", "all").
+      joint: joint name of metrics.json (``config`` spelling), or MEAN.
+      metrics: metric names of each cell ("precision", "recall", "f1", "rmse", "mae",
+        "map_mse").
+      paper_row: the paper table's row name (rows; default: title).
+      paper_column: the paper table's column key prefix (columns; the metric completes it).
+      published_only: a column of published numbers only (Du et al.).
+    """
+
+    title: str
+    run: RunSpec | None = None
+    group: str | None = None
+    joint: str | None = None
+    metrics: tuple[str, ...] | None = None
+    paper_row: str | None = None
+    paper_column: tuple[str, ...] = ()
+    published_only: bool = False
+
+
+@dataclasses.dataclass(frozen=True)
+class TableDef:
+    """A paper table: rows x columns of Axes, evaluated with each of ``rules`` (one panel
+    each).
+
+    ``eval_flags``: extra evaluate flags of every evaluation; ``optional_eval_flags``: flags
+    used only when the evaluate command defines them, with ``optional_note`` printed when it
+    does not. ``notes``: printed under the table.
+    """
+
+    number: int
+    title: str
+    row_header: str
+    rows: tuple[Axis, ...]
+    columns: tuple[Axis, ...]
+    rules: tuple[str, ...] = ("paper",)
+    eval_flags: tuple[tuple[str, object], ...] = ()
+    optional_eval_flags: tuple[tuple[str, object], ...] = ()
+    optional_notes: tuple[str, str] = ("", "")
+    notes: tuple[str, ...] = ()
+
+    @property
+    def paper(self) -> pn.PaperTable:
+        return pn.paper_table(self.number)
+
+    def runs(self) -> list[RunSpec]:
+        """The table's runs, each once, in order of appearance."""
+        out = []
+        for axis in self.rows + self.columns:
+            if axis.run is not None and axis.run not in out:
+                out.append(axis.run)
+        return out
+
+    def subset(self, rows=None, columns=None) -> "TableDef":
+        """The table restricted to the rows / columns titled in ``rows`` / ``columns`` (None:
+        all), in the table's order; ValueError naming unknown titles."""
+        def pick(axes, titles):
+            if titles is None:
+                return axes
+            unknown = set(titles) - {a.title for a in axes}
+            if unknown:
+                raise ValueError(f"Table {self.number} has no row / column {sorted(unknown)}; "
+                                 f"expected some of {[a.title for a in axes]}")
+            return tuple(a for a in axes if a.title in titles)
+
+        return dataclasses.replace(self, rows=pick(self.rows, rows),
+                                   columns=pick(self.columns, columns))
+
+    def joints(self) -> list[str]:
+        return [a.joint for a in self.rows + self.columns if a.joint not in (None, MEAN)]
+
+
+def _joint_rows(dataset: str, names: tuple[str, ...] | None = None) -> tuple[Axis, ...]:
+    """One row per joint (the paper's spelling) and the "Avr" row."""
+    spec = config.get_spec(dataset)
+    printed = {"LeftClasper": "Left Clasper", "RightClasper": "Right Clasper"}
+    joints = names or spec.joint_names
+    return tuple(Axis(printed.get(j, j), joint=j) for j in joints) + (Axis("Avr", joint=MEAN),)
+
+
+# --- runs ---------------------------------------------------------------------------------
+# The supervised EndoVis baseline (the paper's final EndoVis setup): Tables 4-6, 9, teacher of
+# pseudo-labelling.
+ENDOVIS_SUPERVISED = run("baseline", ENDOVIS)
+PSEUDO_LABELLING = run("tv-confident", ENDOVIS, "pseudo_label", teacher=ENDOVIS_SUPERVISED)
+VAT_EPS = {1.0: run("eps1", ENDOVIS, "vat", vat_epsilon=1.0),
+           0.1: run("eps0.1", ENDOVIS, "vat", vat_epsilon=0.1),
+           10.0: run("eps10", ENDOVIS, "vat", vat_epsilon=10.0)}
+MEAN_TEACHER_XI = {1.0: run("xi1", ENDOVIS, "mean_teacher", consistency=1.0),
+                   0.1: run("xi0.1", ENDOVIS, "mean_teacher", consistency=0.1)}
+RMIT_64 = run("dau-net-64-3", RMIT, model=D64)
+RMIT_32 = run("dau-net-32-3", RMIT, model=D32)
+
+T2_L2 = 1e-4  # the paper does not give its L2 weight
+_T2 = dict(dataset=RMIT, model=D32, crops=True)
+T2_VARIANTS = (  # (the paper's row name, its run); each line lists every setting it changes
+    ("U-Net + augmentation", run("unet-aug", **_T2, augment="geometric", attention=False,
+                                 activation="relu", dropout=0.0, label_noise=0.0)),
+    ("U-Net + augmentation + attention", run(
+        "attention", **_T2, augment="geometric", attention=True, activation="relu",
+        dropout=0.0, label_noise=0.0)),
+    ("U-Net + heavy augmentation + attention", run(
+        "heavy-aug", **_T2, augment="rmit_heavy", attention=True, activation="relu",
+        dropout=0.0, label_noise=0.0)),
+    ("U-Net + heavy augmentation + attention + L2 regularization", run(
+        "l2", **_T2, augment="rmit_heavy", attention=True, activation="relu", dropout=0.0,
+        label_noise=0.0, l2=T2_L2)),
+    ("U-Net + heavy augmentation + attention + dropout", run(
+        "dropout", **_T2, augment="rmit_heavy", attention=True, activation="relu", dropout=0.3,
+        label_noise=0.0)),
+    ("U-Net + heavy augmentation + attention + dropout + noisy labels", run(
+        "noisy-labels", **_T2, augment="rmit_heavy", attention=True, activation="relu",
+        dropout=0.3, label_noise=0.01)),
+    ("U-Net + heavy augmentation + attention + dropout + noisy labels + lrelu", run(
+        "lrelu", **_T2, augment="rmit_heavy", attention=True, activation="lrelu", dropout=0.3,
+        label_noise=0.01)),
+    ("U-Net + heavy augmentation + attention + dropout + noisy labels + rlrelu", run(
+        "rlrelu", **_T2, augment="rmit_heavy", attention=True, activation="rlrelu",
+        dropout=0.3, label_noise=0.01)),
+)
+T4_VARIANTS = (
+    ("30% dropout", run("dropout30", ENDOVIS, dropout=0.3, augment="rmit_heavy")),
+    ("Dilated Conv", run("dilated", ENDOVIS, dropout=0.3, augment="rmit_heavy", dilation=2)),
+    ("10% dropout", run("dropout10", ENDOVIS, dropout=0.1, augment="geometric")),
+    ("Random Swap", ENDOVIS_SUPERVISED),
+    ("Elastic Disp.", run("elastic", ENDOVIS, augment="endovis_elastic")),
+)
+T7_VARIANTS = (
+    ("VAT (ε = 1)", VAT_EPS[1.0]),
+    ("VAT (ε = 0.1)", VAT_EPS[0.1]),
+    ("VAT (ε = 10)", VAT_EPS[10.0]),
+    ("Pseudo-labeling", PSEUDO_LABELLING),
+    ("Mean teacher (ξ = 1)", MEAN_TEACHER_XI[1.0]),
+    ("Mean teacher (ξ = 0.1)", MEAN_TEACHER_XI[0.1]),
+)
+_GROUP_TITLES = {"seen": "Seq 1-4 (seen)", "unseen": "Seq 5-6 (unseen)", "all": "All"}
+
+
+def _metric_columns(run_spec, groups, metrics=PRF1) -> tuple[Axis, ...]:
+    """One column per (group, metric): Tables 5, 6, 11, 12."""
+    names = {"precision": "Precision", "recall": "Recall", "f1": "F1-score",
+             "rmse": "Pixel error (RMSE)"}
+    return tuple(Axis(f"{_GROUP_TITLES[g]} {names[m]}", run=run_spec, group=g, metrics=(m,),
+                      paper_column=(g,)) for g in groups for m in metrics)
+
+
+def _mse_table(number, title, variants, notes) -> TableDef:
+    rows = tuple(Axis(name, run=spec) for name, spec in variants)
+    return TableDef(number, title, "Experiment", rows,
+                    (Axis("Avr. loss (test-set MSE)", metrics=("map_mse",)),),
+                    notes=(TEST_LOSS_NOTE,) + notes)
+
+
+_TABLE5_TV_FLAG = (("tv_boost", False),)
+
+TABLES: dict[int, TableDef] = {t.number: t for t in (
+    TableDef(
+        2, "RMIT bounding-box crops, DAU-Net-32-3, 3 points: pixel error (MAE)", "Variant",
+        tuple(Axis(name, run=spec) for name, spec in T2_VARIANTS),
+        tuple(Axis(title, group="all", joint=joint, metrics=("mae",), paper_column=(title,))
+              for title, joint in (("Shaft", "Shaft"), ("Tip 1", "Tip1"), ("Tip 2", "Tip2"),
+                                   ("Avr", MEAN))),
+        notes=("Mean absolute error in original-frame pixels over the detected joints of the "
+               "crops (the ground-truth box excludes false detections).",
+               f"The L2 weight is not in the paper; {T2_L2:g} is used.")),
+    TableDef(
+        3, "RMIT end to end, DAU-Net-64-3 vs Du et al., T = 15 px", "Joint",
+        _joint_rows(RMIT),
+        (Axis(D64, run=RMIT_64, group="all", metrics=PR_RMSE, paper_column=(D64,)),
+         Axis(pn.DU, metrics=PR_RMSE, paper_column=(pn.DU,), published_only=True)),
+        notes=("Pixel error is the RMSE of the detected joints, original-frame pixels.",)),
+    _mse_table(4, "EndoVis, DAU-Net-64-3: test-set MSE of the regularisation and augmentation "
+               "variants", T4_VARIANTS,
+               ("Cumulative: see ssl_pose/reproduction/tables.py for each row's settings; "
+                "'Random Swap' is the supervised baseline of Tables 5, 6 and 9.",)),
+    TableDef(
+        5, "EndoVis supervised baseline, seen and unseen instruments", "Keypoint",
+        _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("seen", "unseen")),
+        rules=("paper", "original"), optional_eval_flags=_TABLE5_TV_FLAG,
+        optional_notes=(
+            "Post-processing without the TV-gated high-boost of the connection maps.",
+            "The evaluate command has no switch to turn the TV-gated high-boost off, so this "
+            "table uses the post-processing of Table 6."),
+        notes=(ORIGINAL_RULE_NOTE,)),
+    TableDef(
+        6, "EndoVis supervised baseline, unseen instruments, TV-gated post-processing",
+        "Keypoint", _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("unseen",)),
+        rules=("paper", "original"),
+        notes=("Connection maps are high-boosted when the frame's TV is in the uncertain band "
+               "(700, 1000), scaled to the input size.", ORIGINAL_RULE_NOTE)),
+    _mse_table(7, "EndoVis semi-supervised methods: test-set MSE", T7_VARIANTS,
+               ("The paper: 'Test set loss is used to only find the better performing "
+                "hyperparameters but not to compare algorithms.'",)),
+    TableDef(
+        8, "EndoVis semi-supervised methods: F1 / RMSE, seen and unseen", "Keypoint",
+        _joint_rows(ENDOVIS),
+        tuple(Axis(f"{_GROUP_TITLES[g]} {name}", run=spec, group=g, metrics=F1_RMSE,
+                   paper_column=(g, name))
+              for g in ("seen", "unseen")
+              for name, spec in (("VAT", VAT_EPS[0.1]), ("Pseudo-labeling", PSEUDO_LABELLING),
+                                 ("Mean Teacher", MEAN_TEACHER_XI[0.1]))),
+        rules=("paper", "original"),
+        notes=("VAT eps = 0.1 and mean teacher xi = 0.1: the paper's choices from Table 7 "
+               "(made by test-set loss), not re-selected from ours.", ORIGINAL_RULE_NOTE)),
+    TableDef(
+        9, "EndoVis all sequences: supervised, pseudo-labelling, Du et al.", "Keypoint",
+        _joint_rows(ENDOVIS),
+        (Axis("Supervised", run=ENDOVIS_SUPERVISED, group="all", metrics=F1_RMSE,
+              paper_column=("Supervised",)),
+         Axis("Pseudo-labeling", run=PSEUDO_LABELLING, group="all", metrics=F1_RMSE,
+              paper_column=("Pseudo-labeling",)),
+         Axis(pn.DU, metrics=F1_RMSE, paper_column=(pn.DU,), published_only=True)),
+        rules=("paper", "original"), notes=(ORIGINAL_RULE_NOTE,)),
+    TableDef(
+        10, "RMIT, 3 points, DAU-Net-32-3 vs Du et al., T = 15 px", "Joint",
+        _joint_rows(RMIT, ("Tip1", "Tip2", "Shaft")),
+        (Axis(D32, run=RMIT_32, group="all", metrics=PR_RMSE, paper_column=(D32,)),
+         Axis(pn.DU, metrics=PR_RMSE, paper_column=(pn.DU,), published_only=True)),
+        notes=("Trained end to end on full frames with all 4 points (the train command has "
+               "no point subset); evaluated on tip1, tip2 and shaft.",)),
+    TableDef(
+        11, "EndoVis pseudo-labelling, seen instruments", "Keypoint", _joint_rows(ENDOVIS),
+        _metric_columns(PSEUDO_LABELLING, ("seen",)), rules=("paper", "original"),
+        notes=(ORIGINAL_RULE_NOTE,)),
+    TableDef(
+        12, "EndoVis pseudo-labelling, unseen instruments", "Keypoint", _joint_rows(ENDOVIS),
+        _metric_columns(PSEUDO_LABELLING, ("unseen",)), rules=("paper", "original"),
+        notes=(ORIGINAL_RULE_NOTE,)),
+)}
+TABLE_NUMBERS = tuple(range(1, 13))
+
+
+def get_table(number: int) -> TableDef:
+    """The definition of Table ``number`` (2..12); ValueError otherwise (Table 1 counts
+    frames and is made by ``experiments.table1``)."""
+    if number not in TABLES:
+        raise ValueError(f"no table definition {number}; expected 2..12 (Table 1: "
+                         "python -m experiments.table1)")
+    return TABLES[number]
+
+
+class TableUnavailable(RuntimeError):
+    """The commands lack a flag the table needs; the message names the flags."""
+
+
+def _cell_coordinates(row: Axis, column: Axis) -> tuple:
+    run_spec = row.run or column.run
+    group = column.group or row.group
+    joint = row.joint or column.joint
+    metrics = column.metrics or row.metrics
+    return run_spec, group, joint, metrics
+
+
+def metric_value(metrics_json: dict, group: str | None, joint: str | None, metric: str,
+                 joints: list[str]) -> float:
+    """One number of metrics.json in the paper's units (percent for precision / recall / F1).
+
+    ``joint == MEAN`` averages ``joints`` (NaN if any is NaN); "map_mse" ignores group and
+    joint. KeyError naming what is missing when metrics.json lacks the entry.
+    """
+    if metric == "map_mse":
+        return float(metrics_json["map_mse"])
+    if joint == MEAN:
+        values = [metric_value(metrics_json, group, j, metric, joints) for j in joints]
+        return float(sum(values) / len(values)) if values else math.nan
+    groups = metrics_json.get("groups", {})
+    if group not in groups or joint not in groups[group]:
+        raise KeyError(f"metrics.json has no entry for group {group!r}, joint {joint!r} "
+                       f"(groups: {sorted(groups)})")
+    value = groups[group][joint][metric]
+    value = math.nan if value is None else float(value)
+    return 100.0 * value if metric in PERCENT_METRICS else value
+
+
+class TableBuilder:
+    """Computes TableResults of TableDefs with one Runner (runs are shared through its cache).
+
+    ``command_flags`` (module -> set of flag names) is read from the commands once, on first
+    use; tests may pass it.
+    """
+
+    def __init__(self, runner: Runner, command_flags_by_module: dict | None = None):
+        self.runner = runner
+        self._flags = dict(command_flags_by_module or {})
+
+    def flags_of(self, module: str) -> set[str]:
+        if module not in self._flags:
+            self._flags[module] = command_flags(module)
+        return self._flags[module]
+
+    def _eval_flags(self, table: TableDef) -> tuple[tuple, list[str]]:
+        flags, notes = list(table.eval_flags), []
+        supported = self.flags_of(EVALUATE_MODULE)
+        if table.optional_eval_flags:
+            usable = all(name in supported for name, _ in table.optional_eval_flags)
+            if usable:
+                flags += list(table.optional_eval_flags)
+            notes.append(table.optional_notes[0 if usable else 1])
+        return tuple(flags), [n for n in notes if n]
+
+    def check(self, table: TableDef) -> None:
+        """TableUnavailable naming every flag the table's commands would need but lack."""
+        needed = {TRAIN_MODULE: set(), EVALUATE_MODULE: {"metric_rule", "output_dir"},
+                  PSEUDO_LABEL_MODULE: set()}
+        for spec in table.runs():
+            resolved = self.runner.resolve(spec)
+            chain = [resolved] + ([resolved.teacher] if resolved.teacher else [])
+            for r in chain:
+                needed[TRAIN_MODULE] |= set(r.train_flags)
+                if r.pseudo_label_flags:
+                    needed[PSEUDO_LABEL_MODULE] |= set(r.pseudo_label_flags)
+            if spec.crops:
+                needed[EVALUATE_MODULE].add(CROPS_FLAG)
+        needed[EVALUATE_MODULE] |= {name for name, _ in table.eval_flags}
+        missing = []
+        for module, names in needed.items():
+            if names:
+                lacking = sorted(names - self.flags_of(module))
+                if lacking:
+                    missing.append(f"`python -m {module}` lacks "
+                                   + ", ".join(f"--{n}" for n in lacking))
+        if missing:
+            raise TableUnavailable(f"Table {table.number} cannot be made: "
+                                   + "; ".join(missing))
+
+    def build(self, table: TableDef) -> TableResult:
+        """Trains / evaluates what the table needs (cached) and lays out its panels."""
+        self.runner.data.check({s.dataset for s in table.runs()})
+        self.check(table)
+        eval_flags, extra_notes = self._eval_flags(table)
+        paper = table.paper
+        joints = table.joints()
+        metrics_by_run: dict[tuple, dict] = {}
+        panels = []
+        for rule in table.rules:
+            evaluation = EvalSpec(rule, eval_flags)
+            ours, published = {}, {}
+            columns = []
+            for j, col in enumerate(table.columns):
+                columns.append(Column(col.title, col.metrics or table.rows[0].metrics,
+                                      col.published_only))
+                for i, row in enumerate(table.rows):
+                    run_spec, group, joint, metrics = _cell_coordinates(row, col)
+                    paper_row = row.paper_row or row.title
+                    published[(i, j)] = tuple(
+                        paper.value(paper_row, col.paper_column + row.paper_column + (m,))
+                        for m in metrics)
+                    if col.published_only:
+                        continue
+                    key = (run_spec, evaluation)
+                    if key not in metrics_by_run:
+                        metrics_by_run[key] = self.runner.evaluate(run_spec, evaluation)
+                    ours[(i, j)] = tuple(metric_value(metrics_by_run[key], group, joint, m,
+                                                      joints) for m in metrics)
+            title = RULE_TITLES[rule] if len(table.rules) > 1 else ""
+            panels.append(Panel(title, table.row_header, tuple(r.title for r in table.rows),
+                                tuple(columns), ours, published))
+        return TableResult(table.number, table.title, self._header(table),
+                           panels, list(table.notes) + extra_notes,
+                           self._run_records(table, metrics_by_run))
+
+    def _header(self, table: TableDef) -> list[str]:
+        data = self.runner.data
+        profile = data.profile
+        lines = []
+        datasets = sorted({s.dataset for s in table.runs()})
+        for dataset in datasets:
+            dp = profile.dataset(dataset)
+            models = sorted({s.model for s in table.runs() if s.dataset == dataset})
+            sizes = ", ".join(f"{m} trained as {dp.model_name(m)}" for m in models)
+            crops = any(s.crops for s in table.runs() if s.dataset == dataset)
+            size = (f"{dp.crop_size}x{dp.crop_size} crops" if crops
+                    else f"{dp.input_size[0]}x{dp.input_size[1]} inputs")
+            lines.append(f"Profile {profile.name}, {dataset}: {sizes}; {size}; "
+                         f"{dp.iterations} iterations of batch {dp.batch_size}; {dp.precision}.")
+            lines.append(f"Data ({dataset}): {data.description(dataset)}.")
+        if data.synthetic:
+            lines.append("SYNTHETIC data: our numbers are not comparable with the paper's.")
+        lines.append(FINAL_CHECKPOINT)
+        lines.append(f"Code: commit {git_commit()}.")
+        return lines
+
+    def _steps(self, key: str) -> list[dict]:
+        """The latest record of each step of run ``key`` (a run reused by several tables
+        records a cache hit per table)."""
+        latest = {s.step: s for s in self.runner.steps.get(key, [])}
+        return [dataclasses.asdict(s) for s in latest.values()]
+
+    def _run_records(self, table: TableDef, metrics_by_run: dict) -> list[dict]:
+        commit = git_commit()
+        records = []
+        for spec in table.runs():
+            resolved = self.runner.resolve(spec)
+            evaluations = {e.folder: m for (s, e), m in metrics_by_run.items() if s == spec}
+            steps = self._steps(resolved.key)
+            teacher_steps = self._steps(resolved.teacher.key) if resolved.teacher else []
+            records.append({
+                "key": resolved.key, "directory": resolved.directory,
+                "name": spec.name, "dataset": spec.dataset, "method": spec.method,
+                "model": spec.model, "trained_as": resolved.model_name,
+                "flags": dict(spec.flags), "crops": spec.crops,
+                "teacher": resolved.teacher.key if resolved.teacher else None,
+                "settings": resolved.settings, "train_flags": resolved.train_flags,
+                "git_commit": commit, "steps": steps, "teacher_steps": teacher_steps,
+                "wall_time_s": sum(s["wall_time_s"] for s in steps),
+                "metrics": evaluations,
+            })
+        return records
