@@ -40,8 +40,8 @@ from ssl_pose import config
 from ssl_pose.reproduction import paper_numbers as pn
 from ssl_pose.reproduction.render import Column, Panel, TableResult
 from ssl_pose.reproduction.runs import (
-    CROPS_FLAG, EVALUATE_MODULE, PSEUDO_LABEL_MODULE, TRAIN_MODULE, EvalSpec, Runner, RunSpec,
-    command_flags, git_commit, run)
+    CROPS_FLAG, EVALUATE_MODULE, PSEUDO_LABEL_MODULE, TRAIN_MODULE, CommandError, EvalSpec,
+    Runner, RunSpec, command_flags, git_commit, run)
 
 ENDOVIS, RMIT = config.ENDOVIS, config.RMIT
 D64, D32 = "DAU-Net-64-3", "DAU-Net-32-3"
@@ -310,7 +310,8 @@ def get_table(number: int) -> TableDef:
 
 
 class TableUnavailable(RuntimeError):
-    """The commands lack a flag the table needs; the message names the flags."""
+    """A command the table needs, or one of its flags, does not exist; the message names
+    them."""
 
 
 def _cell_coordinates(row: Axis, column: Axis) -> tuple:
@@ -354,8 +355,12 @@ class TableBuilder:
         self._flags = dict(command_flags_by_module or {})
 
     def flags_of(self, module: str) -> set[str]:
+        """Flags ``module`` defines; TableUnavailable when the command does not exist."""
         if module not in self._flags:
-            self._flags[module] = command_flags(module)
+            try:
+                self._flags[module] = command_flags(module)
+            except CommandError as e:
+                raise TableUnavailable(str(e)) from None
         return self._flags[module]
 
     def _eval_flags(self, table: TableDef) -> tuple[tuple, list[str]]:

@@ -1,0 +1,429 @@
+"""Paper tables: published numbers, cache keys, the cached runner, renderers, and every table's
+smoke path end to end (train -> evaluate -> render) through the real commands.
+
+The end-to-end tests share one results folder for the session, so a run serves every table
+that needs it (as with ``--table=all``). By default the sweep tables (4, 7, 8) are checked on
+the rows / columns whose runs other tables train anyway; ``SSL_POSE_FULL_TABLE_TESTS=1`` runs
+them whole. Tables whose commands or flags do not exist yet skip with the missing names.
+"""
+import csv
+import io
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from ssl_pose.reproduction import paper_numbers as pn
+from ssl_pose.reproduction import profiles, render, runs, tables
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+# --- published numbers ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("number, row, column, expected", [
+    (1, "Seq 1", ("endovis", "train", "labelled"), 210),
+    (1, "Seq 3", ("rmit", "test", "total"), 276),
+    (1, "Seq 4", ("rmit", "train", "labelled"), None),
+    (1, "Total", ("endovis", "test", "total"), 4495),
+    (2, "U-Net + augmentation", ("Shaft", "mae"), 5.9),
+    (2, "U-Net + heavy augmentation + attention + dropout + noisy labels + rlrelu",
+     ("Avr", "mae"), 3.93),
+    (2, "U-Net + heavy augmentation + attention + L2 regularization", ("Tip 2", "mae"), 4.98),
+    (3, "Tip1", ("DAU-Net-64-3", "precision"), 96),
+    (3, "End", (pn.DU, "rmse"), 4.68),
+    (3, "Avr", (pn.DU, "recall"), 94.3),
+    (4, "Random Swap", ("map_mse",), 0.002288),
+    (4, "Dilated Conv", ("map_mse",), 0.003029),
+    (5, "Left Clasper", ("unseen", "recall"), 83.5),
+    (5, "Avr", ("seen", "rmse"), 4.06),
+    (5, "Right Clasper", ("unseen", "f1"), 74.7),
+    (6, "Right Clasper", ("unseen", "f1"), 74.7),
+    (6, "End", ("unseen", "rmse"), 7.70),
+    (7, "VAT (ε = 0.1)", ("map_mse",), 0.002295),
+    (7, "Mean teacher (ξ = 1)", ("map_mse",), 0.002428),
+    (8, "Head", ("unseen", "Pseudo-labeling", "f1"), 81.3),
+    (8, "Head", ("unseen", "Pseudo-labeling", "rmse"), 4.89),
+    (8, "Shaft", ("unseen", "Mean Teacher", "rmse"), 9.48),
+    (8, "Avr", ("seen", "VAT", "f1"), 98.8),
+    (9, "Shaft", (pn.DU, "rmse"), 8.63),
+    (9, "Avr", ("Supervised", "f1"), 82.0),
+    (9, "Right Clasper", ("Pseudo-labeling", "rmse"), 5.39),
+    (10, "Avr", (pn.DU, "precision"), 96.9),
+    (10, "Shaft", ("DAU-Net-32-3", "rmse"), 3.83),
+    (11, "End", ("seen", "recall"), 99.7),
+    (11, "Left Clasper", ("seen", "precision"), 92.5),
+    (12, "Left Clasper", ("unseen", "recall"), 99.6),
+    (12, "Avr", ("unseen", "f1"), 79.5),
+])
+def test_paper_numbers_equal_the_tex(number, row, column, expected):
+    assert pn.paper_table(number).value(row, column) == expected
+
+
+def test_paper_table_shapes_and_errors():
+    assert [len(pn.paper_table(n).rows) for n in range(1, 13)] == [7, 8, 5, 5, 6, 6, 6, 6, 6,
+                                                                   4, 6, 6]
+    assert len(pn.TABLE8.columns) == 12
+    with pytest.raises(KeyError, match="no row 'Wrist'"):
+        pn.TABLE5.value("Wrist", ("seen", "f1"))
+    with pytest.raises(ValueError, match="no Table 13"):
+        pn.paper_table(13)
+    with pytest.raises(ValueError, match="3 numbers for 2 columns"):
+        pn.PaperTable(99, "x", (("a",), ("b",)), {"r": (1, 2, 3)})
+
+
+def test_table1_numbers_agree_with_experiments_table1():
+    from experiments import table1
+
+    for (dataset, split), seqs in table1.PAPER_TABLE1.items():
+        for seq, (labelled, total) in seqs.items():
+            assert pn.TABLE1.value(f"Seq {seq}", (dataset, split, "labelled")) == labelled
+            assert pn.TABLE1.value(f"Seq {seq}", (dataset, split, "total")) == total
+
+
+def test_every_layout_cell_has_a_published_number():
+    for table in tables.TABLES.values():
+        for row in table.rows:
+            for col in table.columns:
+                for metric in col.metrics or row.metrics:
+                    key = col.paper_column + row.paper_column + (metric,)
+                    assert table.paper.value(row.paper_row or row.title, key) is not None
+
+
+def test_sweep_tables_keep_the_papers_row_order():
+    for number in (2, 4, 7):
+        assert [r.title for r in tables.get_table(number).rows] == list(
+            pn.paper_table(number).rows)
+
+
+# --- profiles and cache keys -----------------------------------------------------------------
+
+def test_profiles_sizes():
+    paper = profiles.get_profile("paper")
+    assert paper.real_data and paper.dataset("endovis").input_size == (256, 320)
+    assert paper.dataset("rmit").train_flags("DAU-Net-32-3", crops=True)["input_height"] == 128
+    assert paper.dataset("rmit").train_flags("DAU-Net-64-3")["base_features"] == 64
+    assert paper.dataset("endovis").iterations == 50_000
+    assert profiles.get_profile("smoke").dataset("endovis").model_name("DAU-Net-64-3") == \
+        "DAU-Net-4-3"
+    with pytest.raises(ValueError, match="unknown profile 'huge'"):
+        profiles.get_profile("huge")
+
+
+def _smoke_data():
+    return runs.DataConfig(profiles.get_profile("smoke"))
+
+
+def test_cache_key_is_stable_and_follows_every_setting(tmp_path):
+    base = runs.run("v", "endovis", dropout=0.3)
+    a = runs.resolve(base, _smoke_data(), str(tmp_path))
+    assert a.key == runs.resolve(runs.run("v", "endovis", dropout=0.3), _smoke_data(),
+                                 str(tmp_path)).key
+    assert a.key.startswith("endovis-supervised-v-") and len(a.digest) == runs.HASH_LENGTH
+    assert a.directory == os.path.join(str(tmp_path), "runs", a.key)
+    changed = [
+        runs.resolve(runs.run("v", "endovis", dropout=0.1), _smoke_data(), str(tmp_path)),
+        runs.resolve(runs.run("v", "endovis", "vat", dropout=0.3), _smoke_data(), str(tmp_path)),
+        runs.resolve(base, runs.DataConfig(profiles.get_profile("quick")), str(tmp_path)),
+        runs.resolve(base, runs.DataConfig(profiles.get_profile("paper"), str(tmp_path)),
+                     str(tmp_path)),
+    ]
+    assert len({a.digest} | {c.digest for c in changed}) == 5
+    assert a.train_flags["dropout"] == 0.3 and a.train_flags["model_dir"] == a.directory
+
+
+def test_pseudo_label_key_follows_its_teacher(tmp_path):
+    teacher = runs.run("t", "endovis")
+    other = runs.run("t", "endovis", dropout=0.2)
+    pl = runs.resolve(runs.run("p", "endovis", "pseudo_label", teacher=teacher), _smoke_data(),
+                      str(tmp_path))
+    pl2 = runs.resolve(runs.run("p", "endovis", "pseudo_label", teacher=other), _smoke_data(),
+                       str(tmp_path))
+    assert pl.digest != pl2.digest
+    assert pl.pseudo_label_flags["checkpoint"] == pl.teacher.directory
+    assert pl.train_flags["pseudo_label_dir"] == pl.pseudo_label_flags["output"]
+    with pytest.raises(ValueError, match="teacher run is given exactly when"):
+        runs.run("p", "endovis", "pseudo_label")
+
+
+def test_same_settings_under_another_name_reuse_the_folder(tmp_path):
+    first = runs.resolve(runs.run("a", "rmit"), _smoke_data(), str(tmp_path))
+    os.makedirs(first.directory)
+    second = runs.resolve(runs.run("b", "rmit"), _smoke_data(), str(tmp_path))
+    assert second.directory == first.directory
+
+
+# --- the runner with stand-in commands ---------------------------------------------------------
+
+FAKE_COMMAND = r'''
+import json, os, sys
+args = sys.argv[1:]
+module = args[1]
+flags = dict(a[2:].split("=", 1) for a in args[2:])
+with open(os.environ["FAKE_LOG"], "a") as f:
+    f.write(json.dumps([module, flags]) + "\n")
+if os.environ.get("FAKE_FAIL") == module:
+    sys.exit(3)
+if module == "experiments.pseudo_label":
+    os.makedirs(flags["output"], exist_ok=True)
+if module == "experiments.evaluate":
+    joints = {"endovis": ["LeftClasper", "RightClasper", "Head", "Shaft", "End"],
+              "rmit": ["Tip1", "Tip2", "Shaft", "End"]}[flags["dataset"]]
+    scale = 0.5 if flags["metric_rule"] == "paper" else 0.25
+    row = lambda i: {"precision": scale, "recall": 1.0, "f1": 0.1 * (i + 1), "rmse": 2.0 + i,
+                     "mae": 1.0 + i}
+    groups = {g: {j: row(i) for i, j in enumerate(joints)} for g in ("seen", "unseen", "all")}
+    os.makedirs(flags["output_dir"], exist_ok=True)
+    with open(os.path.join(flags["output_dir"], "metrics.json"), "w") as f:
+        json.dump({"groups": groups, "map_mse": 0.0125, "synthetic": True}, f)
+'''
+
+
+@pytest.fixture
+def fake_python(tmp_path, monkeypatch):
+    script = tmp_path / "fake_command.py"
+    script.write_text(FAKE_COMMAND)
+    wrapper = tmp_path / "python"
+    wrapper.write_text(f"#!/bin/sh\nexec {sys.executable} {script} \"$@\"\n")
+    wrapper.chmod(0o755)
+    log = tmp_path / "commands.log"
+    monkeypatch.setenv("FAKE_LOG", str(log))
+    monkeypatch.delenv("FAKE_FAIL", raising=False)
+
+    def calls():
+        return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+
+    return str(wrapper), calls
+
+
+ALL_FLAGS = {m: runs.command_flags(m) | {"rmit_crops", "tv_boost"}
+             for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE)}
+ALL_FLAGS[runs.PSEUDO_LABEL_MODULE] = {"checkpoint", "output", "dataset", "profile",
+                                       "input_height", "input_width"}
+
+
+def test_runner_caches_steps_and_force_retrains(tmp_path, fake_python):
+    python, calls = fake_python
+    spec = runs.run("v", "endovis")
+    runner = runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python)
+    first = runner.evaluate(spec, runs.EvalSpec("paper"))
+    assert first["map_mse"] == 0.0125
+    assert [c[0] for c in calls()] == ["experiments.train", "experiments.evaluate"]
+    runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python).evaluate(spec)
+    assert len(calls()) == 2  # both steps reused from their markers
+    runner.evaluate(spec, runs.EvalSpec("original"))
+    assert calls()[-1][1]["metric_rule"] == "original" and len(calls()) == 3
+    forced = runs.Runner(str(tmp_path / "res"), _smoke_data(), force=True, python=python)
+    forced.evaluate(spec)
+    forced.evaluate(spec)  # forced once per runner, then cached
+    assert [c[0] for c in calls()[3:]] == ["experiments.train", "experiments.evaluate"]
+    train = calls()[3][1]
+    assert train["base_features"] == "4" and train["input_height"] == "32"
+    assert train["profile"] == "smoke" and train["iterations"] == "3"
+
+
+def test_runner_names_the_failing_command(tmp_path, fake_python, monkeypatch):
+    python, _ = fake_python
+    monkeypatch.setenv("FAKE_FAIL", "experiments.train")
+    runner = runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python)
+    with pytest.raises(runs.CommandError, match=r"training of run endovis-supervised-v-\w+ "
+                                                r"failed with exit code 3.*-m experiments.train"):
+        runner.train(runs.run("v", "endovis"))
+    assert not os.path.exists(os.path.join(runner.resolve(runs.run("v", "endovis")).directory,
+                                           runs.TRAIN_MARKER))
+
+
+def test_table_layout_from_metrics(tmp_path, fake_python):
+    python, calls = fake_python
+    builder = tables.TableBuilder(runs.Runner(str(tmp_path / "res"), _smoke_data(),
+                                              python=python), ALL_FLAGS)
+    result = builder.build(tables.get_table(9))
+    assert [p.title for p in result.panels] == [tables.RULE_TITLES["paper"],
+                                                tables.RULE_TITLES["original"]]
+    panel = result.panels[0]
+    assert panel.rows == ("Left Clasper", "Right Clasper", "Head", "Shaft", "End", "Avr")
+    assert [c.title for c in panel.columns] == ["Supervised", "Pseudo-labeling", pn.DU]
+    assert panel.ours[(2, 0)] == pytest.approx((30.0, 4.0))  # Head: f1 0.3 -> 30 %, rmse 4
+    assert panel.ours[(5, 1)] == pytest.approx((30.0, 4.0))  # Avr: mean of 10..50 %, 2..6 px
+    assert (5, 2) not in panel.ours and panel.paper[(5, 2)] == (83.3, 6.96)
+    modules = [c[0] for c in calls()]
+    assert modules.count("experiments.pseudo_label") == 1
+    assert modules.count("experiments.train") == 2  # supervised teacher + pseudo-labelling
+    pl_train = [c[1] for c in calls() if c[1].get("method") == "pseudo_label"][0]
+    assert pl_train["pseudo_label_dir"].endswith("pseudo_labels")
+    table5 = builder.build(tables.get_table(5))
+    assert table5.panels[1].ours[(0, 0)] == pytest.approx((25.0,))  # original rule: 0.25
+    assert any("without the TV-gated" in n for n in table5.notes)
+    assert tables.get_table(4).subset(rows=["Random Swap"]).runs() == [
+        tables.ENDOVIS_SUPERVISED]
+
+
+def test_missing_flags_make_the_table_unavailable(tmp_path):
+    flags = {m: runs.command_flags(m) for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE)}
+    flags[runs.TRAIN_MODULE].discard("dilation")
+    builder = tables.TableBuilder(runs.Runner(str(tmp_path), _smoke_data()), flags)
+    with pytest.raises(tables.TableUnavailable, match="experiments.train` lacks --dilation"):
+        builder.check(tables.get_table(4))
+
+
+# --- renderers --------------------------------------------------------------------------------
+
+def _tiny_table():
+    panel = render.Panel(
+        "rule A", "Joint", ("Tip", "Avr"),
+        (render.Column("Ours", ("precision", "rmse")),
+         render.Column("Du et al.", ("precision", "rmse"), published_only=True)),
+        {(0, 0): (95.25, 4.444), (1, 0): (float("nan"), 3.0)},
+        {(0, 0): (96.0, 4.4), (1, 0): (97.5, 3.25), (0, 1): (99.13, 5.26), (1, 1): (94.3, 4.87)})
+    return render.TableResult(3, "Tiny & small", ["Profile smoke.", "SYNTHETIC data."], [panel],
+                              ["A 50% note."])
+
+
+def test_markdown():
+    assert render.to_markdown(_tiny_table()) == "\n".join([
+        "# Table 3: Tiny & small", "",
+        "- Profile smoke.", "- SYNTHETIC data.", "",
+        "## rule A", "",
+        "Cells: precision / rmse.", "",
+        "| Joint | Ours | paper | Du et al. (published) |",
+        "|---|---|---|---|",
+        "| Tip | 95.2 / 4.44 | 96 / 4.4 | 99.13 / 5.26 |",
+        "| Avr | - / 3.00 | 97.5 / 3.25 | 94.3 / 4.87 |",
+        "",
+        "Notes:", "", "- A 50% note.", ""])
+
+
+def test_csv():
+    rows = list(csv.reader(io.StringIO(render.to_csv(_tiny_table()))))
+    assert rows[0] == list(render.CSV_FIELDS)
+    assert rows[1] == ["3", "rule A", "Tip", "Ours", "precision", "95.25", "96"]
+    assert rows[3] == ["3", "rule A", "Tip", "Du et al.", "precision", "", "99.13"]
+    assert rows[5] == ["3", "rule A", "Avr", "Ours", "precision", "", "97.5"]
+    assert len(rows) == 1 + 2 * 2 * 2
+
+
+def test_latex_booktabs():
+    tex = render.to_latex(_tiny_table())
+    assert r"\begin{tabular}{lccc}" in tex
+    assert r"\toprule" in tex and r"\midrule" in tex and r"\bottomrule" in tex
+    assert r" & \multicolumn{2}{c}{Ours} & Du et al. (published) \\" in tex
+    assert r"\cmidrule(lr){2-3}" in tex
+    assert r"Joint & ours & paper & published \\" in tex
+    assert r"Tip & 95.2 / 4.44 & 96 / 4.4 & 99.13 / 5.26 \\" in tex
+    assert r"\caption{Table 3: Tiny \& small. Profile smoke. SYNTHETIC data.}" in tex
+    assert render.latex_escape("VAT (ε = 1) 30% a_b") == r"VAT ($\epsilon$ = 1) 30\% a\_b"
+
+
+def test_json_and_files(tmp_path):
+    paths = render.write_table(_tiny_table(), str(tmp_path))
+    assert sorted(os.path.basename(p) for p in paths.values()) == [
+        "table3.csv", "table3.json", "table3.md", "table3.tex"]
+    doc = json.loads(open(paths["json"]).read())
+    cell = doc["panels"][0]["cells"][2]
+    assert cell == {"row": "Avr", "column": "Ours", "ours": {"precision": None, "rmse": 3.0},
+                    "paper": {"precision": 97.5, "rmse": 3.25}}
+    assert doc["panels"][0]["cells"][1]["ours"] is None  # published only
+
+
+# --- end to end through the real commands (smoke profile) -----------------------------------------
+
+FULL = os.environ.get("SSL_POSE_FULL_TABLE_TESTS") == "1"
+# Rows / columns checked by default: those whose runs other tables need anyway.
+SUBSETS = {} if FULL else {
+    4: {"rows": ["Random Swap"]},
+    7: {"rows": ["Pseudo-labeling"]},
+    8: {"columns": ["Seq 1-4 (seen) Pseudo-labeling", "Seq 5-6 (unseen) Pseudo-labeling"]},
+}
+
+
+@pytest.fixture(scope="module")
+def e2e(synthetic_data_dir, tmp_path_factory):
+    """One results folder and builder for every end-to-end test (runs are shared)."""
+    old = os.environ.get("SSL_POSE_DATA_DIR")
+    os.environ["SSL_POSE_DATA_DIR"] = synthetic_data_dir
+    results = str(tmp_path_factory.mktemp("results"))
+    builder = tables.TableBuilder(runs.Runner(results, _smoke_data()))
+    yield results, builder
+    if old is None:
+        os.environ.pop("SSL_POSE_DATA_DIR", None)
+    else:
+        os.environ["SSL_POSE_DATA_DIR"] = old
+
+
+def _check_outputs(result, definition, directory):
+    number = definition.number
+    paths = render.write_table(result, directory)
+    doc = json.loads(open(paths["json"]).read())
+    assert doc["table"] == number
+    assert any("Profile smoke" in h for h in doc["header"])
+    assert any("SYNTHETIC" in h for h in doc["header"])
+    assert len(doc["panels"]) == len(definition.rules)
+    for panel in doc["panels"]:
+        assert panel["rows"] == [r.title for r in definition.rows]
+        assert [c["title"] for c in panel["columns"]] == [c.title for c in definition.columns]
+        for cell in panel["cells"]:
+            assert cell["paper"] is not None
+            column = next(c for c in definition.columns if c.title == cell["column"])
+            if column.published_only:
+                assert cell["ours"] is None
+            else:
+                assert set(cell["ours"]) == set(column.metrics or definition.rows[0].metrics)
+    assert [r["key"] for r in doc["runs"]] == [
+        runs.resolve(spec, _smoke_data(), os.path.dirname(directory)).key
+        for spec in definition.runs()]
+    for record in doc["runs"]:
+        assert record["git_commit"] and record["settings"]["profile"] == "smoke"
+        assert {s["step"] for s in record["steps"]} >= {"training"}
+        assert record["metrics"] and record["wall_time_s"] >= 0
+        assert os.path.isfile(os.path.join(record["directory"], runs.TRAIN_MARKER))
+    markdown = open(paths["md"]).read()
+    assert markdown.startswith(f"# Table {number}: ")
+    assert "SYNTHETIC" in markdown and "paper" in markdown
+    assert r"\bottomrule" in open(paths["tex"]).read()
+    n_values = sum(len(c.metrics or definition.rows[0].metrics) for c in definition.columns)
+    lines = open(paths["csv"]).read().splitlines()
+    assert len(lines) == 1 + len(definition.rules) * len(definition.rows) * n_values
+    return doc
+
+
+@pytest.mark.parametrize("number", range(2, 13))
+def test_table_end_to_end(number, e2e):
+    results, builder = e2e
+    definition = tables.get_table(number).subset(**SUBSETS.get(number, {}))
+    try:
+        result = builder.build(definition)
+    except tables.TableUnavailable as e:
+        pytest.skip(str(e))
+    doc = _check_outputs(result, definition, os.path.join(results, f"table{number}"))
+    for record in doc["runs"]:
+        folders = sorted(record["metrics"])
+        assert [f.split("-")[1] for f in folders] == sorted(definition.rules), folders
+    if number == 6:  # Table 5 trained the same run: its training is reused
+        assert [s["reused"] for s in doc["runs"][0]["steps"] if s["step"] == "training"] == [True]
+
+
+def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir):
+    results, _ = e2e
+    env = dict(os.environ, SSL_POSE_DATA_DIR=synthetic_data_dir, TF_CPP_MIN_LOG_LEVEL="2")
+    for number in (1, 6):
+        proc = subprocess.run(
+            [sys.executable, "-m", "experiments.tables", f"--table={number}", "--profile=smoke",
+             f"--results_dir={results}"], cwd=REPO, env=env, capture_output=True, text=True)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert f"# Table {number}" in proc.stdout
+        for suffix in ("md", "csv", "tex", "json"):
+            assert os.path.isfile(os.path.join(results, f"table{number}", f"table{number}.{suffix}"))
+    assert "[cache] training of endovis-supervised-baseline-" in proc.stdout
+    assert "[run]" not in proc.stdout
+
+
+def test_tables_command_rejects_bad_flags():
+    proc = subprocess.run([sys.executable, "-m", "experiments.tables", "--table=13"], cwd=REPO,
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "--table=13: expected 1..12 or 'all'" in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "experiments.tables", "--table=3",
+                           "--profile=smoke", "--rmit_root=/nonexistent"], cwd=REPO,
+                          capture_output=True, text=True)
+    assert proc.returncode != 0 and "runs on the synthetic stand-in" in proc.stderr
