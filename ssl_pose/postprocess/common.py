@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 
 from ssl_pose import coords
+from ssl_pose.postprocess.settings import BLUR_BORDERS, PostprocessSettings
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -46,9 +47,19 @@ def resolve_sizes(maps: np.ndarray, spec, input_size, frame_size):
     return tuple(input_size), tuple(spec.frame_size if frame_size is None else frame_size)
 
 
-def gaussian_blur(maps: np.ndarray, ksize: int, sigma: float) -> np.ndarray:
-    """OpenCV Gaussian blur of every channel of ``(H, W, C)`` float32 maps (default border)."""
-    out = cv2.GaussianBlur(np.ascontiguousarray(maps), (ksize, ksize), sigma)
+# Magnitudes below this are set to 0 before blurring: far below any threshold, and it keeps the
+# blur out of subnormal floats (rendered target maps hold many; they make OpenCV ~10x slower).
+_FLUSH_BELOW = 1e-30
+
+
+def gaussian_blur(maps: np.ndarray, ksize: int, settings: PostprocessSettings) -> np.ndarray:
+    """OpenCV Gaussian blur of every channel of ``(H, W, C)`` float32 maps, with the sigma and
+    border of ``settings``; values of magnitude below 1e-30 count as 0. ``maps`` is not
+    modified."""
+    src = np.array(maps, dtype=np.float32, order="C")
+    src[np.abs(src) < _FLUSH_BELOW] = 0.0
+    out = cv2.GaussianBlur(src, (ksize, ksize), settings.blur_sigma,
+                           borderType=BLUR_BORDERS[settings.blur_border])
     return out.reshape(maps.shape)
 
 

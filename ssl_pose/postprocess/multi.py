@@ -73,9 +73,11 @@ class MultiParse:
 def blur_joint_maps(joint_maps: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
     """Gaussian blur (21x21, OpenCV's sigma 3.5 by default) of ``(H, W, J)`` float32 joint maps.
 
-    As the original (its kernel size was written ``T + 1`` with the metric threshold T = 20).
+    As the original (its kernel size was written ``T + 1`` with the metric threshold T = 20),
+    except the border: zeros beyond the edge by default instead of OpenCV's mirror, which pulls
+    peaks near the edge onto it (``PostprocessSettings.blur_border``).
     """
-    return gaussian_blur(joint_maps, settings.multi_blur_ksize, settings.blur_sigma)
+    return gaussian_blur(joint_maps, settings.multi_blur_ksize, settings)
 
 
 def peak_thresholds(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
@@ -158,9 +160,8 @@ def high_boost(limb_maps: np.ndarray, tv: float | None, settings: PostprocessSet
     low, high = settings.tv_boost_band
     if tv is None or not low < tv < high:
         return limb_maps
-    limb_maps = np.ascontiguousarray(limb_maps)
-    blurred = gaussian_blur(limb_maps, settings.boost_blur_ksize, settings.blur_sigma)
-    return cv2.addWeighted(limb_maps, 2.0, blurred, -1.0, 0.0).reshape(limb_maps.shape)
+    blurred = gaussian_blur(limb_maps, settings.boost_blur_ksize, settings)
+    return cv2.addWeighted(np.ascontiguousarray(limb_maps), 2.0, blurred, -1.0, 0.0).reshape(limb_maps.shape)
 
 
 def limb_scores(rows_cols_a: np.ndarray, rows_cols_b: np.ndarray, limb_map: np.ndarray,
@@ -232,27 +233,31 @@ def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
        component holds at most one candidate per joint (a second one would need a candidate
        with two partners in one limb). For EndoVis this is the paper's chaining: (Shaft, End)
        with (Head, Shaft) through the shaft, then the claspers through the head.
-    2. Shared joints: when two instruments touch (closed claspers of crossing instruments, a
-       few px apart), their two peaks merge into one, which the one-to-one assignment gives to
-       one instrument only. So a candidate left unpaired in a limb, whose component has at
-       least two nodes and lacks that limb's other joint, also takes its best-scoring partner
-       of that limb (score ``>= min_limb_score``) even if the partner is already paired: that
-       partner then belongs to both instruments. A copy does not chain any further, and lone
-       candidates never take one (a spurious peak cannot grow a phantom instrument this way).
-    3. Components are ranked by score = sum of their own candidates' confidences + sum of the
-       limb scores of their pairs (shared partners add their limb score only) and the best
-       ``settings.max_instruments or spec.max_instruments`` are kept.
+    2. Extension through touching joints: when two instruments touch (closed claspers of
+       crossing instruments, shafts crossing), their two peaks merge into one, which the
+       one-to-one assignment gives to one instrument only, cutting the other in pieces. So an
+       instrument of at least two candidates that has joint a of a limb but lacks its joint b
+       takes the best-scoring candidate of b (line integral from its own a, ``>=
+       min_limb_score``), except one that already forms a kept pair with that a (it belongs to
+       the instrument that a came from). A lone candidate taken this way joins the instrument;
+       a candidate of another instrument is shared by both. This repeats until nothing
+       changes, so a shared shaft can still reach its own end. Lone candidates never start an
+       extension (a spurious peak cannot grow a phantom instrument).
+    3. Instruments are ranked by score = sum of their own candidates' confidences + sum of the
+       limb scores of their pairs (shared candidates add their limb score only), and the best
+       ``settings.max_instruments or spec.max_instruments`` are kept. A joint detected but in
+       no kept pair and taken by no extension forms a one-joint instrument (ranked low).
 
     Departures from the original: it only formed an instrument from a (Shaft, End) pair chained
     to a (Head, Shaft) pair, so an instrument whose end or shaft was missed vanished with all its
-    other joints; it never shared a joint between two instruments; it fell back to unparsed limb
-    endpoints when it found 0 or more than 2 instruments. Here any component counts, including
-    a joint detected but in no kept pair, which forms a one-joint instrument (ranked low).
+    other joints; it never shared a joint between two instruments (on perfect maps of the real
+    test labels that loses about 70 claspers); it fell back to unparsed limb endpoints when it
+    found 0 or more than 2 instruments.
 
     Args:
       candidates: one Candidates per joint.
-      scores: per limb, the ``(n_a, n_b)`` limb_scores matrix.
-      limb_pairs: per limb, the kept one-to-one pairs (assign_limbs).
+      scores: per limb, its ``(n_a, n_b)`` limb_scores matrix.
+      limb_pairs: per limb, its kept one-to-one pairs (assign_limbs).
 
     Returns:
       best first, (joint -> candidate index, int64 ``(J,)``, -1 for missing; score) tuples.
@@ -273,30 +278,46 @@ def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
     roots = np.array([root(i) for i in range(offsets[-1])], dtype=np.int64)
     joint_of = np.repeat(np.arange(len(candidates)), sizes)
     node_score = np.concatenate([c.confidence for c in candidates]).astype(np.float64)
-    index, total = {}, {}
+    index, total, size = {}, {}, {}
     for r in np.unique(roots):
         members = np.nonzero(roots == r)[0]
         index[r] = np.full(len(candidates), -1, dtype=np.int64)
         index[r][joint_of[members]] = members - offsets[joint_of[members]]
         total[r] = float(node_score[members].sum())
+        size[r] = len(members)
     for (ja, _), pairs in zip(spec.limbs, limb_pairs):
         for ia, s in zip(pairs.index_a, pairs.score):
             total[roots[offsets[ja] + ia]] += float(s)
-    component_size = {r: int((roots == r).sum()) for r in index}
-    for (ja, jb), matrix, pairs in zip(spec.limbs, scores, limb_pairs):
-        for j_self, j_other, m, paired in ((ja, jb, matrix, pairs.index_a),
-                                           (jb, ja, matrix.T, pairs.index_b)):
-            if m.shape[1] == 0:
-                continue
-            for i in np.setdiff1d(np.arange(m.shape[0]), paired):
-                r = roots[offsets[j_self] + i]
-                best = int(np.argmax(m[i]))
-                if (component_size[r] >= 2 and index[r][j_other] < 0
-                        and m[i, best] >= settings.min_limb_score):
-                    index[r][j_other] = best
-                    total[r] += float(m[i, best])
+
+    absorbed = set()
+    grown = [r for r in index if size[r] >= 2]
+    changed = True
+    while changed:
+        changed = False
+        for (ja, jb), matrix, pairs in zip(spec.limbs, scores, limb_pairs):
+            for j_self, j_other, m, kept_self, kept_other in (
+                    (ja, jb, matrix, pairs.index_a, pairs.index_b),
+                    (jb, ja, matrix.T, pairs.index_b, pairs.index_a)):
+                if m.shape[1] == 0:
+                    continue
+                for r in grown:
+                    x = index[r][j_self]
+                    if x < 0 or index[r][j_other] >= 0:
+                        continue
+                    row = m[x].copy()
+                    row[kept_other[kept_self == x]] = -np.inf
+                    y = int(np.argmax(row))
+                    if row[y] < settings.min_limb_score:
+                        continue
+                    index[r][j_other] = y
+                    total[r] += float(row[y])
+                    owner = roots[offsets[j_other] + y]
+                    if size[owner] == 1 and owner not in absorbed:
+                        absorbed.add(owner)
+                        total[r] += float(node_score[offsets[j_other] + y])
+                    changed = True
     limit = settings.max_instruments or spec.max_instruments
-    ranked = sorted(total, key=lambda r: -total[r])[:limit]
+    ranked = sorted((r for r in index if r not in absorbed), key=lambda r: -total[r])[:limit]
     return [(index[r], total[r]) for r in ranked]
 
 

@@ -15,7 +15,8 @@ def parse_single(maps, spec, settings: PostprocessSettings = PostprocessSettings
       maps: float ``(H, W, C)`` network output at input resolution; ``C`` is
         ``spec.num_joints`` or ``spec.num_maps`` (connection maps, if any, are ignored).
       spec: the DatasetSpec.
-      settings: ``single_blur_ksize`` and ``blur_sigma`` are used (5x5, OpenCV's sigma 1.1).
+      settings: ``single_blur_ksize``, ``blur_sigma``, ``blur_border`` are used (5x5,
+        OpenCV's sigma 1.1, zeros beyond the edge).
       input_size: (height, width) of the maps; defaults to (and must equal) ``maps.shape[:2]``.
       frame_size: (height, width) of the frame the coordinates are mapped to; defaults to
         ``spec.frame_size`` (pass the crop size to get crop pixels).
@@ -29,7 +30,7 @@ def parse_single(maps, spec, settings: PostprocessSettings = PostprocessSettings
     channels = spec.num_maps if maps.ndim == 3 and maps.shape[-1] == spec.num_maps else spec.num_joints
     maps = check_maps(maps, channels, f"parse_single({spec.name})")
     input_size, frame_size = resolve_sizes(maps, spec, input_size, frame_size)
-    blurred = gaussian_blur(maps[..., :spec.num_joints], settings.single_blur_ksize, settings.blur_sigma)
+    blurred = gaussian_blur(maps[..., :spec.num_joints], settings.single_blur_ksize, settings)
     h, w, j = blurred.shape
     flat = blurred.reshape(h * w, j)
     best = flat.argmax(axis=0)
