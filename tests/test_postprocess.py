@@ -1,0 +1,258 @@
+"""Post-processing: settings, each multi-instrument step on tiny hand-made maps, the parsers."""
+import dataclasses
+
+import cv2
+import numpy as np
+import pytest
+
+from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC
+from ssl_pose.postprocess import PostprocessSettings, parse_multi, parse_single, postprocess
+from ssl_pose.postprocess import multi
+from ssl_pose.postprocess.multi import Candidates
+
+SETTINGS = PostprocessSettings()
+# 2x downscale both axes: map pixel (row r, col c) -> frame (x, y) = (2c + 0.5, 2r + 0.5).
+TINY_RMIT = dataclasses.replace(RMIT_SPEC, frame_size=(20, 40), input_size=(10, 20))
+
+
+def _peak_maps(shape, peaks):
+    """Float32 zeros with value v at each (row, col, channel, v)."""
+    maps = np.zeros(shape, np.float32)
+    for r, c, ch, v in peaks:
+        maps[r, c, ch] = v
+    return maps
+
+
+def _gaussian(shape, row, col, sigma=4.0):
+    rr, cc = np.mgrid[:shape[0], :shape[1]]
+    return np.exp(-((rr - row) ** 2 + (cc - col) ** 2) / sigma ** 2).astype(np.float32)
+
+
+def test_defaults_are_the_papers():
+    s = PostprocessSettings()
+    assert (s.single_blur_ksize, s.multi_blur_ksize, s.boost_blur_ksize, s.nms_window) == (5, 21, 21, 20)
+    assert s.nms_base_thresholds == (0.2, 0.1, 0.1, 0.1, 0.1)
+    assert (s.nms_mean_factor, s.nms_max_threshold) == (4.0, 0.3)
+    assert s.tv_boost_band == (700.0, 1000.0) and s.max_candidates == 5
+    # sigma 0 lets OpenCV derive 3.5 for a 21 kernel, as REFERENCE.md section 5 states.
+    np.testing.assert_allclose(cv2.getGaussianKernel(21, s.blur_sigma), cv2.getGaussianKernel(21, 3.5))
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("multi_blur_ksize", 20, "odd"), ("nms_window", 0, ">= 1"), ("blur_border", "wrap", "constant"),
+    ("tv_boost_band", (1000.0, 700.0), "low <= high"), ("max_instruments", 0, ">= 1")])
+def test_bad_settings_are_refused(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        PostprocessSettings(**{field: value})
+
+
+def test_parse_single_maps_the_argmax_to_frame_pixels():
+    maps = _peak_maps((10, 20, 4), [(3, 7, 0, 1.0), (0, 0, 1, 1.0), (9, 19, 2, 1.0), (5, 10, 3, 1.0)])
+    (instrument,) = parse_single(maps, TINY_RMIT)
+    np.testing.assert_allclose(instrument.keypoints, [[14.5, 6.5], [0.5, 0.5], [38.5, 18.5], [20.5, 10.5]])
+    assert instrument.keypoints.dtype == np.float64
+
+
+@pytest.mark.parametrize("maps, message", [
+    (np.zeros((10, 20)), r"\(height, width, 4\), got \(10, 20\)"),
+    (np.zeros((10, 20, 3)), r"\(height, width, 4\), got \(10, 20, 3\)"),
+    (np.full((10, 20, 4), np.nan), "NaN or Inf")])
+def test_parse_single_refuses_bad_maps(maps, message):
+    with pytest.raises(ValueError, match=message):
+        parse_single(maps, TINY_RMIT)
+
+
+def test_input_size_must_match_the_maps():
+    with pytest.raises(ValueError, match=r"input_size=\(11, 20\) does not match"):
+        parse_single(np.zeros((10, 20, 4)), TINY_RMIT, input_size=(11, 20))
+
+
+def test_peak_thresholds_follow_the_formula():
+    blurred = np.zeros((10, 10, 5), np.float32)
+    blurred[..., 0] = 0.01  # 4 * 0.01 < base 0.2 -> 0.2
+    blurred[..., 1] = 0.1   # 4 * 0.1 = 0.4 -> capped at 0.3
+    blurred[..., 2] = 0.06  # 4 * 0.06 = 0.24 > base 0.1 -> 0.24
+    np.testing.assert_allclose(multi.peak_thresholds(blurred, SETTINGS), [0.2, 0.3, 0.24, 0.1, 0.1], rtol=1e-6)
+
+
+def test_nms_keeps_separate_peaks_and_drops_weak_or_dominated_ones():
+    maps = np.zeros((60, 60, 5), np.float32)
+    maps[..., 0] = _gaussian((60, 60), 10, 10) + _gaussian((60, 60), 10, 45)  # 35 px apart: both
+    maps[30, 30, 1], maps[30, 36, 1] = 1.0, 0.6  # 6 px apart: the weaker one is suppressed
+    maps[..., 2] = 0.05 * _gaussian((60, 60), 30, 30)  # below the 0.1 threshold: none
+    peaks = multi.nms_peaks(maps, SETTINGS)
+    assert sorted(zip(*np.nonzero(peaks[..., 0]))) == [(10, 10), (10, 45)]
+    assert list(zip(*np.nonzero(peaks[..., 1]))) == [(30, 30)]
+    assert not peaks[..., 2].any()
+
+
+def test_top_k_takes_the_most_confident_once_each():
+    blurred = np.zeros((40, 200, 1), np.float32)
+    peaks = np.zeros(blurred.shape, bool)
+    values = [0.3, 0.9, 0.5, 0.7, 0.2, 0.8, 0.6]  # 7 peaks 25 px apart, raster order
+    for i, v in enumerate(values):
+        blurred[5, 10 + 25 * i, 0] = v
+        peaks[5, 10 + 25 * i, 0] = True
+    blurred[30, 100, 0] = blurred[30, 101, 0] = 0.95  # a plateau of two equal peaks
+    peaks[30, 100, 0] = peaks[30, 101, 0] = True
+    (c,) = multi.top_k_candidates(blurred, peaks, SETTINGS)
+    np.testing.assert_allclose(c.confidence, [0.95, 0.9, 0.8, 0.7, 0.6])
+    assert c.rows_cols.tolist() == [[30, 100], [5, 35], [5, 135], [5, 85], [5, 160]]
+
+
+def test_high_boost_only_inside_the_band():
+    maps = np.zeros((41, 41, 1), np.float32)
+    maps[20, 20, 0] = 1.0
+    assert multi.high_boost(maps, None, SETTINGS) is maps
+    assert multi.high_boost(maps, 700.0, SETTINGS) is maps  # open interval
+    boosted = multi.high_boost(maps, 800.0, SETTINGS)
+    centre = cv2.getGaussianKernel(21, 0)[10, 0] ** 2  # the 2-D kernel's centre weight
+    assert boosted[20, 20, 0] == pytest.approx(2.0 - centre, rel=1e-5)
+    flat = np.full((41, 41, 1), 0.5, np.float32)
+    assert multi.high_boost(flat, 800.0, SETTINGS)[20, 20, 0] == pytest.approx(0.5, rel=1e-5)
+
+
+def test_limb_scores_sample_along_the_segment_in_row_col_order():
+    limb_map = np.zeros((12, 24), np.float32)
+    limb_map[5, 2:21] = 1.0  # a horizontal limb on row 5, columns 2..20
+    a = np.array([[5, 2], [2, 10]])      # (row, col)
+    b = np.array([[5, 20], [9, 10]])
+    scores = multi.limb_scores(a, b, limb_map, SETTINGS)
+    assert scores[0, 0] == pytest.approx(1.0)  # along the line: every sample is 1
+    # Vertical segment rows 2..9 at column 10: 8 samples (length 7 -> ceil + 1), one on row 5.
+    assert scores[1, 1] == pytest.approx(1 / 8)
+    assert multi.limb_scores(a, np.zeros((0, 2), int), limb_map, SETTINGS).shape == (2, 0)
+
+
+def test_limb_scores_interpolate_between_pixels():
+    limb_map = np.zeros((3, 3), np.float32)
+    limb_map[1, 1] = 1.0
+    # (0, 0) -> (2, 2): 4 samples at t = 0, 1/3, 2/3, 1; bilinear values 0, 4/9, 4/9, 0.
+    score = multi.limb_scores(np.array([[0, 0]]), np.array([[2, 2]]), limb_map, SETTINGS)
+    assert score[0, 0] == pytest.approx((4 / 9 + 4 / 9) / 4)
+
+
+def test_assign_limbs_maximises_and_drops_weak_pairs():
+    pairs = multi.assign_limbs(np.array([[0.9, 0.5], [0.6, 0.05]]), SETTINGS)
+    assert (pairs.index_a.tolist(), pairs.index_b.tolist()) == ([0, 1], [1, 0])  # 1.1 > 0.95
+    pairs = multi.assign_limbs(np.array([[0.9, 0.0], [0.0, 0.05]]), SETTINGS)
+    assert (pairs.index_a.tolist(), pairs.index_b.tolist(), pairs.score.tolist()) == ([0], [0], [0.9])
+    assert multi.assign_limbs(np.zeros((0, 3)), SETTINGS).index_a.size == 0
+
+
+def _render(instruments_xy, shape=(256, 320), spec=ENDOVIS_SPEC):
+    """Target-like maps from (I, 5, 2) (x, y) map-pixel keypoints (NaN = missing): Gaussians
+    of sigma 8 at the joints, a line Gaussian along each limb segment."""
+    rr, cc = np.mgrid[:shape[0], :shape[1]].astype(np.float32)
+    maps = np.zeros(shape + (spec.num_maps,), np.float32)
+    for xy in instruments_xy:
+        for j, (x, y) in enumerate(xy):
+            if np.isfinite(x):
+                maps[..., j] += np.exp(-((cc - x) ** 2 + (rr - y) ** 2) / 64.0)
+        for k, (a, b) in enumerate(spec.limbs):
+            if np.isfinite(xy[[a, b]]).all():
+                p, q = xy[a], xy[b]
+                t = np.clip(((cc - p[0]) * (q[0] - p[0]) + (rr - p[1]) * (q[1] - p[1]))
+                            / ((q - p) ** 2).sum(), 0, 1)
+                d2 = (cc - p[0] - t * (q[0] - p[0])) ** 2 + (rr - p[1] - t * (q[1] - p[1])) ** 2
+                maps[..., spec.num_joints + k] += np.exp(-d2 / 64.0)
+    return maps
+
+
+# Two instruments entering from the left and right, joints at integer map pixels (x, y).
+LEFT = np.array([[100, 60], [100, 80], [80, 70], [50, 70], [15, 70]], float)
+RIGHT = np.array([[220, 180], [220, 200], [240, 190], [270, 190], [300, 190]], float)
+
+
+def _to_map_px(keypoints):
+    s = 720 / 320  # EndoVis frame px per map px, both axes
+    return (keypoints + 0.5) / s - 0.5
+
+
+def test_parse_multi_recovers_two_instruments():
+    found = parse_multi(_render([LEFT, RIGHT]), None, ENDOVIS_SPEC)
+    assert len(found) == 2
+    got = sorted((_to_map_px(i.keypoints) for i in found), key=lambda k: k[0, 0])
+    np.testing.assert_allclose(got[0], LEFT, atol=1e-6)
+    np.testing.assert_allclose(got[1], RIGHT, atol=1e-6)
+    assert found[0].score >= found[1].score > 0
+
+
+def test_parse_multi_shares_the_merged_claspers_of_touching_instruments():
+    a = np.array([[150, 100], [150, 110], [120, 105], [80, 105], [15, 105]], float)
+    b = np.array([[152, 101], [152, 111], [185, 106], [230, 106], [300, 106]], float)
+    found = parse_multi(_render([a, b]), None, ENDOVIS_SPEC)
+    assert len(found) == 2
+    for instrument in found:  # both keep both claspers, at the one merged peak
+        kp = _to_map_px(instrument.keypoints)
+        assert np.isfinite(kp).all()
+        np.testing.assert_allclose(kp[:2], [[151, 100], [151, 110]], atol=1.5)
+
+
+def test_parse_multi_keeps_an_instrument_without_claspers_or_end():
+    partial = RIGHT.copy()
+    partial[[0, 1, 4]] = np.nan
+    found = parse_multi(_render([partial]), None, ENDOVIS_SPEC)
+    assert len(found) == 1
+    kp = _to_map_px(found[0].keypoints)
+    assert np.isnan(kp[[0, 1, 4]]).all()
+    np.testing.assert_allclose(kp[2:4], RIGHT[2:4], atol=1e-6)
+
+
+def test_parse_multi_caps_the_instrument_count():
+    third = LEFT + [0, 120]
+    maps = _render([LEFT, RIGHT, third])
+    assert len(parse_multi(maps, None, ENDOVIS_SPEC)) == 2
+    assert len(parse_multi(maps, None, ENDOVIS_SPEC, PostprocessSettings(max_instruments=3))) == 3
+
+
+def test_a_lone_joint_forms_a_one_joint_instrument():
+    lone = np.full((5, 2), np.nan)
+    lone[4] = [300, 40]
+    (found,) = parse_multi(_render([lone]), None, ENDOVIS_SPEC)
+    assert np.isnan(found.keypoints[:4]).all()
+    np.testing.assert_allclose(_to_map_px(found.keypoints[4]), [300, 40], atol=1e-6)
+
+
+@pytest.mark.parametrize("border, column", [("constant", 4), ("reflect101", 0)])
+def test_the_blur_border_decides_where_an_edge_peak_lands(border, column):
+    maps = _gaussian((40, 60), 20, 3, sigma=8.0)[..., None]
+    blurred = multi.blur_joint_maps(maps, PostprocessSettings(blur_border=border))
+    # Zeros beyond the edge pull the peak at column 3 one pixel inwards; the mirror image of
+    # the peak (OpenCV's default, the original's) pulls it onto the edge.
+    assert np.unravel_index(blurred[..., 0].argmax(), (40, 60)) == (20, column)
+
+
+def test_an_empty_frame_gives_no_instruments():
+    assert parse_multi(np.zeros((256, 320, 9), np.float32), 800.0, ENDOVIS_SPEC) == []
+
+
+@pytest.mark.parametrize("maps, message", [
+    (np.zeros((256, 320, 5)), r"\(height, width, 9\), got \(256, 320, 5\)"),
+    (np.zeros((1, 256, 320, 9)), r"\(height, width, 9\), got \(1, 256, 320, 9\)"),
+    (np.full((8, 8, 9), np.inf), "NaN or Inf")])
+def test_parse_multi_refuses_bad_maps(maps, message):
+    with pytest.raises(ValueError, match=message):
+        parse_multi(maps, None, ENDOVIS_SPEC)
+
+
+def test_postprocess_dispatches_on_the_spec():
+    rmit_maps = _peak_maps((10, 20, 4), [(3, 7, c, 1.0) for c in range(4)])
+    (single,) = postprocess(rmit_maps, TINY_RMIT)
+    np.testing.assert_allclose(single.keypoints, [[14.5, 6.5]] * 4)
+    assert len(postprocess(_render([LEFT, RIGHT]), ENDOVIS_SPEC, tv=800.0)) == 2
+    one = dataclasses.replace(ENDOVIS_SPEC, max_instruments=1)
+    (arg_max,) = postprocess(_render([LEFT]), one)  # a one-instrument spec takes the arg-max
+    np.testing.assert_allclose(_to_map_px(arg_max.keypoints), LEFT, atol=1e-6)
+
+
+def test_parse_instruments_ranks_by_score():
+    cands = [Candidates(np.array([[0, 0]]), np.array([0.9], np.float32)),
+             Candidates(np.array([[0, 5], [9, 9]]), np.array([0.5, 0.4], np.float32))]
+    spec = dataclasses.replace(ENDOVIS_SPEC, joint_names=("A", "B"), limbs=((0, 1),))
+    scores = [np.array([[0.05, 0.8]])]
+    pairs = [multi.assign_limbs(scores[0], SETTINGS)]
+    ranked = multi.parse_instruments(cands, scores, pairs, spec, SETTINGS)
+    # A0-B1 (0.9 + 0.4 + 0.8 = 2.1) first, then the lone B0 (0.5).
+    assert [r[0].tolist() for r in ranked] == [[0, 1], [-1, 0]]
+    assert [round(r[1], 6) for r in ranked] == [2.1, 0.5]
