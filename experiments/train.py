@@ -1,4 +1,4 @@
-"""Train DAU-Net supervised or with one of the paper's semi-supervised methods.
+r"""Train DAU-Net supervised or with one of the paper's semi-supervised methods.
 
     python -m experiments.train --dataset=endovis --method=supervised --model_dir=runs/sup
     python -m experiments.train --dataset=endovis --method=mean_teacher --consistency=0.1 ...
@@ -223,7 +223,7 @@ def main(argv):
     settings = dataclasses.replace(
         settings, data=dataclasses.replace(settings.data, data_root=source.root))
     print(f"{settings.method} on {settings.dataset}: {info['labelled']} labelled + "
-          f"{info['unlabelled']} unlabelled training frames ({info['stream']} stream) from "
+          f"{info['others']} training frames ({info['stream']} stream) from "
           f"{source.description}; {strategy.num_replicas_in_sync} replica(s); "
           f"model_dir {model_dir}")
     try:

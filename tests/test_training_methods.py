@@ -11,6 +11,7 @@ import tensorflow as tf
 from ssl_pose.model import build_dau_net, restore_weights
 from ssl_pose.training import model_config, train
 from ssl_pose.training import settings as S
+from ssl_pose.training.pseudo_label import ConfidenceRule
 from ssl_pose.training.schedules import sigmoid_rampup
 from ssl_pose.training.supervised import SupervisedTask
 from ssl_pose.training.vat import adversarial_perturbation, normalize, vat_loss
@@ -156,3 +157,18 @@ class _Null:
 
     def isatty(self):
         return False
+
+
+def test_confidence_rules_and_their_scaling():
+    paper = ConfidenceRule()
+    assert paper.is_confident(1001.0, 2) and not paper.is_confident(999.0, 2)
+    assert paper.is_confident(401.0, 1) and paper.is_confident(401.0, 0)
+    assert not paper.is_confident(400.0, 1)
+    original = ConfidenceRule("original")
+    assert [original.is_confident(tv, 1) for tv in (350, 500, 800, 1001)] == [
+        False, True, False, True]
+    small = paper.scaled((32, 40))  # side ratio 1/8
+    assert (small.multi_threshold, small.single_threshold, small.band) == (125.0, 50.0,
+                                                                          (50.0, 87.5))
+    with pytest.raises(ValueError, match="unknown confidence rule 'loose'"):
+        ConfidenceRule("loose")

@@ -12,7 +12,7 @@ from typing import Callable
 
 import tensorflow as tf
 
-from ssl_pose.data import pipeline, sources
+from ssl_pose.data import pipeline, pseudo_labels, sources
 from ssl_pose.training.settings import MEAN_TEACHER, PSEUDO_LABEL, VAT, TrainSettings
 
 STREAM_OF_METHOD = {"supervised": "labelled", MEAN_TEACHER: "mixed", VAT: "mixed",
@@ -33,10 +33,10 @@ def training_dataset_fn(settings: TrainSettings, source: sources.DataSource
     """``(dataset_fn, info)`` for the training split of ``source``.
 
     ``dataset_fn(start_step)`` is ``pipeline.build_train_dataset`` of the method's stream from
-    that step. ``info`` counts the frames used (``labelled``, ``unlabelled``, ``skipped``) for
-    the run's log. Raises ValueError before any training when the split has no labelled frames,
-    or a semi-supervised method finds no unlabelled ones (RMIT has none: the paper trains it
-    supervised only).
+    that step. ``info`` describes the frames used (``labelled`` count, ``others`` text,
+    ``skipped`` unreadable count, ``stream``) for the run's log. Raises ValueError before any
+    training when the split has no labelled frames, or a semi-supervised method finds no
+    unlabelled ones (RMIT has none: the paper trains it supervised only).
     """
     spec = settings.spec
     size = tuple(settings.data.input_size)
@@ -48,18 +48,25 @@ def training_dataset_fn(settings: TrainSettings, source: sources.DataSource
         stream == "pseudo" and settings.pseudo_label.zero_unlabelled_targets)
     unlabelled = None
     if needs_unlabelled:
-        others = [r for r in records if not r.labelled]
-        if not others:
+        rest = [r for r in records if not r.labelled]
+        if not rest:
             raise ValueError(
                 f"method {settings.method!r} needs unlabelled training frames, but "
                 f"{source.description} has none (RMIT has none: train it with "
                 "--method=supervised; see README.md, 'Training')")
-        unlabelled = pipeline.make_frame_table(others, spec, size, "unlabelled training frames")
-    folder = settings.pseudo_label.folder if stream == "pseudo" else None
+        unlabelled = pipeline.make_frame_table(rest, spec, size, "unlabelled training frames")
+    folder = None
+    if stream == "pseudo" and not settings.pseudo_label.zero_unlabelled_targets:
+        folder = settings.pseudo_label.folder
+        others = f"{len(pseudo_labels.read_index(folder)[0])} pseudo-labelled"
+    elif unlabelled is not None:
+        others = f"{len(unlabelled)} unlabelled" + (
+            " (zero targets)" if stream == "pseudo" else "")
+    else:
+        others = "no unlabelled"
     ps = pipeline_settings(settings)
-    info = {"labelled": len(labelled), "unlabelled": len(unlabelled) if unlabelled else 0,
-            "skipped": len(labelled.skipped) + (len(unlabelled.skipped) if unlabelled else 0),
-            "stream": stream}
+    info = {"labelled": len(labelled), "others": others, "stream": stream,
+            "skipped": len(labelled.skipped) + (len(unlabelled.skipped) if unlabelled else 0)}
 
     def dataset_fn(start_step: int) -> tf.data.Dataset:
         return pipeline.build_train_dataset(stream, spec, labelled, ps, start_step=start_step,

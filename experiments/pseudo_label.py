@@ -1,0 +1,188 @@
+r"""Make pseudo labels: predict every unlabelled training frame and keep the confident ones.
+
+    python -m experiments.pseudo_label --checkpoint=runs/endovis-supervised \
+        --output=runs/pseudo [--rule=paper|original] [--data_root=DIR]
+    python -m experiments.train --method=pseudo_label --pseudo_label_dir=runs/pseudo ...
+
+Runs the model (a training run directory, or a checkpoint prefix inside one) over every
+unlabelled frame of the training split, computes each prediction's total variation (TV) and
+keeps the frame when the confidence rule passes (README.md, "Pseudo-labelling"):
+
+- ``paper`` (default): TV > 1000 for frames the post-processing parses as multi-instrument
+  (two or more instruments), TV > 400 otherwise (and for every RMIT frame);
+- ``original``: the original code's ``TV > 1000 or 400 < TV < 700``.
+
+Thresholds are given for the paper's 256 x 320 outputs and moved to the run's input size with
+``ssl_pose.confidence.scale_tv_threshold`` (linear in the image scale). Kept predictions (all raw
+output maps, float16, at input resolution) and ``pseudo_labels.json`` are written to --output in
+the format of ``ssl_pose.data.pseudo_labels`` (data/README.md, "Pseudo-label folders"). Prints
+how many frames were kept and the TV distribution of all and of the kept frames.
+"""
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+from absl import app, flags, logging
+
+FLAGS = flags.FLAGS
+
+flags.DEFINE_string("checkpoint", None, "Supervised model: run directory or checkpoint prefix.")
+flags.DEFINE_string("output", None, "Pseudo-label folder to write.")
+flags.DEFINE_bool("overwrite", False, "Replace an existing pseudo-label folder at --output.")
+flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset of the unlabelled frames.")
+flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
+                    "stand-in of --profile.")
+flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
+flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without --data_root.")
+flags.DEFINE_integer("input_height", None, "Network input height (default: the run's).")
+flags.DEFINE_integer("input_width", None, "Network input width (default: the run's).")
+flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
+flags.DEFINE_enum("rule", "paper", ["paper", "original"], "Confidence rule.")
+flags.DEFINE_float("multi_threshold", 1000.0, "TV threshold of multi-instrument frames at "
+                   "256 x 320 (the 'original' rule: its TV > threshold branch).")
+flags.DEFINE_float("single_threshold", 400.0, "TV threshold of single-instrument frames at "
+                   "256 x 320 (paper rule).")
+flags.DEFINE_float("band_low", 400.0, "'original' rule: lower end of its TV band at 256 x 320.")
+flags.DEFINE_float("band_high", 700.0, "'original' rule: upper end of its TV band at 256 x 320.")
+
+
+def run_input_size(checkpoint: str):
+    """The input size recorded in the run's settings.json, or None."""
+    from ssl_pose.model.dau_net import model_dir_of
+
+    path = os.path.join(model_dir_of(checkpoint), "settings.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        size = json.load(f).get("data", {}).get("input_size")
+    return tuple(size) if size else None
+
+
+def model_depth(checkpoint: str) -> int:
+    """The network depth recorded in the run's model_config.json."""
+    from ssl_pose.model import load_model_config
+    from ssl_pose.model.dau_net import model_dir_of
+
+    return int(load_model_config(model_dir_of(checkpoint)).get("depth", 3))
+
+
+def distribution(values) -> str:
+    """``n, min / 25% / median / 75% / max`` of the values (``n=0`` when empty)."""
+    values = np.asarray(values, np.float64)
+    if not len(values):
+        return "n=0"
+    q = np.percentile(values, [0, 25, 50, 75, 100])
+    return f"n={len(values)}, min {q[0]:.1f} / 25% {q[1]:.1f} / median {q[2]:.1f} / " \
+           f"75% {q[3]:.1f} / max {q[4]:.1f}"
+
+
+def _check_flags():
+    if not FLAGS.checkpoint:
+        raise app.UsageError("--checkpoint is required (a training run directory)")
+    if not FLAGS.output:
+        raise app.UsageError("--output is required (the pseudo-label folder to write)")
+    from ssl_pose.data import pseudo_labels
+
+    index = os.path.join(FLAGS.output, pseudo_labels.INDEX_NAME)
+    if os.path.exists(index) and not FLAGS.overwrite:
+        raise app.UsageError(f"{index} exists; pass --overwrite to replace that folder")
+    if (FLAGS.input_height is None) != (FLAGS.input_width is None):
+        raise app.UsageError("give both --input_height and --input_width, or neither")
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    _check_flags()
+    logging.set_verbosity(logging.WARNING)
+    from ssl_pose import config, confidence, evaluation
+    from ssl_pose.data import pipeline, pseudo_labels, sources
+    from ssl_pose.model import check_input_size, load_model
+    from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed
+    from ssl_pose.training.progress import Progress
+    from ssl_pose.training.pseudo_label import ConfidenceRule
+
+    spec = config.get_spec(FLAGS.dataset)
+    try:
+        rule = ConfidenceRule(FLAGS.rule, FLAGS.multi_threshold, FLAGS.single_threshold,
+                              (FLAGS.band_low, FLAGS.band_high))
+        model, prefix = load_model(FLAGS.checkpoint)
+        size = ((FLAGS.input_height, FLAGS.input_width) if FLAGS.input_height is not None
+                else run_input_size(FLAGS.checkpoint) or spec.input_size)
+        check_input_size(size[0], size[1], model_depth(FLAGS.checkpoint))
+        source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
+                                        FLAGS.profile)
+        if source.root is None:
+            raise ValueError("pseudo-labelling needs the frames: give --data_root "
+                             "(data/README.md)")
+        records, _ = sources.load_split(source, "train")
+        unlabelled = [r for r in records if not r.labelled]
+        if not unlabelled:
+            raise ValueError(f"{source.description} has no unlabelled training frames")
+        table = pipeline.make_frame_table(unlabelled, spec, size, "unlabelled training frames")
+    except (ValueError, FileNotFoundError) as e:
+        raise app.UsageError(str(e)) from None
+    if model.output_shape[-1] != spec.num_maps:
+        raise app.UsageError(f"{FLAGS.checkpoint}: the model outputs {model.output_shape[-1]} "
+                             f"maps, {spec.name} needs {spec.num_maps}")
+    scaled = rule.scaled(size)
+    post = evaluation.scaled_postprocess(PostprocessSettings(), spec, size, True)
+    multi = spec.num_limbs > 0 and spec.max_instruments > 1
+    print(f"pseudo-labelling {len(table)} unlabelled {spec.name} training frames from "
+          f"{source.description} with {prefix} at {size[0]}x{size[1]}; rule '{rule.rule}', "
+          f"thresholds at this size: multi {scaled.multi_threshold:.1f}, single "
+          f"{scaled.single_threshold:.1f}, band {scaled.band[0]:.1f}..{scaled.band[1]:.1f}")
+
+    os.makedirs(FLAGS.output, exist_ok=True)
+    kept, all_tv = [], []
+    progress = Progress(len(table), log_every=max(len(table) // 10, 1))
+    done = 0
+    for batch in pipeline.build_eval_dataset(spec, table, size, FLAGS.batch_size,
+                                             with_targets=False):
+        maps = model(batch["image"], training=False).numpy()
+        tvs = confidence.total_variation_np(maps)
+        for row, frame_maps, tv in zip(batch["index"].numpy(), maps, tvs):
+            record = table.records[int(row)]
+            n = (len(parse_multi_detailed(frame_maps, float(tv), spec, post, size).instruments)
+                 if multi else 1)
+            all_tv.append(float(tv))
+            if not scaled.is_confident(float(tv), n):
+                continue
+            name = pseudo_labels.map_file_name(record.split, record.sequence, record.frame_index)
+            path = os.path.join(FLAGS.output, name)
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            with open(path, "wb") as f:
+                f.write(pseudo_labels.encode_maps(frame_maps))
+            kept.append(pseudo_labels.PseudoLabel(
+                spec.name, record.split, record.sequence, record.frame_index,
+                record.image_path, float(tv), name))
+        done += len(maps)
+        progress.update(done, {"kept": len(kept)})
+    progress.close()
+    settings = {
+        "checkpoint": prefix, "rule": rule.rule, "reference_size": list(rule.reference_size),
+        "thresholds": {"multi": rule.multi_threshold, "single": rule.single_threshold,
+                       "band": list(rule.band)},
+        "scaled_thresholds": {"multi": scaled.multi_threshold,
+                              "single": scaled.single_threshold, "band": list(scaled.band)},
+        "instrument_count": "post-processing parse" if multi else "single-instrument dataset",
+        "data": source.description, "synthetic": source.synthetic,
+        "frames_predicted": len(all_tv), "frames_kept": len(kept),
+    }
+    pseudo_labels.write_index(FLAGS.output, kept, (size[0], size[1], spec.num_maps), size,
+                              settings)
+    print(f"kept {len(kept)} of {len(all_tv)} frames ({100 * len(kept) / len(all_tv):.1f}%)")
+    print(f"TV of all frames:  {distribution(all_tv)}")
+    print(f"TV of kept frames: {distribution([k.tv for k in kept])}")
+    print(f"wrote {os.path.join(FLAGS.output, pseudo_labels.INDEX_NAME)}")
+    return 0
+
+
+def run():
+    app.run(main)
+
+
+if __name__ == "__main__":
+    run()

@@ -1,0 +1,128 @@
+"""`python -m experiments.train` as a user runs it: a short run on the smoke stand-in, resumed
+through a flagfile, and every bad input refused with its reason before training."""
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = ["--profile=smoke", "--base_features=4", "--depth=2", "--input_height=32",
+        "--input_width=40", "--log_every=1"]
+
+
+def _env(data_dir):
+    return dict(os.environ, SSL_POSE_DATA_DIR=data_dir, TF_CPP_MIN_LOG_LEVEL="3")
+
+
+def _train(args, data_dir):
+    proc = subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=REPO,
+                          env=_env(data_dir), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc.stdout
+
+
+@pytest.fixture(scope="module")
+def vat_run(synthetic_data_dir, tmp_path_factory):
+    """A 2-step VAT run, then resumed to 4 steps from a flagfile."""
+    model_dir = tmp_path_factory.mktemp("run") / "vat"
+    first = _train([*TINY, "--method=vat", "--iterations=2", f"--model_dir={model_dir}"],
+                   synthetic_data_dir)
+    flagfile = model_dir.parent / "flags.txt"
+    flagfile.write_text("\n".join([*TINY, "--method=vat", "--iterations=4",
+                                   f"--model_dir={model_dir}"]) + "\n")
+    second = _train([f"--flagfile={flagfile}"], synthetic_data_dir)
+    return model_dir, first, second
+
+
+def test_run_writes_resolved_settings_and_resumes(vat_run):
+    model_dir, first, second = vat_run
+    assert "SYNTHETIC" in first and "completed at step 2" in first
+    assert "completed at step 4" in second and "step 3/4" in second and "step 1/4" not in second
+    settings = json.loads((model_dir / "settings.json").read_text())
+    # dataset-dependent defaults resolved to the paper's EndoVis values
+    assert settings["model"]["dropout"] == 0.1
+    assert settings["data"]["augment"] == "endovis"
+    assert settings["data"]["input_size"] == [32, 40]
+    assert settings["loop"]["checkpoint_every"] == 250  # VAT's interval
+    assert settings["vat"] == {"epsilon": 1.0, "xi": 1e-6, "power_iterations": 1}
+    assert settings["data"]["data_root"].endswith("endovis-smoke")
+    assert (model_dir / "ckpt-4.index").is_file() and (model_dir / "ckpt-2.index").is_file()
+    assert os.listdir(model_dir / "train")
+
+
+BAD_INPUTS = '''
+import json, sys
+from absl import app
+from experiments import train as cmd
+
+results = []
+for argv in json.loads(sys.argv[1]):
+    try:
+        cmd.FLAGS.unparse_flags()
+        cmd.FLAGS(["train", *argv])
+        cmd.main(["train"])
+        results.append("no error")
+    except (app.UsageError, Exception) as e:
+        results.append(f"{type(e).__name__}: {e}")
+print(json.dumps(results))
+'''
+
+
+def test_bad_inputs_fail_before_training_with_the_reason(vat_run, synthetic_data_dir, tmp_path):
+    model_dir, _, _ = vat_run
+    fresh = str(tmp_path / "fresh")
+    cases = [
+        (["--method=bogus"], "unknown method 'bogus'"),
+        (["--dataset=kitti"], "value should be one of <endovis|rmit>"),
+        (["--method=mean_teacher", "--batch_size=1"], "batch_size 1 is too small"),
+        (["--method=vat", "--batch_size=2", "--labelled_fraction=0.4"], "0 >= 1 labelled"),
+        (["--method=pseudo_label"], "needs a pseudo-label folder"),
+        (["--method=pseudo_label", f"--pseudo_label_dir={tmp_path / 'none'}"], "is not a folder"),
+        (["--base_features=8", f"--model_dir={model_dir}"], "different architecture"),
+        (["--distribute=multi_worker"], "needs the TF_CONFIG"),
+        (["--input_height=31"], "expected multiples of 2"),
+    ]
+    argvs = [[*TINY, f"--model_dir={fresh}", "--iterations=1", *args] for args, _ in cases]
+    env = _env(synthetic_data_dir)
+    env.pop("TF_CONFIG", None)
+    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(BAD_INPUTS), json.dumps(argvs)],
+                          cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    messages = json.loads(proc.stdout.strip().splitlines()[-1])
+    for (args, expected), message in zip(cases, messages):
+        assert expected in message, (args, message)
+    assert not os.path.exists(fresh)  # nothing was trained or written
+    assert not (model_dir / "ckpt-5.index").exists()
+
+
+def test_pseudo_label_command_writes_a_folder_that_trains(vat_run, synthetic_data_dir, tmp_path):
+    from ssl_pose.data import pseudo_labels
+
+    model_dir, _, _ = vat_run
+    folder = tmp_path / "pseudo"
+    env = _env(synthetic_data_dir)
+    # thresholds of 0 keep every frame: the untrained network's TV is not meaningful
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.pseudo_label", f"--checkpoint={model_dir}",
+         f"--output={folder}", "--profile=smoke", "--multi_threshold=0",
+         "--single_threshold=0"], cwd=REPO, env=env, capture_output=True, text=True,
+        timeout=300)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    labels, header = pseudo_labels.read_index(str(folder))
+    assert "kept 16 of 16 frames" in proc.stdout and len(labels) == 16  # smoke: 16 unlabelled
+    assert header["map_shape"] == [32, 40, 9] and header["settings"]["rule"] == "paper"
+    assert header["settings"]["scaled_thresholds"]["band"] == [50.0, 87.5]
+    maps = pseudo_labels.decode_maps((folder / labels[0].file).read_bytes(), (32, 40, 9))
+    from ssl_pose.confidence import total_variation_np
+
+    assert total_variation_np(maps) == pytest.approx(labels[0].tv, rel=1e-2)
+    again = subprocess.run(
+        [sys.executable, "-m", "experiments.pseudo_label", f"--checkpoint={model_dir}",
+         f"--output={folder}"], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert again.returncode != 0 and "pass --overwrite" in again.stderr
+    out = _train([*TINY, "--method=pseudo_label", f"--pseudo_label_dir={folder}",
+                  "--iterations=2", f"--model_dir={tmp_path / 'pl'}"], synthetic_data_dir)
+    assert "16 pseudo-labelled" in out and "completed at step 2" in out
