@@ -17,11 +17,15 @@ Three matching rules, per frame and joint type:
     As ``paper``, and every unmatched prediction is an FP as well.
 ``original``
     The original evaluate.py, whose published EndoVis numbers the paper's rule does not
-    reproduce (see ``_original_frame`` for each behaviour and what is approximated).
+    reproduce (see ``_original_frame`` for each behaviour and what is approximated). For a
+    single-instrument dataset it is the ``paper`` rule below (the original RMIT evaluation).
 
-For a single-instrument dataset (RMIT: one ground-truth and one predicted instrument per frame)
-``paper`` and ``strict`` reduce to precision = recall = fraction of frames whose joint lies
-within T.
+Single-instrument datasets (``spec.max_instruments == 1``, RMIT): the paper reports precision =
+recall = fraction of frames whose joint lies within T (Tables 3 and 10; the original's RMIT
+evaluation counted exactly that). Section 8's EndoVis rule taken literally would give recall 1
+whenever a joint is predicted, however far off, because a far match is only an FP. So for these
+datasets a match at distance >= T is an FP and also an FN (the joint was not found), under
+every rule; with one prediction per frame and joint, precision = recall = fraction within T.
 
 RMSE = sqrt(sum of squared TP distances / TP); MAE = sum of TP distances / TP (pixels). A
 ratio with a zero denominator is NaN; F1 is 0 when precision + recall is 0.
@@ -113,11 +117,14 @@ def _match(gt_xy: np.ndarray, pred_xy: np.ndarray, cost: np.ndarray | None = Non
     return cost[rows, cols]
 
 
-def _count(counts: JointCounts, j: int, matched_sq: np.ndarray, threshold: float) -> None:
+def _count(counts: JointCounts, j: int, matched_sq: np.ndarray, threshold: float,
+           far_is_miss: bool = False) -> None:
     dist = np.sqrt(matched_sq)
     tp = dist < threshold
     counts.tp[j] += tp.sum()
     counts.fp[j] += (~tp).sum()
+    if far_is_miss:
+        counts.fn[j] += (~tp).sum()
     counts.sq_error[j] += matched_sq[tp].sum()
     counts.abs_error[j] += dist[tp].sum()
 
@@ -129,7 +136,7 @@ def _paper_frame(pred, gt, spec, strict: bool) -> JointCounts:
         g = gt[np.isfinite(gt[:, j]).all(-1), j]
         p = pred[np.isfinite(pred[:, j]).all(-1), j]
         matched = _match(g, p)
-        _count(counts, j, matched, spec.threshold_px)
+        _count(counts, j, matched, spec.threshold_px, far_is_miss=spec.max_instruments == 1)
         counts.fn[j] += max(0, n_instruments - len(p))
         if strict:
             counts.fp[j] += len(p) - len(matched)
@@ -231,7 +238,7 @@ def evaluate_frame(prediction, ground_truth, spec, rule: str = "paper", fallback
         raise ValueError(f"unknown evaluation rule {rule!r}; expected one of {RULES}")
     pred = _check_frame(prediction, spec.num_joints, "prediction")
     gt = _check_frame(ground_truth, spec.num_joints, "ground truth")
-    if rule == "original":
+    if rule == "original" and spec.max_instruments > 1:
         return _original_frame(pred, gt, spec, fallback)
     return _paper_frame(pred, gt, spec, strict=rule == "strict")
 
