@@ -28,3 +28,15 @@ table1: $(STAMP)
 
 clean-venv:
 	rm -rf $(VENV)
+
+# --- paper tables 2-12 (experiments/tables.py; README.md, "Paper tables") ---
+# make table5 [PROFILE=quick|smoke|paper] [DATA_ROOT=DIR holding endovis/ and rmit/]
+PAPER_TABLES := table2 table3 table4 table5 table6 table7 table8 table9 table10 table11 table12
+.PHONY: $(PAPER_TABLES)
+
+$(PAPER_TABLES): table%: $(STAMP)
+	$(PY) -m experiments.tables --table=$* $(TABLE_FLAGS)
+
+tables: $(STAMP)
+	$(PY) -m experiments.tables --table=all $(TABLE_FLAGS)
+# --- end of paper tables ---

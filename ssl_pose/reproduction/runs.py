@@ -247,7 +247,8 @@ def resolve(spec: RunSpec, data: DataConfig, results_dir: str) -> ResolvedRun:
         "package_version": ssl_pose.__version__,
     }
     if teacher is not None:
-        pl_flags = {"dataset": spec.dataset, "checkpoint": teacher.directory}
+        pl_flags = {"dataset": spec.dataset, "checkpoint": teacher.directory,
+                    "overwrite": True}  # a folder without its done-marker is incomplete
         pl_flags.update(data.flags(spec.dataset))
         pl_flags.update(input_height=teacher.input_size[0], input_width=teacher.input_size[1])
         pl_flags.update(dict(spec.pseudo_label_flags))
