@@ -198,10 +198,9 @@ def fake_python(tmp_path, monkeypatch):
     return str(wrapper), calls
 
 
+# The commands' flags, plus those Tables 2 and 5 use once the commands define them.
 ALL_FLAGS = {m: runs.command_flags(m) | {"rmit_crops", "tv_boost"}
-             for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE)}
-ALL_FLAGS[runs.PSEUDO_LABEL_MODULE] = {"checkpoint", "output", "dataset", "profile",
-                                       "input_height", "input_width"}
+             for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE, runs.PSEUDO_LABEL_MODULE)}
 
 
 def test_runner_caches_steps_and_force_retrains(tmp_path, fake_python):
@@ -427,3 +426,17 @@ def test_tables_command_rejects_bad_flags():
                            "--profile=smoke", "--rmit_root=/nonexistent"], cwd=REPO,
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "runs on the synthetic stand-in" in proc.stderr
+
+
+def test_paper_profile_needs_the_real_data(tmp_path):
+    from experiments.tables import data_config
+
+    with pytest.raises(ValueError, match="no rmit folder was given: pass --data_root"):
+        runs.DataConfig(profiles.get_profile("paper")).check({"rmit"})
+    (tmp_path / "endovis").mkdir()
+    (tmp_path / "rmit").mkdir()
+    data = data_config("paper", str(tmp_path), None, None, None)
+    assert data.endovis_root == str(tmp_path / "endovis")
+    assert data.flags("rmit") == {"data_root": str(tmp_path / "rmit")}
+    assert data.description("rmit").startswith("real data at data_root=")
+    data.check({"endovis", "rmit"})
