@@ -80,21 +80,18 @@ def test_nms_keeps_separate_peaks_and_drops_weak_or_dominated_ones():
     maps[..., 0] = _gaussian((60, 60), 10, 10) + _gaussian((60, 60), 10, 45)  # 35 px apart: both
     maps[30, 30, 1], maps[30, 36, 1] = 1.0, 0.6  # 6 px apart: the weaker one is suppressed
     maps[..., 2] = 0.05 * _gaussian((60, 60), 30, 30)  # below the 0.1 threshold: none
-    peaks = multi.nms_peaks(maps, SETTINGS)
-    assert sorted(zip(*np.nonzero(peaks[..., 0]))) == [(10, 10), (10, 45)]
-    assert list(zip(*np.nonzero(peaks[..., 1]))) == [(30, 30)]
-    assert not peaks[..., 2].any()
+    rows, cols, channels = np.unravel_index(multi.nms_peaks(maps, SETTINGS), maps.shape)
+    assert sorted(zip(rows.tolist(), cols.tolist(), channels.tolist())) == [
+        (10, 10, 0), (10, 45, 0), (30, 30, 1)]
 
 
 def test_top_k_takes_the_most_confident_once_each():
     blurred = np.zeros((40, 200, 1), np.float32)
-    peaks = np.zeros(blurred.shape, bool)
     values = [0.3, 0.9, 0.5, 0.7, 0.2, 0.8, 0.6]  # 7 peaks 25 px apart, raster order
     for i, v in enumerate(values):
         blurred[5, 10 + 25 * i, 0] = v
-        peaks[5, 10 + 25 * i, 0] = True
     blurred[30, 100, 0] = blurred[30, 101, 0] = 0.95  # a plateau of two equal peaks
-    peaks[30, 100, 0] = peaks[30, 101, 0] = True
+    peaks = np.flatnonzero(blurred)
     (c,) = multi.top_k_candidates(blurred, peaks, SETTINGS)
     np.testing.assert_allclose(c.confidence, [0.95, 0.9, 0.8, 0.7, 0.6])
     assert c.rows_cols.tolist() == [[30, 100], [5, 35], [5, 135], [5, 85], [5, 160]]

@@ -52,15 +52,25 @@ def resolve_sizes(maps: np.ndarray, spec, input_size, frame_size):
 _FLUSH_BELOW = 1e-30
 
 
-def gaussian_blur(maps: np.ndarray, ksize: int, settings: PostprocessSettings) -> np.ndarray:
-    """OpenCV Gaussian blur of every channel of ``(H, W, C)`` float32 maps, with the sigma and
-    border of ``settings``; values of magnitude below 1e-30 count as 0. ``maps`` is not
-    modified."""
-    src = np.array(maps, dtype=np.float32, order="C")
-    src[np.abs(src) < _FLUSH_BELOW] = 0.0
+def flushed_copy(maps) -> np.ndarray:
+    """A C-contiguous float32 copy of ``maps`` with values of magnitude below 1e-30 set to 0."""
+    out = np.array(maps, dtype=np.float32, order="C")
+    out[np.abs(out) < _FLUSH_BELOW] = 0.0
+    return out
+
+
+def blur_flushed(src: np.ndarray, ksize: int, settings: PostprocessSettings) -> np.ndarray:
+    """OpenCV Gaussian blur of every channel of a ``flushed_copy`` ``(H, W, C)``, with the sigma
+    and border of ``settings``."""
     out = cv2.GaussianBlur(src, (ksize, ksize), settings.blur_sigma,
                            borderType=BLUR_BORDERS[settings.blur_border])
-    return out.reshape(maps.shape)
+    return out.reshape(src.shape)
+
+
+def gaussian_blur(maps: np.ndarray, ksize: int, settings: PostprocessSettings) -> np.ndarray:
+    """``blur_flushed`` of ``flushed_copy(maps)``: values of magnitude below 1e-30 count as 0;
+    ``maps`` is not modified."""
+    return blur_flushed(flushed_copy(maps), ksize, settings)
 
 
 def to_frame(rows_cols: np.ndarray, input_size, frame_size) -> np.ndarray:

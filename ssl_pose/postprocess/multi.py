@@ -19,7 +19,8 @@ import cv2
 import numpy as np
 from scipy import optimize
 
-from ssl_pose.postprocess.common import Instrument, check_maps, gaussian_blur, resolve_sizes, to_frame
+from ssl_pose.postprocess.common import (
+    Instrument, blur_flushed, check_maps, flushed_copy, gaussian_blur, resolve_sizes, to_frame)
 from ssl_pose.postprocess.settings import PostprocessSettings
 
 
@@ -97,24 +98,29 @@ def peak_thresholds(blurred: np.ndarray, settings: PostprocessSettings) -> np.nd
 
 
 def nms_peaks(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
-    """Boolean ``(H, W, J)`` mask of thresholded local maxima of contiguous blurred joint maps.
+    """Thresholded local maxima of contiguous ``(H, W, J)`` blurred joint maps.
 
     A peak is a pixel equal to the ``nms_window`` x ``nms_window`` maximum filter of its channel
     (``cv2.dilate`` with a rectangular kernel, identical to the original's
     ``scipy.ndimage.maximum_filter``; the window spans offsets ``[-w/2, w/2 - 1]``) and at or
     above its channel's ``peak_thresholds``. As the original.
+
+    Returns:
+      int64 flat indices into ``blurred`` (C order; ``np.unravel_index`` gives (row, col,
+      channel)), increasing.
     """
     kernel = np.ones((settings.nms_window, settings.nms_window), np.uint8)
     local_max = cv2.dilate(blurred, kernel).reshape(blurred.shape)
-    above = np.flatnonzero(blurred >= peak_thresholds(blurred, settings))
-    peaks = np.zeros(blurred.shape, dtype=bool)
-    peaks.flat[above] = blurred.flat[above] == local_max.flat[above]
-    return peaks
+    flat = np.flatnonzero(blurred == local_max)
+    thresholds = peak_thresholds(blurred, settings)
+    return flat[blurred.reshape(-1)[flat] >= thresholds[flat % blurred.shape[-1]]]
 
 
 def top_k_candidates(blurred: np.ndarray, peaks: np.ndarray,
                      settings: PostprocessSettings) -> list[Candidates]:
     """Up to ``max_candidates`` peaks per channel, taken by confidence, each position once.
+
+    ``peaks`` are ``nms_peaks`` flat indices into ``blurred`` ``(H, W, J)``.
 
     Departure from the original: it picked candidates from the binary peak mask in raster order
     (every peak had value 1), zeroing a 10x10 window after each pick and stopping at (0, 0); near
@@ -127,7 +133,7 @@ def top_k_candidates(blurred: np.ndarray, peaks: np.ndarray,
     """
     radius = settings.nms_window // 2
     num_joints = blurred.shape[-1]
-    flat = np.flatnonzero(peaks)
+    flat = np.asarray(peaks, dtype=np.int64)
     values = blurred.reshape(-1)[flat]
     channel = flat % num_joints
     order = np.lexsort((-values, channel))
@@ -160,8 +166,10 @@ def high_boost(limb_maps: np.ndarray, tv: float | None, settings: PostprocessSet
     low, high = settings.tv_boost_band
     if tv is None or not low < tv < high:
         return limb_maps
-    blurred = gaussian_blur(limb_maps, settings.boost_blur_ksize, settings)
-    return cv2.addWeighted(np.ascontiguousarray(limb_maps), 2.0, blurred, -1.0, 0.0).reshape(limb_maps.shape)
+    boosted = flushed_copy(limb_maps)
+    blurred = blur_flushed(boosted, settings.boost_blur_ksize, settings)
+    cv2.addWeighted(boosted, 2.0, blurred, -1.0, 0.0, dst=boosted)
+    return boosted
 
 
 def limb_scores(rows_cols_a: np.ndarray, rows_cols_b: np.ndarray, limb_map: np.ndarray,

@@ -1,0 +1,120 @@
+"""Speed benchmarks of the pipeline's stages, on this machine's CPU.
+
+  python -m experiments.benchmark [--what=all|postprocess[,...]] [--repeats=200] [--seed=0]
+
+Each benchmark is one named function of BENCHMARKS; --what picks some by name (comma
+separated, default all). Each prints its figures (median and 90th percentile wall time per
+call, milliseconds) and returns them as a dict.
+
+postprocess: maps -> instruments for one frame, on realistic stand-ins of network output:
+  * multi-instrument (EndoVis, 256 x 320 x 9): rendered targets of two instruments
+    (``ssl_pose.data.targets.render_targets``) plus Gaussian noise, parsed with the TV gate
+    inside the uncertain band (the slowest path: the connection maps are high-boosted) and
+    without TV gating;
+  * single-instrument (RMIT, 288 x 384 x 4): rendered targets of one instrument plus noise.
+  The target of the paper's post-processing speed here is a median of 5 ms per EndoVis frame
+  (Du et al. report 89 ms of post-processing).
+"""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+
+# Two EndoVis instruments entering from either side, (x, y) original-frame pixels.
+ENDOVIS_INSTRUMENTS = np.array([
+    [[330, 300], [335, 270], [250, 250], [160, 230], [10, 200]],
+    [[420, 310], [400, 335], [480, 380], [560, 420], [710, 470]]], np.float32)
+# One RMIT instrument (tip1, tip2, shaft, end), original-frame pixels.
+RMIT_INSTRUMENT = np.array([[[300, 200], [320, 215], [360, 260], [520, 420]]], np.float32)
+NOISE_STD = 0.01
+NOISE_SIGMA_PX = 4.0
+
+
+def define_flags():
+    """Defines the flags (only when run as a program)."""
+    flags.DEFINE_list("what", ["all"], f"Benchmarks to run: all or some of {sorted(BENCHMARKS)}.")
+    flags.DEFINE_integer("repeats", 200, "Timed calls per measurement.")
+    flags.DEFINE_integer("seed", 0, "Seed of the noise added to the rendered maps.")
+
+
+def _noisy_targets(keypoints_frame_px, spec, rng) -> np.ndarray:
+    """Rendered target maps at the spec's input size plus smooth noise, float32.
+
+    The noise is white noise low-passed by a Gaussian of sigma NOISE_SIGMA_PX and scaled to
+    standard deviation NOISE_STD: network outputs are smooth, and white noise would give them
+    a total variation tens of times that of real outputs.
+    """
+    import cv2
+
+    from ssl_pose import coords
+    from ssl_pose.data.targets import render_targets
+
+    keypoints = coords.frame_to_input(keypoints_frame_px, spec.frame_size, spec.input_size)
+    maps = render_targets(keypoints.astype(np.float32), spec, spec.input_size).numpy()
+    noise = rng.normal(0.0, 1.0, maps.shape).astype(np.float32)
+    noise = np.stack([cv2.GaussianBlur(noise[..., c], (0, 0), NOISE_SIGMA_PX)
+                      for c in range(maps.shape[-1])], axis=-1)
+    return (maps + noise * (NOISE_STD / noise.std())).astype(np.float32)
+
+
+def _time(fn, repeats: int) -> dict[str, float]:
+    """Median, 90th-percentile and least wall time of ``fn()`` in ms, after 5 untimed calls
+    (the least is the closest to an idle machine's figure when others share the CPU)."""
+    for _ in range(5):
+        fn()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    ms = np.asarray(times) * 1e3
+    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)),
+            "min_ms": float(ms.min())}
+
+
+def bench_postprocess(repeats: int, seed: int) -> dict[str, dict[str, float]]:
+    """Post-processing time per frame (see the module docstring)."""
+    from ssl_pose import confidence
+    from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC
+    from ssl_pose.postprocess import parse_multi, parse_single
+
+    rng = np.random.default_rng(seed)
+    endovis = _noisy_targets(ENDOVIS_INSTRUMENTS, ENDOVIS_SPEC, rng)
+    rmit = _noisy_targets(RMIT_INSTRUMENT, RMIT_SPEC, rng)
+    found = parse_multi(endovis, None, ENDOVIS_SPEC)
+    print(f"postprocess: EndoVis stand-in {endovis.shape}, TV "
+          f"{float(confidence.total_variation_np(endovis)):.0f}, noise std {NOISE_STD} "
+          f"(sigma {NOISE_SIGMA_PX} px), {len(found)} instruments parsed; load average "
+          f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    results = {
+        "multi, TV in band (high-boost)": _time(lambda: parse_multi(endovis, 800.0, ENDOVIS_SPEC), repeats),
+        "multi, no TV gate": _time(lambda: parse_multi(endovis, None, ENDOVIS_SPEC), repeats),
+        f"single {rmit.shape}": _time(lambda: parse_single(rmit, RMIT_SPEC), repeats),
+    }
+    for name, figures in results.items():
+        print(f"  {name:34s} median {figures['median_ms']:6.2f} ms   p90 {figures['p90_ms']:6.2f} ms"
+              f"   min {figures['min_ms']:6.2f} ms   ({repeats} calls)")
+    return results
+
+
+BENCHMARKS = {"postprocess": bench_postprocess}
+
+
+def main(argv):
+    del argv
+    names = sorted(BENCHMARKS) if FLAGS.what == ["all"] else FLAGS.what
+    unknown = [n for n in names if n not in BENCHMARKS]
+    if unknown:
+        raise app.UsageError(f"unknown benchmark(s) {unknown}; expected all or some of {sorted(BENCHMARKS)}")
+    for name in names:
+        BENCHMARKS[name](repeats=FLAGS.repeats, seed=FLAGS.seed)
+
+
+if __name__ == "__main__":
+    define_flags()
+    app.run(main)
