@@ -259,6 +259,27 @@ def test_table_layout_from_metrics(tmp_path, fake_python):
         tables.ENDOVIS_SUPERVISED]
 
 
+def test_sweep_and_rmit_layouts_from_metrics(tmp_path, fake_python):
+    python, calls = fake_python
+    builder = tables.TableBuilder(runs.Runner(str(tmp_path / "res"), _smoke_data(),
+                                              python=python), ALL_FLAGS)
+    table2 = builder.build(tables.get_table(2)).panels[0]
+    assert table2.columns[3].title == "Avr"
+    # Shaft, Tip1, Tip2 are joints 2, 0, 1: MAE 3, 1, 2 px; Avr their mean (End left out)
+    assert [table2.ours[(0, j)][0] for j in range(4)] == pytest.approx([3.0, 1.0, 2.0, 2.0])
+    train = [c[1] for c in calls() if c[0] == "experiments.train"]
+    assert len(train) == 8 and all(t["rmit_crops"] == "true" for t in train)
+    assert {(t["input_height"], t["input_width"]) for t in train} == {("32", "32")}
+    assert [t["activation"] for t in train][-2:] == ["lrelu", "rlrelu"]
+    assert all(c[1]["rmit_crops"] == "true" for c in calls() if c[0] == "experiments.evaluate")
+    table10 = builder.build(tables.get_table(10)).panels[0]
+    assert table10.rows == ("Tip1", "Tip2", "Shaft", "Avr")
+    assert table10.ours[(3, 0)] == pytest.approx((50.0, 100.0, 3.0))  # rmse mean of 2, 3, 4
+    table4 = builder.build(tables.get_table(4)).panels[0]
+    assert [table4.ours[(i, 0)] for i in range(5)] == [(0.0125,)] * 5
+    assert table4.paper[(3, 0)] == (0.002288,)
+
+
 def test_missing_flags_make_the_table_unavailable(tmp_path):
     flags = {m: runs.command_flags(m) for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE)}
     flags[runs.TRAIN_MODULE].discard("dilation")
