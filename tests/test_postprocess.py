@@ -39,7 +39,7 @@ def test_defaults_are_the_papers():
 
 
 @pytest.mark.parametrize("field, value, message", [
-    ("multi_blur_ksize", 20, "odd"), ("nms_window", 0, ">= 1"), ("blur_border", "wrap", "constant"),
+    ("multi_blur_ksize", 20, "odd"), ("nms_window", 0, ">= 1"), ("min_limb_samples", 1, ">= 2"), ("blur_border", "wrap", "constant"),
     ("tv_boost_band", (1000.0, 700.0), "low <= high"), ("max_instruments", 0, ">= 1")])
 def test_bad_settings_are_refused(field, value, message):
     with pytest.raises(ValueError, match=message):

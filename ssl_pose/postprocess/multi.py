@@ -13,7 +13,6 @@ to (x, y) original-frame pixels with ``ssl_pose.coords.input_to_frame``.
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import cv2
 import numpy as np

@@ -38,9 +38,9 @@ class PostprocessSettings:
         callers parsing maps of another resolution must rescale the band themselves (e.g.
         ``ssl_pose.confidence.scale_tv_threshold``); the settings take it as given.
       max_candidates: at most this many peaks per joint channel, the most confident first (k=5).
-      min_limb_samples: least number of samples of a line integral; a segment of length ``L``
-        pixels is sampled at ``max(min_limb_samples, ceil(L) + 1)`` evenly spaced points
-        (endpoints included, about one per pixel of length).
+      min_limb_samples: least number of samples of a line integral (>= 2: both endpoints); a
+        segment of length ``L`` pixels is sampled at ``max(min_limb_samples, ceil(L) + 1)``
+        evenly spaced points (endpoints included, about one per pixel of length).
       min_limb_score: a Hungarian pair whose mean connection value along the segment is below
         this is dropped (the original kept every pair). 0.1 is the lowest joint peak threshold:
         a pair counts as connected at the level at which a peak counts as detected. A true
@@ -72,9 +72,10 @@ class PostprocessSettings:
         if self.blur_border not in BLUR_BORDERS:
             raise ValueError(f"PostprocessSettings.blur_border={self.blur_border!r}: expected one "
                              f"of {tuple(BLUR_BORDERS)}")
-        for name in ("nms_window", "max_candidates", "min_limb_samples"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"PostprocessSettings.{name}={getattr(self, name)}: expected >= 1")
+        for name, least in (("nms_window", 1), ("max_candidates", 1), ("min_limb_samples", 2)):
+            if getattr(self, name) < least:
+                raise ValueError(
+                    f"PostprocessSettings.{name}={getattr(self, name)}: expected >= {least}")
         if self.max_instruments is not None and self.max_instruments < 1:
             raise ValueError(
                 f"PostprocessSettings.max_instruments={self.max_instruments}: expected >= 1 or None")
