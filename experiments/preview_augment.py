@@ -40,7 +40,7 @@ def preview_grid(spec, table, ops, samples, seed, input_size, columns=5):
 
     def load(row):
         kp = tf.constant(table.keypoints[row])
-        return {"image": images.load_frame(tf.constant(table.paths[row]), input_size),
+        return {"image": table.load_image(tf.constant(table.paths[row])),
                 "maps": targets.render_targets(kp, spec, input_size), "keypoints": kp}
 
     tiles, captions = [], []

@@ -126,3 +126,22 @@ def test_bad_stream_settings_are_refused_before_work(tables):
     with pytest.raises(FileNotFoundError, match="not a pseudo-label folder"):
         pipeline.build_train_dataset("pseudo", SPEC, labelled, pipeline.PipelineSettings(SIZE),
                                      pseudo_folder="/nonexistent/pseudo")
+
+
+def test_frame_cache_gives_the_same_pixels_and_skips_undecodable_bodies(train_records, tmp_path):
+    records = [r for r in train_records if r.labelled][:3]
+    data = bytearray(open(records[2].image_path, "rb").read())
+    data[60:4000] = bytes(len(data[60:4000]))  # header and IEND intact, body garbage
+    corrupt = tmp_path / "corrupt.png"
+    corrupt.write_bytes(bytes(data))
+    records[2] = dataclasses.replace(records[2], image_path=str(corrupt))
+    cached = pipeline.make_frame_table(records, SPEC, SIZE, cache_dir=str(tmp_path / "cache"))
+    direct = pipeline.make_frame_table(records[:2], SPEC, SIZE, cache_dir=None)
+    assert cached.cached and not direct.cached
+    assert [p.path for p in cached.skipped] == [str(corrupt)]
+    assert cached.skipped[0].reason == "image could not be decoded"
+    for row in range(2):
+        np.testing.assert_array_equal(cached.load_image(tf.constant(cached.paths[row])).numpy(),
+                                      direct.load_image(tf.constant(direct.paths[row])).numpy())
+    again = pipeline.make_frame_table(records[:2], SPEC, SIZE, cache_dir=str(tmp_path / "cache"))
+    assert list(again.paths) == list(cached.paths)  # reused, not rebuilt

@@ -1,4 +1,4 @@
-"""Frame files: a cheap integrity scan before a run, and decode + resize + normalise in TF.
+"""Frame files: an integrity scan before a run, a resized-frame cache, decode + normalise in TF.
 
 A long run must never die on one bad frame nor drop one silently. ``scan_images`` checks every
 file before work starts (exists, non-empty, a PNG/JPEG/BMP signature, and for PNG/JPEG the end
@@ -9,9 +9,11 @@ time by ``tf.data`` ``ignore_errors`` with a logged warning naming the error.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 
 import tensorflow as tf
+from absl import logging
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_END = b"IEND\xaeB`\x82"
@@ -63,10 +65,12 @@ def load_frame(path: tf.Tensor, input_size: tuple[int, int]) -> tf.Tensor:
     """Read one frame file and return float32 ``(H, W, 3)`` RGB in [-1, 1] at ``input_size``.
 
     Bilinear resize with half-pixel centres (as OpenCV's ``INTER_LINEAR``, REFERENCE.md section
-    2), then ``(v - 127.5) / 127.5``. Grey or RGBA files are converted to RGB.
+    2), rounded to 8 bits as OpenCV's resize of a uint8 frame is (so cached and uncached frames
+    are identical, see ``cache_frames``), then ``(v - 127.5) / 127.5``. Grey or RGBA files are
+    converted to RGB.
     """
     image = tf.io.decode_image(tf.io.read_file(path), channels=3, expand_animations=False)
-    return normalise(resize(image, input_size))
+    return normalise(_to_uint8(resize(image, input_size)))
 
 
 def resize(image: tf.Tensor, input_size: tuple[int, int]) -> tf.Tensor:
@@ -77,3 +81,72 @@ def resize(image: tf.Tensor, input_size: tuple[int, int]) -> tf.Tensor:
 def normalise(image: tf.Tensor) -> tf.Tensor:
     """Pixel values 0..255 -> [-1, 1] as ``(v - 127.5) / 127.5``, float32."""
     return (tf.cast(image, tf.float32) - 127.5) / 127.5
+
+
+CACHE_ENV = "SSL_POSE_CACHE_DIR"
+_CACHE_VERSION = 1
+
+
+def default_cache_dir() -> str:
+    """``$SSL_POSE_CACHE_DIR``, else ``~/.cache/ssl_pose/frames``."""
+    return os.environ.get(CACHE_ENV) or os.path.join(
+        os.path.expanduser("~"), ".cache", "ssl_pose", "frames")
+
+
+def cache_file(path: str, input_size, cache_dir: str) -> str:
+    """Where the resized frame of ``path`` lives in the cache (keyed by path, size, mtime)."""
+    stat = os.stat(path)
+    key = f"{os.path.abspath(path)}|{stat.st_size}|{stat.st_mtime_ns}|{_CACHE_VERSION}"
+    digest = hashlib.sha1(key.encode()).hexdigest()
+    h, w = input_size
+    return os.path.join(cache_dir, f"{h}x{w}", digest[:2], digest[2:] + ".u8")
+
+
+def cache_frames(paths, input_size, cache_dir: str, what: str = "frames"):
+    """Decode and resize every frame once into a raw uint8 cache; (cache paths, problems).
+
+    Frames are stored as raw ``(H, W, 3)`` uint8 at ``input_size`` (what ``load_frame``
+    computes before normalising), so training reads them with ``tf.io.decode_raw`` instead of
+    decoding a full-size PNG per sample. Entries are keyed by the source path, size and
+    modification time and written atomically; frames that fail to decode are returned as
+    problems (and get no cache path). Missing entries are built in parallel with tf.data.
+    """
+    paths = list(paths)
+    targets = [cache_file(p, input_size, cache_dir) for p in paths]
+    todo = [i for i, t in enumerate(targets) if not os.path.exists(t)]
+    failed = set()
+    if todo:
+        logging.info("caching %d of %d %s at %dx%d in %s", len(todo), len(paths), what,
+                     input_size[0], input_size[1], cache_dir)
+        size = tuple(int(v) for v in input_size)
+
+        def decode(i, path):
+            image = tf.io.decode_image(tf.io.read_file(path), channels=3, expand_animations=False)
+            return i, _to_uint8(resize(image, size))
+
+        ds = tf.data.Dataset.from_tensor_slices((tf.constant(todo, tf.int64),
+                                                 tf.constant([paths[i] for i in todo])))
+        ds = ds.map(decode, num_parallel_calls=tf.data.AUTOTUNE).ignore_errors(log_warning=True)
+        done = set()
+        for i, pixels in ds.as_numpy_iterator():
+            os.makedirs(os.path.dirname(targets[i]), exist_ok=True)
+            tmp = f"{targets[i]}.tmp{os.getpid()}"
+            with open(tmp, "wb") as f:
+                f.write(pixels.tobytes())
+            os.replace(tmp, targets[i])
+            done.add(int(i))
+        failed = set(todo) - done
+    problems = [ImageProblem(paths[i], "image could not be decoded") for i in sorted(failed)]
+    return [None if i in failed else t for i, t in enumerate(targets)], problems
+
+
+def load_cached_frame(path: tf.Tensor, input_size: tuple[int, int]) -> tf.Tensor:
+    """A frame from :func:`cache_frames`' cache: float32 ``(H, W, 3)`` in [-1, 1]."""
+    h, w = input_size
+    pixels = tf.reshape(tf.io.decode_raw(tf.io.read_file(path), tf.uint8), (h, w, 3))
+    return normalise(pixels)
+
+
+def _to_uint8(image: tf.Tensor) -> tf.Tensor:
+    """Round a resized 0..255 float image to uint8, as OpenCV's resize of a uint8 frame."""
+    return tf.cast(tf.clip_by_value(tf.round(image), 0.0, 255.0), tf.uint8)

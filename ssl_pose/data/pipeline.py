@@ -76,35 +76,61 @@ class PipelineSettings:
 class FrameTable:
     """Records as arrays the pipeline can index: paths, keypoints in input pixels.
 
-    ``records[i]`` is the record of row i; rows whose image failed the integrity scan are
-    not in the table and are listed in ``skipped``.
+    ``records[i]`` is the record of row i; rows whose image failed the integrity scan (or
+    could not be decoded into the cache) are not in the table and are listed in ``skipped``.
+    ``paths[i]`` is the file the pipeline reads: the resized-frame cache entry when
+    ``cached``, else the original image.
     """
 
     records: tuple[FrameRecord, ...]
     paths: np.ndarray  # (N,) str
     keypoints: np.ndarray  # (N, MAX_ANNOTATED_INSTRUMENTS, J, 2) float32 input px, NaN padded
     skipped: tuple[images.ImageProblem, ...]
+    input_size: tuple[int, int]
+    cached: bool
 
     def __len__(self) -> int:
         return len(self.records)
 
+    def load_image(self, path: tf.Tensor) -> tf.Tensor:
+        """float32 ``(H, W, 3)`` in [-1, 1] at the table's input size from ``paths[i]``."""
+        if self.cached:
+            return images.load_cached_frame(path, self.input_size)
+        return images.load_frame(path, self.input_size)
+
 
 def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames",
-                     scan: bool = True) -> FrameTable:
-    """Scan the records' images and convert their keypoints to input pixels.
+                     scan: bool = True, cache_dir: str | None = "default") -> FrameTable:
+    """Scan the records' images, cache them resized, and convert keypoints to input pixels.
 
-    Frames whose file fails :func:`ssl_pose.data.images.scan_images` are skipped with a
-    warning and a count (``scan=False``: labels only, images never read, e.g. oracle
-    evaluation). Raises ValueError when no frame is left, naming ``what``.
+    Frames whose file fails :func:`ssl_pose.data.images.scan_images` (or then fails to
+    decode) are skipped with a warning and a count. ``scan=False``: labels only, images never
+    read (e.g. oracle evaluation). ``cache_dir``: where resized frames are cached
+    (``images.cache_frames``; "default" = ``images.default_cache_dir()``, None = decode the
+    originals every time, slower, same values). Raises ValueError when no frame is left,
+    naming ``what``.
     """
     records = list(records)
+    input_size = tuple(int(v) for v in input_size)
     problems = images.scan_images([r.image_path for r in records]) if scan else []
     if problems:
         shown = "; ".join(f"{p.path}: {p.reason}" for p in problems[:5])
         logging.warning("skipping %d of %d %s with unreadable images (%s%s)", len(problems),
                         len(records), what, shown, " ..." if len(problems) > 5 else "")
     bad = {p.path for p in problems}
-    kept = tuple(r for r in records if r.image_path not in bad)
+    kept = [r for r in records if r.image_path not in bad]
+    paths = [r.image_path for r in kept]
+    cached = bool(scan and cache_dir and kept)
+    if cached:
+        cache_dir = images.default_cache_dir() if cache_dir == "default" else cache_dir
+        paths, failed = images.cache_frames(paths, input_size, cache_dir, what)
+        if failed:
+            logging.warning("skipping %d %s that could not be decoded (%s)", len(failed), what,
+                            "; ".join(p.path for p in failed[:5]))
+            problems += failed
+            kept = [r for r, p in zip(kept, paths) if p is not None]
+            paths = [p for p in paths if p is not None]
+    kept = tuple(kept)
     if not kept:
         raise ValueError(f"no readable {what}: all {len(records)} images failed the scan "
                          f"(first: {problems[0].path if problems else 'none given'})")
@@ -117,8 +143,7 @@ def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames
         if record.num_instruments:
             kp[i, : record.num_instruments] = coords.frame_to_input(
                 record.keypoints, spec.frame_size, input_size)
-    paths = np.array([r.image_path for r in kept])
-    return FrameTable(kept, paths, kp, tuple(problems))
+    return FrameTable(kept, np.array(paths), kp, tuple(problems), input_size, cached)
 
 
 def _sample_seed(base: int, stream: int, index: tf.Tensor) -> tf.Tensor:
@@ -146,15 +171,21 @@ class _Loader:
     """Builds per-sample tensors from one FrameTable (closure over its arrays)."""
 
     def __init__(self, table: FrameTable, spec: config.DatasetSpec, input_size):
-        self.spec, self.input_size = spec, tuple(input_size)
+        if tuple(input_size) != table.input_size:
+            raise ValueError(f"a table made for input size {table.input_size} cannot feed "
+                             f"{tuple(input_size)}")
+        self.spec, self.input_size, self.table = spec, tuple(input_size), table
         self.paths = tf.constant(table.paths)
         self.keypoints = tf.constant(table.keypoints)
+
+    def image(self, index: tf.Tensor) -> tf.Tensor:
+        return self.table.load_image(tf.gather(self.paths, index))
 
     def sample(self, index: tf.Tensor) -> dict:
         """{"image", "maps", "keypoints"} of table row ``index``, maps rendered from keypoints."""
         kp = tf.gather(self.keypoints, index)
         return {
-            "image": images.load_frame(tf.gather(self.paths, index), self.input_size),
+            "image": self.image(index),
             "maps": targets.render_targets(kp, self.spec, self.input_size),
             "keypoints": kp,
         }
@@ -190,13 +221,13 @@ def _augmented(loader: _Loader, n: int, settings: PipelineSettings, stream: int)
     return fn
 
 
-def _unlabelled(paths: tf.Tensor, n: int, spec, settings: PipelineSettings, stream: int,
+def _unlabelled(image_fn, n: int, spec, settings: PipelineSettings, stream: int,
                 maps_fn=None):
     """Map function for samples without keypoints (unlabelled or pseudo-labelled frames).
 
-    ``maps_fn(row) -> (H, W, C)`` supplies soft targets (pseudo labels); without it the
-    targets are zeros and the mask 0, unless ``settings.zero_pseudo_targets`` asks for the
-    original's zero-target supervision.
+    ``image_fn(row) -> (H, W, 3)`` loads row ``row``'s frame; ``maps_fn(row) -> (H, W, C)``
+    supplies soft targets (pseudo labels); without it the targets are zeros and the mask 0,
+    unless ``settings.zero_pseudo_targets`` asks for the original's zero-target supervision.
     """
     policy = augment.policy_without_keypoint_ops(settings.augment_policy)
     input_size = tuple(settings.input_size)
@@ -211,7 +242,7 @@ def _unlabelled(paths: tf.Tensor, n: int, spec, settings: PipelineSettings, stre
             maps = maps_fn(row)
         else:
             maps = tf.zeros(input_size + (spec.num_maps,), tf.float32)
-        sample = {"image": images.load_frame(tf.gather(paths, row), input_size), "maps": maps,
+        sample = {"image": image_fn(row), "maps": maps,
                   "keypoints": empty_kp}
         sample = augment.apply_policy(sample, policy, aug_seed)
         maps = sample["maps"]
@@ -277,13 +308,15 @@ def build_train_dataset(stream: str, spec: config.DatasetSpec, labelled: FrameTa
             raise ValueError(f"{pseudo_folder}: the pseudo-label index lists no frames")
         paths = tf.constant([label.image_path for label in labels])
         maps_fn = _pseudo_maps_fn(pseudo_folder, labels, header, settings.input_size)
-        other_fn = _unlabelled(paths, len(labels), spec, settings, _UNLABELLED, maps_fn)
+        other_fn = _unlabelled(
+            lambda row: images.load_frame(tf.gather(paths, row), settings.input_size),
+            len(labels), spec, settings, _UNLABELLED, maps_fn)
         n_rows = len(labels)
     else:
         if unlabelled is None:
             raise ValueError(f"the {stream!r} stream needs unlabelled frames")
-        other_fn = _unlabelled(tf.constant(unlabelled.paths), len(unlabelled), spec, settings,
-                               _UNLABELLED)
+        other_fn = _unlabelled(_Loader(unlabelled, spec, settings.input_size).image,
+                               len(unlabelled), spec, settings, _UNLABELLED)
         n_rows = len(unlabelled)
     other = _stream(n_rows, start_step * n_other, other_fn, n_other, settings.parallel_calls)
     ds = tf.data.Dataset.zip(lab, other).map(
@@ -297,8 +330,7 @@ def build_eval_dataset(spec: config.DatasetSpec, table: FrameTable, input_size,
     loader = _Loader(table, spec, input_size)
 
     def fn(i):
-        out = {"image": images.load_frame(tf.gather(loader.paths, i), loader.input_size),
-               "index": i}
+        out = {"image": loader.image(i), "index": i}
         if with_targets:
             out["targets"] = targets.render_targets(tf.gather(loader.keypoints, i), spec,
                                                     loader.input_size)
