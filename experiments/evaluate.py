@@ -43,6 +43,8 @@ flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/
 flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without a data root.")
 flags.DEFINE_enum("split", "test", ["train", "test"], "Split to evaluate.")
 flags.DEFINE_enum("metric_rule", "paper", ["paper", "strict", "original"], "Matching rule.")
+flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is in the "
+                  "uncertain band (the paper's Table 6 post-processing); false: Table 5's.")
 flags.DEFINE_integer("input_height", None, "Network input height; default: the model's run "
                      "settings, else the paper's size for the dataset.")
 flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
@@ -162,6 +164,7 @@ def _write_outputs(result, spec, source, described, output_dir, report):
     os.makedirs(output_dir, exist_ok=True)
     summary = {"dataset": spec.name, "split": FLAGS.split, "source": source.description,
                "synthetic": source.synthetic, "evaluated": described, "rule": result.rule,
+               "tv_boost": FLAGS.tv_boost,
                "frames": len(result.frames), "skipped_frames": result.skipped,
                "map_mse": result.map_mse, "groups": result.groups, "tv_report": report}
     with open(os.path.join(output_dir, "metrics.json"), "w") as f:
@@ -260,9 +263,10 @@ def main(argv):
         done[0] += n
         progress.update(done[0], {})
 
+    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost)
     result = evaluation.evaluate(_batches(spec, table, input_size, predict), list(table.records),
-                                 spec, input_size, evaluation.EvalSettings(rule=FLAGS.metric_rule),
-                                 skipped=len(table.skipped), on_batch=on_batch)
+                                 spec, input_size, settings, skipped=len(table.skipped),
+                                 on_batch=on_batch)
     progress.close()
     print(f"\n{spec.name} {FLAGS.split}, {described}, rule '{result.rule}', "
           f"{'SYNTHETIC data' if source.synthetic else 'real labels'}:")

@@ -29,11 +29,14 @@ class EvalSettings:
         rescaled to the evaluated resolution with ``confidence.scale_tv_threshold``.
       scale_postprocess_sizes: also scale the blur kernels and NMS window (pixels of the maps)
         by the side ratio to 256 x 320, for networks run at reduced resolution (kept odd).
+      tv_boost: gate the high-boost of the connection maps by the output's TV (the paper's
+        modified post-processing of Table 6); False parses without it (Table 5).
     """
 
     rule: str = "paper"
     postprocess: PostprocessSettings = PostprocessSettings()
     scale_postprocess_sizes: bool = True
+    tv_boost: bool = True
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -136,7 +139,8 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
         for i, row in enumerate(np.asarray(index)):
             record = records[int(row)]
             if spec.num_limbs and spec.max_instruments > 1:
-                parse = parse_multi_detailed(maps[i], float(tvs[i]), spec, post, input_size)
+                gate = float(tvs[i]) if settings.tv_boost else None
+                parse = parse_multi_detailed(maps[i], gate, spec, post, input_size)
                 instruments, fallbacks[int(row)] = parse.instruments, parse.limb_pairs_xy
             else:
                 instruments = postprocess(maps[i][..., : spec.num_joints], spec, post,

@@ -9,6 +9,7 @@ import pytest
 
 from ssl_pose import config, metrics
 from ssl_pose.data import sources
+from ssl_pose.data.records import FrameRecord
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -86,3 +87,26 @@ def test_bad_flags_fail_before_work_with_the_reason(synthetic_data_dir, tmp_path
     assert proc.returncode != 0 and "exactly one of --checkpoint" in proc.stderr
     proc = _evaluate([f"--checkpoint={tmp_path / 'nope'}"], synthetic_data_dir, False)
     assert proc.returncode != 0 and "no such checkpoint" in proc.stderr
+
+
+def test_tv_gating_switch_hands_the_parser_the_tv_or_none(monkeypatch):
+    """Table 5 parses without the TV-gated high-boost (tv None), Table 6 with the frame's TV."""
+    from ssl_pose import evaluation
+
+    seen = []
+    real = evaluation.parse_multi_detailed
+
+    def spy(maps, tv, *args):
+        seen.append(tv)
+        return real(maps, tv, *args)
+
+    monkeypatch.setattr(evaluation, "parse_multi_detailed", spy)
+    spec = config.ENDOVIS_SPEC
+    maps = np.zeros((1, 64, 80, 9), np.float32)
+    maps[0, 10, 10, :5] = 1.0  # TV = 5 channels x 4 unit steps
+    record = FrameRecord("endovis", "test", 1, 1, "x.png",
+                                 np.zeros((0, 5, 2), np.float32), (), True)
+    for gated in (True, False):
+        evaluation.evaluate([(np.array([0]), maps, None)], [record], spec, (64, 80),
+                            evaluation.EvalSettings(tv_boost=gated))
+    assert seen == [pytest.approx(20.0), None]
