@@ -14,6 +14,8 @@ postprocess: maps -> instruments for one frame, on realistic stand-ins of networ
   * single-instrument (RMIT, 288 x 384 x 4): rendered targets of one instrument plus noise.
   The target of the paper's post-processing speed here is a median of 5 ms per EndoVis frame
   (Du et al. report 89 ms of post-processing).
+
+pipeline: images per second of the labelled EndoVis training stream (see ``bench_pipeline``).
 """
 from __future__ import annotations
 
@@ -102,7 +104,41 @@ def bench_postprocess(repeats: int, seed: int) -> dict[str, dict[str, float]]:
     return results
 
 
-BENCHMARKS = {"postprocess": bench_postprocess}
+def bench_pipeline(repeats: int, seed: int) -> dict[str, float]:
+    """Training input throughput: the labelled EndoVis stream at 256 x 320 with the EndoVis
+    augmentation policy, batch 5, all cores (target: at least 100 images/s on 2 cores).
+
+    Runs on the synthetic stand-in (quick profile, generated on first use); frames are cached
+    resized first (``ssl_pose.data.images.cache_frames``), so the figure is the steady state
+    of a training run. Both the wall rate and the CPU time per image are printed: the latter
+    is what the pipeline takes from training on a shared CPU.
+    """
+    from ssl_pose import config
+    from ssl_pose.data import pipeline, sources
+
+    spec = config.ENDOVIS_SPEC
+    source = sources.resolve_source(spec.name, profile="quick")
+    records, _ = sources.load_split(source, "train")
+    table = pipeline.make_frame_table([r for r in records if r.labelled], spec, spec.input_size,
+                                      "labelled training frames")
+    settings = pipeline.PipelineSettings(spec.input_size, batch_size=5, augment_policy="endovis",
+                                         seed=seed)
+    batches = iter(pipeline.build_train_dataset("labelled", spec, table, settings))
+    for _ in range(10):
+        next(batches)
+    n = max(repeats // 2, 20)
+    wall, cpu = time.perf_counter(), time.process_time()
+    for _ in range(n):
+        next(batches)["image"].numpy()
+    wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+    result = {"images_per_s": 5 * n / wall, "cpu_ms_per_image": 1e3 * cpu / (5 * n)}
+    print(f"pipeline: EndoVis labelled stream 256x320, policy 'endovis', batch 5, {n} batches: "
+          f"{result['images_per_s']:.1f} images/s, {result['cpu_ms_per_image']:.1f} ms CPU per "
+          f"image; load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    return result
+
+
+BENCHMARKS = {"pipeline": bench_pipeline, "postprocess": bench_postprocess}
 
 
 def main(argv):

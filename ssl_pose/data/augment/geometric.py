@@ -169,23 +169,30 @@ def rotate_by(sample, degrees):
     """Rotate by ``degrees`` about the image centre ``((W - 1) / 2, (H - 1) / 2)``.
 
     Positive angles turn the content counter-clockwise as displayed (y down), like OpenCV's
-    ``getRotationMatrix2D``. Image and maps are resampled bilinearly (black / zero fill); keypoints
-    are rotated analytically and become NaN when they leave the frame.
+    ``getRotationMatrix2D``. Image and maps are resampled together, bilinearly, by TF's
+    projective-transform kernel (black / zero fill; pixel ``(x, y)`` is the centre of column x,
+    row y, as everywhere here); keypoints are rotated analytically and become NaN when they
+    leave the frame.
     """
     theta = tf.cast(degrees, tf.float32) * (math.pi / 180.0)
     cos, sin = tf.cos(theta), tf.sin(theta)
     height, width = frame_size(sample)
     cx = (tf.cast(width, tf.float32) - 1.0) / 2.0
     cy = (tf.cast(height, tf.float32) - 1.0) / 2.0
-    xs, ys = _pixel_grid(height, width)
-    # Output q shows input c + R(-theta) (q - c).
-    src_x = cx + cos * (xs - cx) - sin * (ys - cy)
-    src_y = cy + sin * (xs - cx) + cos * (ys - cy)
-    image, maps = _warp(sample, src_x, src_y)
+    # Output q shows input c + R(-theta) (q - c): x_in = a0 x + a1 y + a2, y_in = b0 x + b1 y + b2.
+    transform = tf.stack([cos, -sin, cx - cos * cx + sin * cy,
+                          sin, cos, cy - sin * cx - cos * cy, 0.0, 0.0])
+    image, maps = sample["image"], sample["maps"]
+    channels = tf.shape(image)[-1]
+    both = tf.raw_ops.ImageProjectiveTransformV3(
+        images=tf.concat([image - BLACK, maps], axis=-1)[None], transforms=transform[None],
+        output_shape=tf.stack([height, width]), fill_value=0.0, interpolation="BILINEAR",
+        fill_mode="CONSTANT")[0]
     kx = sample["keypoints"][..., 0] - cx
     ky = sample["keypoints"][..., 1] - cy
     kp = tf.stack([cx + cos * kx + sin * ky, cy - sin * kx + cos * ky], axis=-1)
-    return replace(sample, image=image, maps=maps, keypoints=nan_outside(kp, height, width))
+    return replace(sample, image=both[..., :channels] + BLACK, maps=both[..., channels:],
+                   keypoints=nan_outside(kp, height, width))
 
 
 def rotate(sample, seed, max_degrees):
