@@ -25,7 +25,7 @@ def tiny(iterations):
     return S.resolve(S.TrainSettings(
         method="mean_teacher",
         model=S.ModelSettings(base_features=4, depth=2, dropout=0.0),
-        data=S.DataSettings(input_size=(32, 40)),
+        data=S.DataSettings(input_size=(32, 40), augment="none"),
         mean_teacher=S.MeanTeacherSettings(rampup_steps=0),
         loop=S.LoopSettings(iterations=iterations, batch_size=4, log_every=1000,
                             summary_every=2, image_summary_every=1000)))

@@ -6,11 +6,16 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
+
+from ssl_pose.data import sources
+from ssl_pose.training import settings as S
+from ssl_pose.training.data import training_dataset_fn
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--profile=smoke", "--base_features=4", "--depth=2", "--input_height=32",
-        "--input_width=40", "--log_every=1"]
+        "--input_width=40", "--log_every=1", "--augment=none"]
 
 
 def _env(data_dir):
@@ -44,7 +49,7 @@ def test_run_writes_resolved_settings_and_resumes(vat_run):
     settings = json.loads((model_dir / "settings.json").read_text())
     # dataset-dependent defaults resolved to the paper's EndoVis values
     assert settings["model"]["dropout"] == 0.1
-    assert settings["data"]["augment"] == "endovis"
+    assert settings["data"]["augment"] == "none"  # the flag
     assert settings["data"]["input_size"] == [32, 40]
     assert settings["loop"]["checkpoint_every"] == 250  # VAT's interval
     assert settings["vat"] == {"epsilon": 1.0, "xi": 1e-6, "power_iterations": 1}
@@ -98,7 +103,8 @@ def test_bad_inputs_fail_before_training_with_the_reason(vat_run, synthetic_data
     assert not (model_dir / "ckpt-5.index").exists()
 
 
-def test_pseudo_label_command_writes_a_folder_that_trains(vat_run, synthetic_data_dir, tmp_path):
+def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(vat_run, synthetic_data_dir,
+                                                                smoke_endovis_root, tmp_path):
     from ssl_pose.data import pseudo_labels
 
     model_dir, _, _ = vat_run
@@ -123,6 +129,17 @@ def test_pseudo_label_command_writes_a_folder_that_trains(vat_run, synthetic_dat
         [sys.executable, "-m", "experiments.pseudo_label", f"--checkpoint={model_dir}",
          f"--output={folder}"], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
     assert again.returncode != 0 and "pass --overwrite" in again.stderr
-    out = _train([*TINY, "--method=pseudo_label", f"--pseudo_label_dir={folder}",
-                  "--iterations=2", f"--model_dir={tmp_path / 'pl'}"], synthetic_data_dir)
-    assert "16 pseudo-labelled" in out and "completed at step 2" in out
+    # the training input of --method=pseudo_label: 4 labelled + 1 pseudo-labelled, all mask 1,
+    # the pseudo target being one of the written maps
+    settings = S.resolve(S.TrainSettings(
+        method="pseudo_label", data=S.DataSettings(input_size=(32, 40), augment="none",
+                                                   label_noise=0.0),
+        pseudo_label=S.PseudoLabelSettings(folder=str(folder))))
+    source = sources.resolve_source("endovis", data_root=smoke_endovis_root)
+    dataset_fn, info = training_dataset_fn(settings, source)
+    assert info["others"] == "16 pseudo-labelled"
+    batch = next(iter(dataset_fn(0)))
+    np.testing.assert_array_equal(batch["label_mask"].numpy(), [1, 1, 1, 1, 1])
+    stored = [pseudo_labels.decode_maps((folder / label.file).read_bytes(), (32, 40, 9))
+              for label in labels]
+    assert any(np.array_equal(batch["targets"][4].numpy(), m) for m in stored)

@@ -15,41 +15,45 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
+from ssl_pose.data import sources
 from ssl_pose.model import build_dau_net, load_model, restore_weights
 from ssl_pose.training import NonFiniteLossError, model_config, train
 from ssl_pose.training import settings as S
+from ssl_pose.training.data import training_dataset_fn
+from ssl_pose.training.loop import _make_optimizer
 from ssl_pose.training.progress import Progress
 
 H, W, BATCH = 32, 40, 5
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-DATASET_SOURCE = '''
-import numpy as np
-import tensorflow as tf
 
-def blob_dataset_fn(H, W, BATCH, labelled=4, channels=9, nan_at_step=None, on_step=None):
-    """Element k = batch of step start + k: random images, a fixed Gaussian blob target for
-    the first ``labelled`` samples (mask 1), zeros / mask 0 for the rest. ``nan_at_step``
-    puts NaN in that step's targets; ``on_step(step)`` is called (in Python) per batch."""
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    blob = np.exp(-((yy - 16) ** 2 + (xx - 20) ** 2) / 25.0)
-    mask = np.array([1.0] * labelled + [0.0] * (BATCH - labelled), np.float32)
-    targets = np.tile(blob[None, :, :, None], [BATCH, 1, 1, channels]) * mask[:, None, None, None]
 
-    def fn(start):
-        def make(step):
-            seed = tf.stack([tf.constant(7, tf.int64), step])
-            image = tf.random.stateless_uniform([BATCH, H, W, 3], seed, minval=-1.0, maxval=1.0)
-            t = tf.constant(targets)
+@pytest.fixture(scope="module")
+def source(smoke_endovis_root):
+    return sources.resolve_source("endovis", data_root=smoke_endovis_root)
+
+
+def pipeline_fn(settings, source, nan_at_step=None, on_step=None):
+    """The run's real input pipeline on the smoke stand-in. ``nan_at_step`` puts NaN into the
+    targets of that (0-based) step's batch; ``on_step(step)`` runs in Python as each batch is
+    made (ahead of training, by the prefetch depth)."""
+    fn = training_dataset_fn(S.resolve(settings), source)[0]
+
+    def wrapped(start):
+        ds = fn(start).enumerate(start)
+
+        def edit(step, batch):
             if nan_at_step is not None:
-                t = tf.where(tf.equal(step, nan_at_step), t * np.nan, t)
+                bad = tf.equal(step, nan_at_step)
+                batch = dict(batch, targets=tf.where(bad, batch["targets"] * np.nan,
+                                                     batch["targets"]))
             if on_step is not None:
                 tf.py_function(on_step, [step], [])
-            return {"image": image, "targets": t, "label_mask": tf.constant(mask)}
-        return tf.data.Dataset.range(start, 10**9).map(make)
-    return fn
-'''
-exec(DATASET_SOURCE)
+            return batch
+
+        return ds.map(edit)
+
+    return wrapped
 
 
 def tiny_settings(method="supervised", iterations=6, dropout=0.1, precision="float32",
@@ -57,16 +61,12 @@ def tiny_settings(method="supervised", iterations=6, dropout=0.1, precision="flo
     return S.TrainSettings(
         method=method,
         model=S.ModelSettings(base_features=4, depth=2, dropout=dropout),
-        data=S.DataSettings(input_size=(H, W)),
+        data=S.DataSettings(input_size=(H, W), augment="none"),
         optimizer=S.OptimizerSettings(learning_rate=3e-3),
         loop=S.LoopSettings(iterations=iterations, batch_size=BATCH, log_every=1000,
                             summary_every=2, image_summary_every=3, precision=precision,
                             **loop),
     )
-
-
-def dataset(**kw):
-    return blob_dataset_fn(H, W, BATCH, **kw)
 
 
 def quiet():
@@ -83,16 +83,16 @@ def read_run(model_dir, config):
             int(optimizer.iterations.numpy()))
 
 
-def test_resumed_run_ends_with_identical_weights(tmp_path):
+def test_resumed_run_ends_with_identical_weights(source, tmp_path):
     """With deterministic ops, 6 steps in one go == 3 steps, stop, resume to 6 (dropout,
     RLReLU slope draws, optimizer state and teacher all restored)."""
     settings = tiny_settings("mean_teacher", iterations=6, deterministic=True,
                              checkpoint_every=100)
-    whole = train(settings, dataset(), str(tmp_path / "a"), progress_stream=quiet())
-    part = train(settings, dataset(), str(tmp_path / "b"), stop_at_step=3,
-                 progress_stream=quiet())
+    data = pipeline_fn(settings, source)
+    whole = train(settings, data, str(tmp_path / "a"), progress_stream=quiet())
+    part = train(settings, data, str(tmp_path / "b"), stop_at_step=3, progress_stream=quiet())
     assert (part.status, part.step) == ("interrupted", 3)
-    rest = train(settings, dataset(), str(tmp_path / "b"), progress_stream=quiet())
+    rest = train(settings, data, str(tmp_path / "b"), progress_stream=quiet())
     assert (rest.status, rest.start_step, rest.step) == ("completed", 3, 6)
     assert [h["total"] for h in part.history + rest.history] == [h["total"] for h in whole.history]
     config = model_config(S.resolve(settings))
@@ -103,44 +103,51 @@ def test_resumed_run_ends_with_identical_weights(tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
-def test_nan_loss_stops_with_step_and_term_and_keeps_last_checkpoint(tmp_path):
+def test_nan_loss_stops_with_step_and_term_and_keeps_last_checkpoint(source, tmp_path):
     settings = tiny_settings(iterations=10, checkpoint_every=2)
     with pytest.raises(NonFiniteLossError, match=r"'supervised' is nan at step 5.*ckpt-4"):
-        train(settings, dataset(nan_at_step=4), str(tmp_path), progress_stream=quiet())
+        train(settings, pipeline_fn(settings, source, nan_at_step=4), str(tmp_path),
+              progress_stream=quiet())
     assert tf.train.latest_checkpoint(str(tmp_path)).endswith("ckpt-4")
     model = build_dau_net(**model_config(S.resolve(settings)))
     restore_weights(model, str(tmp_path))
     assert all(np.all(np.isfinite(w.numpy())) for w in model.weights)
 
 
-def test_sigterm_checkpoints_and_stops_cleanly_then_resumes(tmp_path):
+def test_sigterm_checkpoints_and_stops_cleanly_then_resumes(source, tmp_path):
     def send_sigterm(step):
         if int(step) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
 
     settings = tiny_settings(iterations=40, checkpoint_every=100)
     out = io.StringIO()
-    result = train(settings, dataset(on_step=send_sigterm), str(tmp_path), progress_stream=out)
+    result = train(settings, pipeline_fn(settings, source, on_step=send_sigterm), str(tmp_path),
+                   progress_stream=out)
     assert result.status == "interrupted" and 1 <= result.step < 40
     assert result.checkpoint == str(tmp_path / f"ckpt-{result.step}")
     assert "SIGTERM received" in out.getvalue()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
     again = train(dataclasses.replace(settings, loop=dataclasses.replace(
-        settings.loop, iterations=result.step + 2)), dataset(), str(tmp_path),
-        progress_stream=quiet())
+        settings.loop, iterations=result.step + 2)), pipeline_fn(settings, source),
+        str(tmp_path), progress_stream=quiet())
     assert (again.start_step, again.step, again.status) == (result.step, result.step + 2,
                                                             "completed")
 
 
-def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(tmp_path):
-    script = DATASET_SOURCE + textwrap.dedent(f'''
+def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(smoke_endovis_root,
+                                                                     tmp_path):
+    script = textwrap.dedent(f'''
+        from ssl_pose.data import sources
         from ssl_pose.training import settings as S, train
-        settings = S.TrainSettings(
+        from ssl_pose.training.data import training_dataset_fn
+from ssl_pose.training.loop import _make_optimizer
+        settings = S.resolve(S.TrainSettings(
             model=S.ModelSettings(base_features=4, depth=2),
-            data=S.DataSettings(input_size=({H}, {W})),
+            data=S.DataSettings(input_size=({H}, {W}), augment="none"),
             loop=S.LoopSettings(iterations=100000, batch_size={BATCH}, checkpoint_every=1,
-                                max_checkpoints=2, log_every=1))
-        train(settings, blob_dataset_fn({H}, {W}, {BATCH}), {str(tmp_path)!r})
+                                max_checkpoints=2, log_every=1)))
+        source = sources.resolve_source("endovis", data_root={smoke_endovis_root!r})
+        train(settings, training_dataset_fn(settings, source)[0], {str(tmp_path)!r})
     ''')
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.DEVNULL, env={**os.environ,
@@ -163,7 +170,7 @@ def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(tmp_path):
     assert len(model.weights) > 0
 
 
-def test_best_checkpoint_keeps_the_best_evaluation(tmp_path):
+def test_best_checkpoint_keeps_the_best_evaluation(source, tmp_path):
     scores = {2: 0.5, 4: 0.9, 6: 0.7}
     seen = []
 
@@ -173,8 +180,8 @@ def test_best_checkpoint_keeps_the_best_evaluation(tmp_path):
 
     settings = tiny_settings(iterations=6, checkpoint_every=2, max_checkpoints=5, eval_every=2,
                              best_metric="score", best_mode="max")
-    result = train(settings, dataset(), str(tmp_path), evaluate_fn=evaluate_fn,
-                   progress_stream=quiet())
+    result = train(settings, pipeline_fn(settings, source), str(tmp_path),
+                   evaluate_fn=evaluate_fn, progress_stream=quiet())
     assert seen == [2, 4, 6]
     assert result.best == {"metric": "score", "value": 0.9, "step": 4}
     with open(tmp_path / "best" / "best.json") as f:
@@ -186,26 +193,38 @@ def test_best_checkpoint_keeps_the_best_evaluation(tmp_path):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
 
 
-def test_model_dir_of_another_architecture_is_refused_before_training(tmp_path):
-    train(tiny_settings(iterations=1), dataset(), str(tmp_path), progress_stream=quiet())
+def test_model_dir_of_another_architecture_is_refused_before_training(source, tmp_path):
+    first = tiny_settings(iterations=1)
+    train(first, pipeline_fn(first, source), str(tmp_path), progress_stream=quiet())
     other = tiny_settings(iterations=2)
     other = dataclasses.replace(other, model=dataclasses.replace(other.model, base_features=8))
     with pytest.raises(ValueError, match=r"different architecture.*base_features.*\(4, 8\)"):
-        train(other, dataset(), str(tmp_path), progress_stream=quiet())
+        train(other, pipeline_fn(other, source), str(tmp_path), progress_stream=quiet())
     assert tf.train.latest_checkpoint(str(tmp_path)).endswith("ckpt-1")
 
 
-@pytest.mark.parametrize("precision,steps", [("mixed_bfloat16", 3), ("mixed_float16", 1)])
-def test_mixed_precision_trains_with_float32_losses(precision, steps, tmp_path):
-    result = train(tiny_settings("vat", iterations=steps, precision=precision), dataset(),
-                   str(tmp_path), progress_stream=quiet())
-    assert result.step == steps
+def test_mixed_bfloat16_trains_with_float32_losses_and_outputs(source, tmp_path):
+    settings = tiny_settings("vat", iterations=3, precision="mixed_bfloat16")
+    result = train(settings, pipeline_fn(settings, source), str(tmp_path),
+                   progress_stream=quiet())
+    assert result.step == 3
     assert all(np.isfinite(v) for h in result.history for v in h.values())
-    assert keras.mixed_precision.global_policy().name == "float32"
-    reader = tf.train.load_checkpoint(result.checkpoint)
-    names = reader.get_variable_to_shape_map()
-    if precision == "mixed_float16":
-        assert any("loss_scale" in n or "dynamic_scale" in n for n in names), sorted(names)
+    assert keras.mixed_precision.global_policy().name == "float32"  # restored after building
+    keras.mixed_precision.set_global_policy("mixed_bfloat16")
+    try:
+        model = build_dau_net(**model_config(S.resolve(settings)))
+    finally:
+        keras.mixed_precision.set_global_policy("float32")
+    restore_weights(model, str(tmp_path))
+    assert model.layers[1].compute_dtype == "bfloat16"
+    assert model(tf.zeros([1, H, W, 3])).dtype == tf.float32
+
+
+def test_mixed_float16_uses_loss_scaling():
+    settings = S.resolve(tiny_settings(precision="mixed_float16"))
+    assert isinstance(_make_optimizer(settings), keras.optimizers.LossScaleOptimizer)
+    assert not isinstance(_make_optimizer(S.resolve(tiny_settings())),
+                          keras.optimizers.LossScaleOptimizer)
 
 
 def test_progress_plain_lines_when_not_a_terminal():
@@ -223,3 +242,27 @@ def test_progress_redraws_one_line_on_a_terminal():
     progress = Progress(4, stream=out, is_tty=True, width=4)
     progress.update(4, {"total": 1.0})
     assert out.getvalue().startswith("\r[====] 4/4 ")
+
+
+def test_weight_average_is_evaluated_and_exported(source, tmp_path):
+    """decay 0.5, one step: average = 0.5 * initial + 0.5 * trained weights; evaluation sees
+    the average, the training checkpoint keeps the trained weights."""
+    base = tiny_settings(iterations=1, eval_every=1)
+    settings = dataclasses.replace(base, optimizer=dataclasses.replace(
+        base.optimizer, weight_average_decay=0.5))
+    config = model_config(S.resolve(settings))
+    keras.utils.set_random_seed(settings.loop.seed)
+    initial = [w.numpy() for w in build_dau_net(**config).weights]
+    evaluated = []
+    train(settings, pipeline_fn(settings, source), str(tmp_path),
+          evaluate_fn=lambda model, step: evaluated.append(
+              [w.numpy() for w in model.weights]) or {},
+          progress_stream=quiet())
+    trained = build_dau_net(**config)
+    restore_weights(trained, str(tmp_path))
+    averaged, _ = load_model(str(tmp_path / "averaged"))
+    for w0, w1, avg, seen in zip(initial, trained.weights, averaged.weights, evaluated[0]):
+        np.testing.assert_allclose(avg.numpy(), 0.5 * w0 + 0.5 * w1.numpy(), rtol=1e-6,
+                                   atol=1e-7)
+        np.testing.assert_array_equal(seen, avg.numpy())
+    assert not all(np.array_equal(a, b.numpy()) for a, b in zip(initial, trained.weights))

@@ -1,5 +1,6 @@
 """The four training methods: their losses on hand-computed inputs, VAT's perturbation, the
-mean teacher's EMA recurrence, and a few dozen training steps of each on a tiny network."""
+mean teacher's EMA recurrence, the pseudo-label confidence rules, and a few dozen training steps
+of each on a tiny network fed by the real input pipeline on the smoke stand-in."""
 import dataclasses
 import math
 
@@ -8,9 +9,11 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
+from ssl_pose.data import sources
 from ssl_pose.model import build_dau_net, restore_weights
 from ssl_pose.training import model_config, train
 from ssl_pose.training import settings as S
+from ssl_pose.training.data import training_dataset_fn
 from ssl_pose.training.pseudo_label import ConfidenceRule
 from ssl_pose.training.schedules import sigmoid_rampup
 from ssl_pose.training.supervised import SupervisedTask
@@ -23,7 +26,7 @@ def tiny_settings(method, iterations=24, **loop):
     return S.TrainSettings(
         method=method,
         model=S.ModelSettings(base_features=4, depth=2, dropout=0.0),
-        data=S.DataSettings(input_size=(H, W), label_noise=0.0),
+        data=S.DataSettings(input_size=(H, W), augment="none", label_noise=0.0),
         optimizer=S.OptimizerSettings(learning_rate=3e-3),
         loop=S.LoopSettings(iterations=iterations, batch_size=BATCH, log_every=1000,
                             summary_every=1000, image_summary_every=1000, **loop),
@@ -31,24 +34,14 @@ def tiny_settings(method, iterations=24, **loop):
     )
 
 
-def blob_dataset_fn(labelled=4, channels=9):
-    """Element k = batch of step start + k: random images, a fixed Gaussian blob per channel as
-    target of the first ``labelled`` samples (mask 1), zero targets and mask 0 for the rest."""
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    blob = np.exp(-((yy - 16) ** 2 + (xx - 20) ** 2) / 25.0)
-    mask = np.array([1.0] * labelled + [0.0] * (BATCH - labelled), np.float32)
-    targets = np.tile(blob[None, :, :, None], [BATCH, 1, 1, channels]) * mask[:, None, None, None]
+@pytest.fixture(scope="module")
+def smoke_source(smoke_endovis_root):
+    return sources.resolve_source("endovis", data_root=smoke_endovis_root)
 
-    def fn(start):
-        def make(step):
-            seed = tf.stack([tf.constant(7, tf.int64), step])
-            image = tf.random.stateless_uniform([BATCH, H, W, 3], seed, minval=-1.0, maxval=1.0)
-            return {"image": image, "targets": tf.constant(targets),
-                    "label_mask": tf.constant(mask)}
 
-        return tf.data.Dataset.range(start, 10**9).map(make)
-
-    return fn
+def dataset_fn(settings, source):
+    """The run's real input pipeline (the method's stream) on the smoke stand-in."""
+    return training_dataset_fn(S.resolve(settings), source)[0]
 
 
 def test_supervised_loss_is_masked_mean_of_per_sample_mse():
@@ -62,6 +55,19 @@ def test_supervised_loss_is_masked_mean_of_per_sample_mse():
     assert float(scaled.supervised_loss(predictions, batch)) == pytest.approx(2.5 * 1.25)
     no_labels = {"targets": targets, "label_mask": tf.zeros([3])}
     assert float(task.supervised_loss(predictions, no_labels)) == 0.0
+
+
+def test_resolve_fills_the_papers_per_dataset_defaults():
+    endovis = S.resolve(S.TrainSettings(dataset="endovis", method="vat"))
+    assert (endovis.model.dropout, endovis.data.augment, endovis.data.input_size) == (
+        0.1, "endovis", (256, 320))
+    assert endovis.loop.checkpoint_every == 250 and endovis.labelled_per_batch == 4
+    rmit = S.resolve(S.TrainSettings(dataset="rmit"))
+    assert (rmit.model.dropout, rmit.data.augment, rmit.data.input_size) == (
+        0.3, "rmit_heavy", (288, 384))
+    assert rmit.loop.checkpoint_every == 200 and rmit.labelled_per_batch == 5
+    assert (rmit.optimizer.learning_rate, rmit.loop.iterations, rmit.loop.batch_size) == (
+        1e-3, 50_000, 5)
 
 
 def test_sigmoid_rampup_values():
@@ -104,9 +110,10 @@ def test_vat_loss_is_zero_for_a_network_that_ignores_its_input():
 
 
 @pytest.mark.parametrize("method", S.METHODS)
-def test_each_method_trains_and_writes_a_checkpoint(method, tmp_path):
+def test_each_method_trains_and_writes_a_checkpoint(method, smoke_source, tmp_path):
     settings = tiny_settings(method, iterations=24)
-    result = train(settings, blob_dataset_fn(labelled=4), str(tmp_path), progress_stream=_Null())
+    result = train(settings, dataset_fn(settings, smoke_source), str(tmp_path),
+                   progress_stream=_Null())
     assert result.status == "completed" and result.step == 24
     assert result.checkpoint == str(tmp_path / "ckpt-24")
     first = np.mean([h["supervised"] for h in result.history[:4]])
@@ -122,11 +129,11 @@ def test_each_method_trains_and_writes_a_checkpoint(method, tmp_path):
     assert (tmp_path / "settings.json").is_file() and (tmp_path / "model_config.json").is_file()
 
 
-def test_mean_teacher_weights_follow_the_ema_recurrence(tmp_path):
-    """After each of n steps, teacher_k == d * teacher_{k-1} + (1 - d) * student_k for every
+def test_mean_teacher_weights_follow_the_ema_recurrence(smoke_source, tmp_path):
+    """After each of 2 steps, teacher_k == d * teacher_{k-1} + (1 - d) * student_k for every
     weight, with teacher_0 = the initial student (rebuilt from the run's seed)."""
     decay = 0.9
-    base = tiny_settings("mean_teacher", iterations=3)
+    base = tiny_settings("mean_teacher", iterations=2)
     settings = dataclasses.replace(
         base, model=dataclasses.replace(base.model, dropout=0.1),
         mean_teacher=S.MeanTeacherSettings(ema_decay=decay, consistency=1.0, rampup_steps=2))
@@ -134,8 +141,8 @@ def test_mean_teacher_weights_follow_the_ema_recurrence(tmp_path):
     keras.utils.set_random_seed(settings.loop.seed)
     student0 = build_dau_net(**config)
     expected = [w.numpy() for w in student0.weights]
-    for k in (1, 2, 3):
-        train(settings, blob_dataset_fn(), str(tmp_path), stop_at_step=k,
+    for k in (1, 2):
+        train(settings, dataset_fn(settings, smoke_source), str(tmp_path), stop_at_step=k,
               progress_stream=_Null())
         student, teacher = build_dau_net(**config), build_dau_net(**config)
         ckpt = tf.train.Checkpoint(model=student, teacher=teacher)

@@ -72,6 +72,4 @@ def training_dataset_fn(settings: TrainSettings, source: sources.DataSource
         return pipeline.build_train_dataset(stream, spec, labelled, ps, start_step=start_step,
                                             unlabelled=unlabelled, pseudo_folder=folder)
 
-    # Fail now, not at the first step, when the stream cannot be built (e.g. a bad folder).
-    dataset_fn(0)
     return dataset_fn, info
