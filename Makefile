@@ -40,3 +40,7 @@ $(PAPER_TABLES): table%: $(STAMP)
 tables: $(STAMP)
 	$(PY) -m experiments.tables --table=all $(TABLE_FLAGS)
 # --- end of paper tables ---
+
+# --- paper figures (experiments/figures.py; README.md, "Figures") ---
+figures: $(STAMP)
+	$(PY) -m experiments.figures $(TABLE_FLAGS)

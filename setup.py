@@ -19,6 +19,7 @@ setup(
         "opencv-python-headless>=4.9,<6",
         "scipy>=1.11,<2",
         "absl-py>=2.1,<3",
+        "matplotlib>=3.8,<4",
     ],
     extras_require={"test": ["pytest>=8,<9"]},
 )
