@@ -122,3 +122,18 @@ def get_spec(name: str) -> DatasetSpec:
         return SPECS[name]
     except KeyError:
         raise ValueError(f"unknown dataset {name!r}; expected one of {DATASETS}") from None
+
+
+def with_joints(spec: DatasetSpec, names) -> DatasetSpec:
+    """``spec`` restricted to the joints ``names`` (kept in ``spec``'s order).
+
+    Limbs between kept joints are kept (renumbered); others are dropped. E.g. RMIT's 3-point
+    annotation (tips and shaft) of Tables 2 and 10. Raises ValueError for unknown names.
+    """
+    keep = sorted({spec.joint_index(n) for n in names})
+    if not keep:
+        raise ValueError("with_joints needs at least one joint name")
+    new = {old: k for k, old in enumerate(keep)}
+    limbs = tuple((new[a], new[b]) for a, b in spec.limbs if a in new and b in new)
+    return dataclasses.replace(spec, joint_names=tuple(spec.joint_names[i] for i in keep),
+                               limbs=limbs)

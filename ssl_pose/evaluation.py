@@ -112,7 +112,8 @@ def frame_error(prediction: np.ndarray, ground_truth: np.ndarray) -> tuple[float
 def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
              records: list[FrameRecord], spec: config.DatasetSpec, input_size,
              settings: EvalSettings = EvalSettings(), skipped: int = 0,
-             on_batch: Callable[[int], None] | None = None) -> EvaluationResult:
+             on_batch: Callable[[int], None] | None = None,
+             windows: np.ndarray | None = None) -> EvaluationResult:
     """Evaluate batches of output maps against the records' labels.
 
     Args:
@@ -126,6 +127,9 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
       skipped: frames of ``records`` known to be unreadable (reported, and their labels count
         as misses since no batch covers them).
       on_batch: called with the batch size after each batch (progress).
+      windows: ``(len(records), 4)`` crop windows (x0, y0, x1, y1) in frame pixels when the
+        maps are of bounding-box crops (``pipeline.CropSettings``): predictions are mapped
+        through the crop's own scale and offset back to original-frame pixels.
     """
     if settings.rule not in metrics.RULES:
         raise ValueError(f"unknown metric rule {settings.rule!r}; expected one of {metrics.RULES}")
@@ -138,15 +142,19 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
         tvs = confidence.total_variation_np(maps)
         for i, row in enumerate(np.asarray(index)):
             record = records[int(row)]
+            frame_size, offset = spec.frame_size, np.zeros(2)
+            if windows is not None:
+                x0, y0, x1, y1 = windows[int(row)]
+                frame_size, offset = (y1 - y0, x1 - x0), np.array([x0, y0], np.float64)
             if spec.num_limbs and spec.max_instruments > 1:
                 gate = float(tvs[i]) if settings.tv_boost else None
-                parse = parse_multi_detailed(maps[i], gate, spec, post, input_size)
+                parse = parse_multi_detailed(maps[i], gate, spec, post, input_size, frame_size)
                 instruments, fallbacks[int(row)] = parse.instruments, parse.limb_pairs_xy
             else:
                 instruments = postprocess(maps[i][..., : spec.num_joints], spec, post,
-                                          input_size=input_size)
-            pred = np.stack([x.keypoints for x in instruments]) if instruments else np.zeros(
-                (0, spec.num_joints, 2))
+                                          input_size=input_size, frame_size=frame_size)
+            pred = np.stack([x.keypoints for x in instruments]) + offset if instruments else \
+                np.zeros((0, spec.num_joints, 2))
             error, missed = frame_error(pred, record.keypoints)
             by_index[int(row)] = FrameResult(record, pred, np.array([x.score for x in instruments]),
                                              float(tvs[i]), error, missed)

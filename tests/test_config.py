@@ -25,3 +25,12 @@ def test_pixel_centre_mapping_round_trips_and_aligns_centres():
     back = coords.input_to_frame(coords.frame_to_input(xy, frame, inp), frame, inp)
     np.testing.assert_allclose(back, xy)
     assert np.isnan(back[1, 0])
+
+
+def test_three_point_rmit_keeps_tips_and_shaft_in_order():
+    spec = config.with_joints(config.RMIT_SPEC, ["Shaft", "Tip1", "Tip2"])
+    assert spec.joint_names == ("Tip1", "Tip2", "Shaft") and spec.num_maps == 3
+    sub = config.with_joints(config.ENDOVIS_SPEC, ["Head", "Shaft", "End"])
+    assert sub.limbs == ((0, 1), (1, 2))  # (Head, Shaft), (Shaft, End) renumbered
+    with pytest.raises(ValueError, match="unknown joint 'Wrist'"):
+        config.with_joints(config.RMIT_SPEC, ["Wrist"])

@@ -145,3 +145,31 @@ def test_frame_cache_gives_the_same_pixels_and_skips_undecodable_bodies(train_re
                                       direct.load_image(tf.constant(direct.paths[row])).numpy())
     again = pipeline.make_frame_table(records[:2], SPEC, SIZE, cache_dir=str(tmp_path / "cache"))
     assert list(again.paths) == list(cached.paths)  # reused, not rebuilt
+
+
+def test_rmit_crops_render_at_the_crop_scale_and_map_back_to_frame_pixels(smoke_rmit_root):
+    from ssl_pose import evaluation
+    from ssl_pose.data.records import select_joints
+
+    full = config.RMIT_SPEC
+    spec = config.with_joints(full, ["Tip1", "Tip2", "Shaft"])
+    source = sources.resolve_source("rmit", data_root=smoke_rmit_root)
+    records = select_joints([r for r in sources.load_split(source, "test")[0] if r.labelled],
+                            full, spec)
+    table = pipeline.make_frame_table(records, spec, (32, 32), crop=pipeline.CropSettings())
+    x0, y0, x1, y1 = table.windows[0]
+    # The window is the box of the three points widened by D on each side.
+    kp = records[0].keypoints[0]
+    d = max(np.ptp(kp[:, 0]), np.ptp(kp[:, 1]))
+    assert x0 == max(0, np.floor(kp[:, 0].min() - d + 0.5))
+    np.testing.assert_allclose(table.scales[0], [(x1 - x0) / 32, (y1 - y0) / 32], rtol=1e-6)
+    batches = [(b["index"].numpy(), b["targets"].numpy(), None)
+               for b in pipeline.build_target_dataset(spec, table, (32, 32), 8)]
+    assert batches[0][1].shape[-1] == 3
+    result = evaluation.evaluate(batches, list(table.records), spec, (32, 32),
+                                 windows=table.windows)
+    summary = result.groups["all"]
+    # Oracle maps parsed at 32 x 32: every joint found, within about one crop pixel.
+    for joint in spec.joint_names:
+        assert summary[joint]["precision"] == 1.0
+        assert summary[joint]["rmse"] < 1.0 * table.scales[:, 0].max()

@@ -12,6 +12,7 @@ import dataclasses
 import hashlib
 import os
 
+import numpy as np
 import tensorflow as tf
 from absl import logging
 
@@ -61,16 +62,25 @@ def scan_images(paths) -> list[ImageProblem]:
     return problems
 
 
-def load_frame(path: tf.Tensor, input_size: tuple[int, int]) -> tf.Tensor:
+def load_frame(path: tf.Tensor, input_size: tuple[int, int], window=None) -> tf.Tensor:
     """Read one frame file and return float32 ``(H, W, 3)`` RGB in [-1, 1] at ``input_size``.
 
     Bilinear resize with half-pixel centres (as OpenCV's ``INTER_LINEAR``, REFERENCE.md section
     2), rounded to 8 bits as OpenCV's resize of a uint8 frame is (so cached and uncached frames
     are identical, see ``cache_frames``), then ``(v - 127.5) / 127.5``. Grey or RGBA files are
-    converted to RGB.
+    converted to RGB. ``window`` (x0, y0, x1, y1), x1 / y1 exclusive: cut that pixel window
+    out of the frame before resizing (RMIT bounding-box crops, Table 2).
     """
+    return normalise(_decoded(path, input_size, window))
+
+
+def _decoded(path, input_size, window=None) -> tf.Tensor:
+    """uint8 ``(H, W, 3)``: decode, cut ``window`` if given, resize, round."""
     image = tf.io.decode_image(tf.io.read_file(path), channels=3, expand_animations=False)
-    return normalise(_to_uint8(resize(image, input_size)))
+    if window is not None:
+        w = tf.cast(window, tf.int32)
+        image = image[w[1]:w[3], w[0]:w[2]]
+    return _to_uint8(resize(image, input_size))
 
 
 def resize(image: tf.Tensor, input_size: tuple[int, int]) -> tf.Tensor:
@@ -93,16 +103,18 @@ def default_cache_dir() -> str:
         os.path.expanduser("~"), ".cache", "ssl_pose", "frames")
 
 
-def cache_file(path: str, input_size, cache_dir: str) -> str:
-    """Where the resized frame of ``path`` lives in the cache (keyed by path, size, mtime)."""
+def cache_file(path: str, input_size, cache_dir: str, window=None) -> str:
+    """Where the resized frame of ``path`` lives in the cache (keyed by path, size, mtime and
+    the cut ``window``, if any)."""
     stat = os.stat(path)
-    key = f"{os.path.abspath(path)}|{stat.st_size}|{stat.st_mtime_ns}|{_CACHE_VERSION}"
+    cut = "" if window is None else "|" + ",".join(str(int(v)) for v in window)
+    key = f"{os.path.abspath(path)}|{stat.st_size}|{stat.st_mtime_ns}|{_CACHE_VERSION}{cut}"
     digest = hashlib.sha1(key.encode()).hexdigest()
     h, w = input_size
     return os.path.join(cache_dir, f"{h}x{w}", digest[:2], digest[2:] + ".u8")
 
 
-def cache_frames(paths, input_size, cache_dir: str, what: str = "frames"):
+def cache_frames(paths, input_size, cache_dir: str, what: str = "frames", windows=None):
     """Decode and resize every frame once into a raw uint8 cache; (cache paths, problems).
 
     Frames are stored as raw ``(H, W, 3)`` uint8 at ``input_size`` (what ``load_frame``
@@ -110,9 +122,12 @@ def cache_frames(paths, input_size, cache_dir: str, what: str = "frames"):
     decoding a full-size PNG per sample. Entries are keyed by the source path, size and
     modification time and written atomically; frames that fail to decode are returned as
     problems (and get no cache path). Missing entries are built in parallel with tf.data.
+    ``windows``: one (x0, y0, x1, y1) pixel window per frame to cut before resizing.
     """
     paths = list(paths)
-    targets = [cache_file(p, input_size, cache_dir) for p in paths]
+    windows = None if windows is None else np.asarray(windows, np.int64).reshape(-1, 4)
+    targets = [cache_file(p, input_size, cache_dir, None if windows is None else windows[i])
+               for i, p in enumerate(paths)]
     todo = [i for i, t in enumerate(targets) if not os.path.exists(t)]
     failed = set()
     if todo:
@@ -120,12 +135,14 @@ def cache_frames(paths, input_size, cache_dir: str, what: str = "frames"):
                      input_size[0], input_size[1], cache_dir)
         size = tuple(int(v) for v in input_size)
 
-        def decode(i, path):
-            image = tf.io.decode_image(tf.io.read_file(path), channels=3, expand_animations=False)
-            return i, _to_uint8(resize(image, size))
+        cuts = np.zeros((len(paths), 4), np.int64) if windows is None else windows
+
+        def decode(i, path, window):
+            return i, _decoded(path, size, None if windows is None else window)
 
         ds = tf.data.Dataset.from_tensor_slices((tf.constant(todo, tf.int64),
-                                                 tf.constant([paths[i] for i in todo])))
+                                                 tf.constant([paths[i] for i in todo]),
+                                                 tf.constant(cuts[todo])))
         ds = ds.map(decode, num_parallel_calls=tf.data.AUTOTUNE).ignore_errors(log_warning=True)
         done = set()
         for i, pixels in ds.as_numpy_iterator():

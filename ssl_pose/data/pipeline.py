@@ -88,27 +88,69 @@ class FrameTable:
     skipped: tuple[images.ImageProblem, ...]
     input_size: tuple[int, int]
     cached: bool
+    windows: np.ndarray | None = None  # (N, 4) int64 crop windows (x0, y0, x1, y1), frame px
+    scales: np.ndarray | None = None  # (N, 2) float32 frame px per input px of each crop
 
     def __len__(self) -> int:
         return len(self.records)
 
-    def load_image(self, path: tf.Tensor) -> tf.Tensor:
-        """float32 ``(H, W, 3)`` in [-1, 1] at the table's input size from ``paths[i]``."""
+    def load_image(self, path: tf.Tensor, window=None) -> tf.Tensor:
+        """float32 ``(H, W, 3)`` in [-1, 1] at the table's input size from ``paths[i]``
+        (``window``: row i's crop window, needed when the table has crops but no cache)."""
         if self.cached:
             return images.load_cached_frame(path, self.input_size)
-        return images.load_frame(path, self.input_size)
+        return images.load_frame(path, self.input_size, window)
+
+
+@dataclasses.dataclass(frozen=True)
+class CropSettings:
+    """Bounding-box crops of the paper's supplementary (RMIT, Table 2).
+
+    Each frame is cut to the box of its annotated ``joints`` (``rmit.rmit_bounding_box`` with
+    ``alpha``; the ground-truth box, as the paper, which simulates a detector) and resized to
+    the input size; targets are rendered with the crop's own scale, and predictions map back
+    to original-frame pixels through the crop window.
+    """
+
+    alpha: float = 1.0
+    joints: tuple[str, ...] = ("Tip1", "Tip2", "Shaft")
+
+
+def crop_geometry(records, spec: config.DatasetSpec, input_size, crop: CropSettings):
+    """(windows (N, 4) int64, scales (N, 2) float64) of each record's bounding-box crop.
+
+    Raises ValueError naming a frame whose box joints are all missing (unlabelled frames
+    cannot be cropped: the box comes from the labels).
+    """
+    from ssl_pose.data import rmit
+
+    windows = []
+    for r in records:
+        if not r.num_instruments:
+            raise ValueError(f"{r.image_path}: bounding-box crops need labelled frames")
+        full = np.full((rmit.SPEC.num_joints, 2), np.nan)
+        for j, name in enumerate(spec.joint_names):
+            full[rmit.SPEC.joint_index(name)] = r.keypoints[0, j]
+        box = rmit.rmit_bounding_box(full, crop.alpha, crop.joints)
+        windows.append(rmit.crop_window(box, spec.frame_size))
+    windows = np.asarray(windows, np.int64).reshape(-1, 4)
+    h, w = input_size
+    scales = np.stack([(windows[:, 2] - windows[:, 0]) / w, (windows[:, 3] - windows[:, 1]) / h],
+                      axis=1)
+    return windows, scales
 
 
 def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames",
-                     scan: bool = True, cache_dir: str | None = "default") -> FrameTable:
+                     scan: bool = True, cache_dir: str | None = "default",
+                     crop: CropSettings | None = None) -> FrameTable:
     """Scan the records' images, cache them resized, and convert keypoints to input pixels.
 
     Frames whose file fails :func:`ssl_pose.data.images.scan_images` (or then fails to
     decode) are skipped with a warning and a count. ``scan=False``: labels only, images never
     read (e.g. oracle evaluation). ``cache_dir``: where resized frames are cached
     (``images.cache_frames``; "default" = ``images.default_cache_dir()``, None = decode the
-    originals every time, slower, same values). Raises ValueError when no frame is left,
-    naming ``what``.
+    originals every time, slower, same values). ``crop``: cut each frame to its bounding
+    box first (``CropSettings``). Raises ValueError when no frame is left, naming ``what``.
     """
     records = list(records)
     input_size = tuple(int(v) for v in input_size)
@@ -120,16 +162,22 @@ def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames
     bad = {p.path for p in problems}
     kept = [r for r in records if r.image_path not in bad]
     paths = [r.image_path for r in kept]
+    windows = scales = None
+    if crop is not None:
+        windows, scales = crop_geometry(kept, spec, input_size, crop)
     cached = bool(scan and cache_dir and kept)
     if cached:
         cache_dir = images.default_cache_dir() if cache_dir == "default" else cache_dir
-        paths, failed = images.cache_frames(paths, input_size, cache_dir, what)
+        paths, failed = images.cache_frames(paths, input_size, cache_dir, what, windows)
         if failed:
             logging.warning("skipping %d %s that could not be decoded (%s)", len(failed), what,
                             "; ".join(p.path for p in failed[:5]))
             problems += failed
-            kept = [r for r, p in zip(kept, paths) if p is not None]
+            ok = np.array([p is not None for p in paths])
+            kept = [r for r, good in zip(kept, ok) if good]
             paths = [p for p in paths if p is not None]
+            if windows is not None:
+                windows, scales = windows[ok], scales[ok]
     kept = tuple(kept)
     if not kept:
         raise ValueError(f"no readable {what}: all {len(records)} images failed the scan "
@@ -140,10 +188,18 @@ def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames
         if record.num_instruments > max_inst:
             raise ValueError(f"{record.image_path}: {record.num_instruments} instruments, "
                              f"more than the {max_inst} the pipeline pads to")
-        if record.num_instruments:
+        if not record.num_instruments:
+            continue
+        if windows is None:
             kp[i, : record.num_instruments] = coords.frame_to_input(
                 record.keypoints, spec.frame_size, input_size)
-    return FrameTable(kept, np.array(paths), kp, tuple(problems), input_size, cached)
+        else:  # crop pixels: offset by the window, then the crop's own pixel-centre scale
+            x0, y0, x1, y1 = windows[i]
+            kp[i, : record.num_instruments] = coords.frame_to_input(
+                record.keypoints - np.array([x0, y0], np.float32), (y1 - y0, x1 - x0),
+                input_size)
+    return FrameTable(kept, np.array(paths), kp, tuple(problems), input_size, cached, windows,
+                      None if scales is None else scales.astype(np.float32))
 
 
 def _sample_seed(base: int, stream: int, index: tf.Tensor) -> tf.Tensor:
@@ -177,18 +233,23 @@ class _Loader:
         self.spec, self.input_size, self.table = spec, tuple(input_size), table
         self.paths = tf.constant(table.paths)
         self.keypoints = tf.constant(table.keypoints)
+        self.windows = None if table.windows is None else tf.constant(table.windows)
+        self.scales = None if table.scales is None else tf.constant(table.scales)
 
     def image(self, index: tf.Tensor) -> tf.Tensor:
-        return self.table.load_image(tf.gather(self.paths, index))
+        window = None if self.windows is None else tf.gather(self.windows, index)
+        return self.table.load_image(tf.gather(self.paths, index), window)
+
+    def maps(self, index: tf.Tensor) -> tf.Tensor:
+        """Target maps of row ``index`` (at a crop's own scale when the table has crops)."""
+        scale = None if self.scales is None else tf.gather(self.scales, index)
+        return targets.render_targets(tf.gather(self.keypoints, index), self.spec,
+                                      self.input_size, scale=scale)
 
     def sample(self, index: tf.Tensor) -> dict:
         """{"image", "maps", "keypoints"} of table row ``index``, maps rendered from keypoints."""
-        kp = tf.gather(self.keypoints, index)
-        return {
-            "image": self.image(index),
-            "maps": targets.render_targets(kp, self.spec, self.input_size),
-            "keypoints": kp,
-        }
+        return {"image": self.image(index), "maps": self.maps(index),
+                "keypoints": tf.gather(self.keypoints, index)}
 
 
 def _augmented(loader: _Loader, n: int, settings: PipelineSettings, stream: int):
@@ -332,8 +393,7 @@ def build_eval_dataset(spec: config.DatasetSpec, table: FrameTable, input_size,
     def fn(i):
         out = {"image": loader.image(i), "index": i}
         if with_targets:
-            out["targets"] = targets.render_targets(tf.gather(loader.keypoints, i), spec,
-                                                    loader.input_size)
+            out["targets"] = loader.maps(i)
         return out
 
     ds = tf.data.Dataset.range(len(table)).map(fn, num_parallel_calls=tf.data.AUTOTUNE,
@@ -344,11 +404,10 @@ def build_eval_dataset(spec: config.DatasetSpec, table: FrameTable, input_size,
 def build_target_dataset(spec: config.DatasetSpec, table: FrameTable, input_size,
                          batch_size: int) -> tf.data.Dataset:
     """Rendered ground-truth maps in table order, no images read: {"index", "targets"}."""
-    kp = tf.constant(table.keypoints)
-    size = tuple(input_size)
+    loader = _Loader(table, spec, input_size)
 
     def fn(i):
-        return {"index": i, "targets": targets.render_targets(tf.gather(kp, i), spec, size)}
+        return {"index": i, "targets": loader.maps(i)}
 
     ds = tf.data.Dataset.range(len(table)).batch(batch_size)
     return ds.map(fn, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True).prefetch(2)

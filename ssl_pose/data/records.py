@@ -40,3 +40,15 @@ class FrameRecord:
     def key(self) -> str:
         """A stable identifier, e.g. ``train3/000017`` (used for pseudo-label files)."""
         return f"{self.split}{self.sequence}/{self.frame_index:06d}"
+
+
+def select_joints(records, full_spec, spec) -> list[FrameRecord]:
+    """``records`` (keypoints in ``full_spec``'s joint order) with only ``spec``'s joints.
+
+    ``spec`` is ``config.with_joints(full_spec, ...)``; the records' keypoints become
+    ``(n_instruments, spec.num_joints, 2)``.
+    """
+    if spec.joint_names == full_spec.joint_names:
+        return list(records)
+    columns = [full_spec.joint_index(n) for n in spec.joint_names]
+    return [dataclasses.replace(r, keypoints=r.keypoints[:, columns]) for r in records]

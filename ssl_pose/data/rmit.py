@@ -251,6 +251,24 @@ class RmitCrop(NamedTuple):
     window: tuple[int, int, int, int]
 
 
+def crop_window(box, frame_size) -> tuple[int, int, int, int]:
+    """The integer pixel window ``(x0, y0, x1, y1)`` (x1, y1 exclusive) that ``box`` overlaps.
+
+    Pixel k spans [k - 0.5, k + 0.5]: columns ``floor(x_min + 0.5) .. ceil(x_max + 0.5) - 1``,
+    rows likewise, clipped to the frame of ``frame_size`` (height, width). Raises ValueError
+    when the box does not overlap the frame.
+    """
+    height, width = frame_size
+    x_min, y_min, x_max, y_max = box
+    x0 = max(0, math.floor(x_min + 0.5))
+    y0 = max(0, math.floor(y_min + 0.5))
+    x1 = min(width, math.ceil(x_max + 0.5))
+    y1 = min(height, math.ceil(y_max + 0.5))
+    if x1 <= x0 or y1 <= y0:
+        raise ValueError(f"box {tuple(box)} does not overlap the {width}x{height} frame")
+    return x0, y0, x1, y1
+
+
 def crop_to_box(image, keypoints_xy, box, size: int = 128) -> RmitCrop:
     """Cuts ``box`` out of a frame and resizes it to ``size x size`` (Table 2 uses 128).
 
@@ -270,14 +288,7 @@ def crop_to_box(image, keypoints_xy, box, size: int = 128) -> RmitCrop:
     Raises:
       ValueError: the box does not overlap the frame.
     """
-    height, width = image.shape[:2]
-    x_min, y_min, x_max, y_max = box
-    x0 = max(0, math.floor(x_min + 0.5))
-    y0 = max(0, math.floor(y_min + 0.5))
-    x1 = min(width, math.ceil(x_max + 0.5))
-    y1 = min(height, math.ceil(y_max + 0.5))
-    if x1 <= x0 or y1 <= y0:
-        raise ValueError(f"box {tuple(box)} does not overlap the {width}x{height} frame")
+    x0, y0, x1, y1 = crop_window(box, image.shape[:2])
     crop = cv2.resize(image[y0:y1, x0:x1], (size, size), interpolation=cv2.INTER_LINEAR)
     local = np.asarray(keypoints_xy, dtype=np.float64) - np.array([x0, y0], dtype=np.float64)
     kp = coords.frame_to_input(local, (y1 - y0, x1 - x0), (size, size))
