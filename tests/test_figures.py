@@ -238,35 +238,55 @@ def _figures(args, data_dir, tmp_path):
 
 
 def test_bad_flags_fail_before_work(synthetic_data_dir, tmp_path):
+    """Through the real entry point (app.run), before anything is trained."""
     proc = _figures(["--profile=huge", f"--results_dir={tmp_path}"], synthetic_data_dir,
                     tmp_path)
     assert proc.returncode != 0 and "unknown profile 'huge'" in proc.stderr
     assert not os.path.exists(tmp_path / "runs")
 
 
+def _figures_in_process(args):
+    """``python -m experiments.figures ARGS`` in this process (TensorFlow is imported once
+    for the whole file): flags parsed as app.run does, then main; the flags are reset after."""
+    from absl import flags
+
+    from experiments import figures as command
+
+    argv = ["experiments.figures"] + args
+    flags.FLAGS(argv)
+    try:
+        return command.main(argv[:1])
+    finally:
+        flags.FLAGS.unparse_flags()
+
+
 def test_command_draws_every_figure_from_the_cached_table_runs(synthetic_data_dir, tmp_path,
-                                                               fake_python):
+                                                               fake_python, monkeypatch,
+                                                               capsys):
     from ssl_pose.reproduction.runs import EvalSpec
     from ssl_pose.reproduction.tables import ENDOVIS_SUPERVISED, RMIT_64
 
+    monkeypatch.setenv("SSL_POSE_DATA_DIR", synthetic_data_dir)
+    monkeypatch.setenv("SSL_POSE_CACHE_DIR", str(tmp_path / "cache"))
     # The tables' runs, "trained" by the stand-in commands and given tiny untrained weights:
     # the command must reuse them from the cache, not train.
     runner = _smoke_runner(tmp_path / "results", fake_python)
     for run_spec, spec in ((ENDOVIS_SUPERVISED, ENDOVIS), (RMIT_64, RMIT)):
         runner.evaluate(run_spec, EvalSpec("paper"))
         _save_tiny_model(runner.resolve(run_spec).directory, spec)
+    capsys.readouterr()
     out = tmp_path / "figs"
-    proc = _figures(["--profile=smoke", f"--results_dir={tmp_path / 'results'}",
-                     f"--output_dir={out}", "--frames=4"], synthetic_data_dir, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "[run]" not in proc.stdout and proc.stdout.count("[cache]") == 4
+    assert _figures_in_process(["--profile=smoke", f"--results_dir={tmp_path / 'results'}",
+                                f"--output_dir={out}", "--frames=4"]) == 0
+    printed = capsys.readouterr().out
+    assert "[run]" not in printed and printed.count("[cache]") == 4
     expected = {  # name: (minimum height, minimum width)
         "fig4_attention.png": (3 * 200, 3 * 360), "fig6_random_swap.png": (2 * 200, 3 * 360),
         "fig7_labels.png": (300, 2 * 480), "fig_predictions_endovis.png": (2 * 200, 2 * 360),
         "fig_predictions_rmit.png": (2 * 200, 2 * 360), "fig_tv_vs_error.png": (480, 1100)}
     for name, (height, width) in expected.items():
         path = out / name
-        assert f"wrote {path}" in proc.stdout
+        assert f"wrote {path}" in printed
         image = cv2.imread(str(path))
         assert image is not None, name
         assert image.shape[0] >= height and image.shape[1] >= width, (name, image.shape)
