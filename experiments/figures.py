@@ -239,7 +239,7 @@ def swap_figure(records, spec, seed, title):
               viz.overlay_maps(black, np.concatenate(
                   [0 * maps[..., : spec.num_joints], maps[..., spec.num_joints:]], -1),
                   spec, 1.0)]
-    captions += ["last result + targets", "its joint maps", "its connection maps"]
+    captions += ["last result (RGB) + targets", "its joint maps", "its connection maps"]
     return figures.title_bar(viz.contact_sheet(tiles, 3, captions, TILE_WIDTH), title)
 
 
@@ -319,6 +319,7 @@ def main(argv):
         print(f"error: {e}", file=sys.stderr)
         return 1
     os.makedirs(output_dir, exist_ok=True)
+    where = "SYNTHETIC data" if data.synthetic else "real data"
     splits, models, titles, panels = {}, {}, {}, []
     for dataset, (resolved, report) in runs.items():
         source = sources.resolve_source(
@@ -327,7 +328,6 @@ def main(argv):
             profile=data.profile.synthetic_profile or "quick")
         splits[dataset] = {s: sources.load_split(source, s)[0] for s in ("train", "test")}
         models[dataset] = load_model(resolved.directory)[0]
-        where = "SYNTHETIC data" if data.synthetic else "real data"
         titles[dataset] = (f"{dataset}: {resolved.model_name} (profile {data.profile.name}, "
                            f"{where})")
         panels.append(tv_panel(read_tv_report(report), config.get_spec(dataset),
@@ -336,7 +336,6 @@ def main(argv):
     attention_frames = pick_frames(splits["endovis"]["test"], ATTENTION_FRAMES,
                                    {"seen": endovis.seen_test_sequences,
                                     "unseen": endovis.unseen_test_sequences})
-    where = "SYNTHETIC data" if data.synthetic else "real data"
     outputs = {
         "fig4_attention.png": lambda: attention_figure(
             models["endovis"], attention_frames, endovis, runs["endovis"][0].input_size,

@@ -1,6 +1,5 @@
 """Figures: the drawing functions on hand-made arrays, random swapping's origin mask, and the
 figures command on the smoke profile with the runs it reuses from the cache."""
-import json
 import os
 import subprocess
 import sys
