@@ -43,6 +43,8 @@ class DatasetProfile:
       iterations, batch_size: optimizer steps and samples per step.
       precision: Keras dtype policy ("float32", "mixed_bfloat16", "mixed_float16").
       checkpoint_every: checkpoint interval; None leaves the train command's default.
+      extra_flags: further train flags of every run at this profile, e.g. the learning-rate
+        schedule and weight averaging that short CPU runs need (the paper uses neither).
     """
 
     input_size: tuple[int, int]
@@ -53,6 +55,7 @@ class DatasetProfile:
     batch_size: int
     precision: str
     checkpoint_every: int | None = None
+    extra_flags: tuple[tuple[str, object], ...] = ()
 
     def model_name(self, model: str) -> str:
         """The name of what ``model`` becomes at this profile, e.g. "DAU-Net-16-3"."""
@@ -73,6 +76,7 @@ class DatasetProfile:
                  "batch_size": self.batch_size, "precision": self.precision}
         if self.checkpoint_every is not None:
             flags["checkpoint_every"] = self.checkpoint_every
+        flags.update(self.extra_flags)
         return flags
 
 
