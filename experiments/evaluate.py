@@ -43,6 +43,10 @@ flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/
 flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without a data root.")
 flags.DEFINE_enum("split", "test", ["train", "test"], "Split to evaluate.")
 flags.DEFINE_enum("metric_rule", "paper", ["paper", "strict", "original"], "Matching rule.")
+flags.DEFINE_bool("rmit_crops", False, "RMIT: evaluate on the supplementary's ground-truth "
+                  "bounding-box crops (Table 2); errors still in original-frame pixels.")
+flags.DEFINE_list("joints", None, "Evaluate only these joints, e.g. Tip1,Tip2,Shaft (RMIT's "
+                  "3-point annotation, Tables 2 and 10); default: all of the dataset's.")
 flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is in the "
                   "uncertain band (the paper's Table 6 post-processing); false: Table 5's.")
 flags.DEFINE_integer("input_height", None, "Network input height; default: the model's run "
@@ -74,7 +78,7 @@ def _check_flags():
 
 
 def _build_model(spec):
-    """(predict function on (B, H, W, 3) float arrays, description, network depth)."""
+    """(predict function on (B, H, W, 3) float arrays, description, depth, output maps)."""
     import tensorflow as tf
 
     from ssl_pose.model import build_dau_net, load_model, load_model_config, load_original_checkpoint
@@ -92,15 +96,26 @@ def _build_model(spec):
         report = load_original_checkpoint(model, FLAGS.original_checkpoint, FLAGS.original_ema)
         logging.info("%s", report.summary())
         described = f"original checkpoint {FLAGS.original_checkpoint}"
-    if model.output_shape[-1] < spec.num_joints:
-        raise app.UsageError(f"the model has {model.output_shape[-1]} output maps; {spec.name} "
-                             f"needs at least {spec.num_joints}")
 
     @tf.function(reduce_retracing=True)
     def predict(images):
         return tf.cast(model(images, training=False), tf.float32)
 
-    return predict, described, depth
+    return predict, described, depth, int(model.output_shape[-1])
+
+
+def output_channels(full_spec, spec, num_outputs: int) -> list[int]:
+    """Channels of a network with ``num_outputs`` maps that hold ``spec``'s maps.
+
+    A network trained on all of ``full_spec``'s maps gives the channels of ``spec``'s joints
+    (``spec = config.with_joints(full_spec, ...)``); one trained on ``spec`` itself gives all.
+    """
+    if num_outputs == spec.num_maps:
+        return list(range(spec.num_maps))
+    if num_outputs == full_spec.num_maps and not spec.limbs:
+        return [full_spec.joint_index(n) for n in spec.joint_names]
+    raise app.UsageError(f"the model has {num_outputs} output maps; {spec.name} with joints "
+                         f"{spec.joint_names} needs {spec.num_maps} (or {full_spec.num_maps})")
 
 
 def _run_settings_input_size(checkpoint):
@@ -115,8 +130,10 @@ def _run_settings_input_size(checkpoint):
     return tuple(size) if size else None
 
 
-def _batches(spec, table, input_size, predict):
-    """Yield (index, maps, targets) numpy batches from the network or the oracle."""
+def _batches(spec, table, input_size, predict, channels):
+    """Yield (index, maps, targets) numpy batches from the network or the oracle.
+
+    ``channels``: the network output channels holding ``spec``'s maps, in order."""
     import numpy as np
 
     from ssl_pose.data import pipeline
@@ -130,7 +147,7 @@ def _batches(spec, table, input_size, predict):
             yield batch["index"].numpy(), maps, target
         return
     for batch in pipeline.build_eval_dataset(spec, table, input_size, FLAGS.batch_size):
-        maps = predict(batch["image"]).numpy()[..., : spec.num_maps]
+        maps = predict(batch["image"]).numpy()[..., channels]
         yield batch["index"].numpy(), maps, batch["targets"].numpy()
 
 
@@ -164,7 +181,8 @@ def _write_outputs(result, spec, source, described, output_dir, report):
     os.makedirs(output_dir, exist_ok=True)
     summary = {"dataset": spec.name, "split": FLAGS.split, "source": source.description,
                "synthetic": source.synthetic, "evaluated": described, "rule": result.rule,
-               "tv_boost": FLAGS.tv_boost,
+               "tv_boost": FLAGS.tv_boost, "joints": list(spec.joint_names),
+               "rmit_crops": FLAGS.rmit_crops,
                "frames": len(result.frames), "skipped_frames": result.skipped,
                "map_mse": result.map_mse, "groups": result.groups, "tv_report": report}
     with open(os.path.join(output_dir, "metrics.json"), "w") as f:
@@ -232,20 +250,26 @@ def main(argv):
     from ssl_pose.data import pipeline, sources
     from ssl_pose.training.progress import Progress
 
-    spec = config.get_spec(FLAGS.dataset)
+    from ssl_pose.data.records import select_joints
+
+    full_spec = config.get_spec(FLAGS.dataset)
+    spec = config.with_joints(full_spec, FLAGS.joints) if FLAGS.joints else full_spec
+    if FLAGS.rmit_crops and spec.name != config.RMIT:
+        raise app.UsageError("--rmit_crops exists for --dataset=rmit only")
     source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
                                     FLAGS.profile)
     if source.root is None and not FLAGS.oracle:
         raise app.UsageError("evaluating a network needs the frames: give --data_root "
                              "(see data/README.md), or use --oracle for labels only")
     records, summary = sources.load_split(source, FLAGS.split)
-    records = [r for r in records if r.labelled]
+    records = select_joints([r for r in records if r.labelled], full_spec, spec)
     print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from {source.description}")
-    predict, depth = None, None
+    predict, depth, channels = None, None, None
     described = "oracle (rendered ground-truth maps" + (
         f" + N(0, {FLAGS.oracle_noise}^2) noise)" if FLAGS.oracle_noise else ")")
     if not FLAGS.oracle:
-        predict, described, depth = _build_model(spec)
+        predict, described, depth, num_outputs = _build_model(spec)
+        channels = output_channels(full_spec, spec, num_outputs)
     input_size = (FLAGS.input_height, FLAGS.input_width)
     if None in input_size:
         recorded = _run_settings_input_size(FLAGS.checkpoint) if FLAGS.checkpoint else None
@@ -254,8 +278,9 @@ def main(argv):
         from ssl_pose.model import check_input_size
 
         check_input_size(input_size[0], input_size[1], depth)
+    crop = pipeline.CropSettings() if FLAGS.rmit_crops else None
     table = pipeline.make_frame_table(records, spec, input_size, f"{FLAGS.split} frames",
-                                      scan=not FLAGS.oracle)
+                                      scan=not FLAGS.oracle, crop=crop)
     progress = Progress(len(table), log_every=max(len(table) // 10, 1))
     done = [0]
 
@@ -264,9 +289,10 @@ def main(argv):
         progress.update(done[0], {})
 
     settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost)
-    result = evaluation.evaluate(_batches(spec, table, input_size, predict), list(table.records),
-                                 spec, input_size, settings, skipped=len(table.skipped),
-                                 on_batch=on_batch)
+    result = evaluation.evaluate(_batches(spec, table, input_size, predict, channels),
+                                 list(table.records), spec, input_size, settings,
+                                 skipped=len(table.skipped), on_batch=on_batch,
+                                 windows=table.windows)
     progress.close()
     print(f"\n{spec.name} {FLAGS.split}, {described}, rule '{result.rule}', "
           f"{'SYNTHETIC data' if source.synthetic else 'real labels'}:")

@@ -110,3 +110,14 @@ def test_tv_gating_switch_hands_the_parser_the_tv_or_none(monkeypatch):
         evaluation.evaluate([(np.array([0]), maps, None)], [record], spec, (64, 80),
                             evaluation.EvalSettings(tv_boost=gated))
     assert seen == [pytest.approx(20.0), None]
+
+
+def test_rmit_crop_oracle_on_three_points(synthetic_data_dir, tmp_path):
+    out = tmp_path / "eval"
+    proc = _evaluate(["--dataset=rmit", "--oracle", "--profile=smoke", "--rmit_crops",
+                      "--joints=Tip1,Tip2,Shaft", "--input_height=32", "--input_width=32",
+                      f"--output_dir={out}"], synthetic_data_dir)
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["joints"] == ["Tip1", "Tip2", "Shaft"] and summary["rmit_crops"]
+    assert set(summary["groups"]["all"]) == {"Tip1", "Tip2", "Shaft", "Avr"}
+    assert "Tip1" in proc.stdout and "End" not in proc.stdout.split("Precision / Recall")[1]
