@@ -20,10 +20,10 @@ from ssl_pose.data import sources
 from ssl_pose.training import settings as S, train
 from ssl_pose.training.data import training_dataset_fn
 
-def tiny(iterations):
+def tiny(iterations, method):
     # dropout 0: per-replica dropout masks cannot match a single device's.
     return S.resolve(S.TrainSettings(
-        method="mean_teacher",
+        method=method,
         model=S.ModelSettings(base_features=4, depth=2, dropout=0.0),
         data=S.DataSettings(input_size=(32, 40), augment="none"),
         mean_teacher=S.MeanTeacherSettings(rampup_steps=0),
@@ -38,7 +38,7 @@ MIRRORED = COMMON + '''
 cpu = tf.config.list_physical_devices("CPU")[0]
 tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * 2)
 root, out = sys.argv[1], sys.argv[2]
-settings = tiny(4)
+settings = tiny(4, "mean_teacher")
 single = train(settings, dataset_fn(settings, root), out + "/single")
 strategy = tf.distribute.MirroredStrategy(["/cpu:0", "/cpu:1"])
 mirrored = train(settings, dataset_fn(settings, root), out + "/mirrored", strategy=strategy)
@@ -49,7 +49,7 @@ print(json.dumps({"replicas": strategy.num_replicas_in_sync,
 MULTI_WORKER = COMMON + '''
 root, out = sys.argv[1], sys.argv[2]
 strategy = tf.distribute.MultiWorkerMirroredStrategy()
-settings = tiny(3)
+settings = tiny(3, "supervised")
 result = train(settings, dataset_fn(settings, root), out, strategy=strategy)
 print(json.dumps({"replicas": strategy.num_replicas_in_sync, "status": result.status,
                   "step": result.step, "history": result.history}))

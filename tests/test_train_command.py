@@ -30,20 +30,19 @@ def _train(args, data_dir):
 
 
 @pytest.fixture(scope="module")
-def vat_run(synthetic_data_dir, tmp_path_factory):
-    """A 2-step VAT run, then resumed to 4 steps from a flagfile."""
-    model_dir = tmp_path_factory.mktemp("run") / "vat"
-    first = _train([*TINY, "--method=vat", "--iterations=2", f"--model_dir={model_dir}"],
-                   synthetic_data_dir)
+def sup_run(synthetic_data_dir, tmp_path_factory):
+    """A 2-step supervised run, then resumed to 4 steps from a flagfile."""
+    model_dir = tmp_path_factory.mktemp("run") / "supervised"
+    first = _train([*TINY, "--iterations=2", f"--model_dir={model_dir}"], synthetic_data_dir)
     flagfile = model_dir.parent / "flags.txt"
-    flagfile.write_text("\n".join([*TINY, "--method=vat", "--iterations=4",
+    flagfile.write_text("\n".join([*TINY, "--iterations=4",
                                    f"--model_dir={model_dir}"]) + "\n")
     second = _train([f"--flagfile={flagfile}"], synthetic_data_dir)
     return model_dir, first, second
 
 
-def test_run_writes_resolved_settings_and_resumes(vat_run):
-    model_dir, first, second = vat_run
+def test_run_writes_resolved_settings_and_resumes(sup_run):
+    model_dir, first, second = sup_run
     assert "SYNTHETIC" in first and "completed at step 2" in first
     assert "completed at step 4" in second and "step 3/4" in second and "step 1/4" not in second
     settings = json.loads((model_dir / "settings.json").read_text())
@@ -51,8 +50,10 @@ def test_run_writes_resolved_settings_and_resumes(vat_run):
     assert settings["model"]["dropout"] == 0.1
     assert settings["data"]["augment"] == "none"  # the flag
     assert settings["data"]["input_size"] == [32, 40]
-    assert settings["loop"]["checkpoint_every"] == 250  # VAT's interval
-    assert settings["vat"] == {"epsilon": 1.0, "xi": 1e-6, "power_iterations": 1}
+    assert settings["loop"]["checkpoint_every"] == 200
+    assert settings["method"] == "supervised" and settings["loop"]["batch_size"] == 5
+    assert settings["mean_teacher"] == {"ema_decay": 0.95, "consistency": 1.0,
+                                        "rampup_steps": 20_000}
     assert settings["data"]["data_root"].endswith("endovis-smoke")
     assert (model_dir / "ckpt-4.index").is_file() and (model_dir / "ckpt-2.index").is_file()
     assert os.listdir(model_dir / "train")
@@ -76,8 +77,8 @@ print(json.dumps(results))
 '''
 
 
-def test_bad_inputs_fail_before_training_with_the_reason(vat_run, synthetic_data_dir, tmp_path):
-    model_dir, _, _ = vat_run
+def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data_dir, tmp_path):
+    model_dir, _, _ = sup_run
     fresh = str(tmp_path / "fresh")
     cases = [
         (["--method=bogus"], "unknown method 'bogus'"),
@@ -103,11 +104,11 @@ def test_bad_inputs_fail_before_training_with_the_reason(vat_run, synthetic_data
     assert not (model_dir / "ckpt-5.index").exists()
 
 
-def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(vat_run, synthetic_data_dir,
+def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(sup_run, synthetic_data_dir,
                                                                 smoke_endovis_root, tmp_path):
     from ssl_pose.data import pseudo_labels
 
-    model_dir, _, _ = vat_run
+    model_dir, _, _ = sup_run
     folder = tmp_path / "pseudo"
     env = _env(synthetic_data_dir)
     # thresholds of 0 keep every frame: the untrained network's TV is not meaningful

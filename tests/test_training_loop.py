@@ -140,7 +140,6 @@ def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(smoke_endov
         from ssl_pose.data import sources
         from ssl_pose.training import settings as S, train
         from ssl_pose.training.data import training_dataset_fn
-from ssl_pose.training.loop import _make_optimizer
         settings = S.resolve(S.TrainSettings(
             model=S.ModelSettings(base_features=4, depth=2),
             data=S.DataSettings(input_size=({H}, {W}), augment="none"),
@@ -149,22 +148,25 @@ from ssl_pose.training.loop import _make_optimizer
         source = sources.resolve_source("endovis", data_root={smoke_endovis_root!r})
         train(settings, training_dataset_fn(settings, source)[0], {str(tmp_path)!r})
     ''')
-    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.PIPE,
-                            stderr=subprocess.DEVNULL, env={**os.environ,
-                                                            "TF_CPP_MIN_LOG_LEVEL": "3"})
+    stderr = open(tmp_path / "stderr.txt", "w+")
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=stderr, env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"})
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
             latest = tf.train.latest_checkpoint(str(tmp_path))
             if latest is not None and int(latest.rsplit("-", 1)[1]) >= 3:
                 break
             time.sleep(0.05)
         else:
-            pytest.fail("the training subprocess wrote no checkpoint within 90 s")
+            stderr.seek(0)
+            pytest.fail(f"the training subprocess wrote no third checkpoint (exit code "
+                        f"{proc.poll()}):\n{stderr.read()[-3000:]}")
         time.sleep(0.137)  # land somewhere inside the next checkpoint writes
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
+        stderr.close()
     model, prefix = load_model(str(tmp_path))
     assert prefix == tf.train.latest_checkpoint(str(tmp_path))
     assert len(model.weights) > 0

@@ -186,6 +186,8 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
       model_fn: builds the network (default ``build_dau_net(**model_config(settings))``).
       stop_at_step: stop (with a checkpoint) once this many steps are done, as after a signal.
       progress_stream: where the progress goes (default stdout).
+    Seeds Python, NumPy and TF's global RNGs with ``loop.seed`` (``keras.utils.set_random_seed``)
+    before building the model; ``loop.deterministic`` enables deterministic TF ops for the call.
     Returns:
       TrainResult.
     Raises:
@@ -199,8 +201,29 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
     chief = is_chief(strategy)
     config = model_config(settings)
     checkpointing.check_model_dir(model_dir, config)
-    if loop.deterministic:
+    with _op_determinism(loop.deterministic):
+        return _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config,
+                      model_fn, stop_at_step, progress_stream)
+
+
+@contextlib.contextmanager
+def _op_determinism(enabled: bool):
+    """Deterministic TF ops within the block (a process-wide TF setting, restored after)."""
+    from tensorflow.python.framework import config as tf_config
+
+    was = tf_config.is_op_determinism_enabled()
+    if enabled and not was:
         tf.config.experimental.enable_op_determinism()
+    try:
+        yield
+    finally:
+        if enabled and not was:
+            tf_config.disable_op_determinism()
+
+
+def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config, model_fn,
+           stop_at_step, progress_stream) -> TrainResult:
+    loop = settings.loop
     keras.utils.set_random_seed(loop.seed)
     model_fn = model_fn or (lambda: build_dau_net(**config))
 

@@ -24,6 +24,11 @@ f(x) is the same training-mode forward pass that gives the supervised loss; all 
 step share the step's RLReLU slope (one draw per step) and each has its own dropout mask, as in
 Miyato et al.'s training graph. The published vat.py did not run, compared against the labels
 instead of f(x), and built its perturbed branches with fresh weights: not reproduced.
+
+Precision: the power iteration's perturbation (per-pixel size about xi / sqrt(H W)) is far
+below the resolution of bfloat16 / float16 inputs, so under a mixed policy it is lost when the
+network casts its input and the direction comes from the dropout difference between the passes
+alone. Train VAT in float32 (the default) to follow the paper.
 """
 from __future__ import annotations
 
