@@ -53,6 +53,10 @@ flags.DEFINE_string("augment", None, "Augmentation policy (ssl_pose.data.augment
                     "dataset's paper policy; 'none' disables).")
 flags.DEFINE_float("label_noise", 0.01, "Half-width of the uniform per-sample label noise.")
 flags.DEFINE_float("labelled_fraction", 0.8, "Labelled share of semi-supervised batches.")
+flags.DEFINE_list("joints", None, "Train on these joints only, e.g. Tip1,Tip2,Shaft (RMIT's "
+                  "3-point annotation, Tables 2 and 10); default: all.")
+flags.DEFINE_bool("rmit_crops", False, "RMIT: train on the supplementary's ground-truth "
+                  "bounding-box crops (Table 2), 128 x 128 unless --input_height/width.")
 # Method.
 flags.DEFINE_string("method", "supervised", f"One of {', '.join(S.METHODS)}.")
 flags.DEFINE_float("loss_scale_factor", 1.0, "Factor on the supervised loss (the original's "
@@ -124,7 +128,9 @@ def settings_from_flags() -> S.TrainSettings:
         data=S.DataSettings(data_root=FLAGS.data_root,
                             input_size=None if size[0] is None else size,
                             augment=FLAGS.augment, label_noise=FLAGS.label_noise,
-                            labelled_fraction=FLAGS.labelled_fraction),
+                            labelled_fraction=FLAGS.labelled_fraction,
+                            joints=tuple(FLAGS.joints) if FLAGS.joints else None,
+                            rmit_crops=FLAGS.rmit_crops),
         loop=S.LoopSettings(
             iterations=FLAGS.iterations, batch_size=FLAGS.batch_size,
             loss_scale_factor=FLAGS.loss_scale_factor, checkpoint_every=FLAGS.checkpoint_every,
@@ -169,13 +175,16 @@ def make_strategy(name: str):
 def make_evaluate_fn(settings: S.TrainSettings, source, batch_size: int):
     """``(model, step) -> metrics`` over the labelled test split: ``map_mse`` (Tables 4 / 7) and
     ``<group>/<metric>`` of the joint average ("Avr") under the paper's rule."""
-    from ssl_pose import evaluation
+    from ssl_pose import config, evaluation
     from ssl_pose.data import pipeline, sources
+    from ssl_pose.data.records import select_joints
 
     spec, size = settings.spec, tuple(settings.data.input_size)
     records, _ = sources.load_split(source, "test")
-    table = pipeline.make_frame_table([r for r in records if r.labelled], spec, size,
-                                      "labelled test frames")
+    records = select_joints([r for r in records if r.labelled],
+                            config.get_spec(settings.dataset), spec)
+    crop = pipeline.CropSettings() if settings.data.rmit_crops else None
+    table = pipeline.make_frame_table(records, spec, size, "labelled test frames", crop=crop)
     data = pipeline.build_eval_dataset(spec, table, size, batch_size)
 
     def evaluate_fn(model, step):

@@ -68,6 +68,14 @@ def test_resolve_fills_the_papers_per_dataset_defaults():
     assert rmit.loop.checkpoint_every == 200 and rmit.labelled_per_batch == 5
     assert (rmit.optimizer.learning_rate, rmit.loop.iterations, rmit.loop.batch_size) == (
         1e-3, 50_000, 5)
+    crops = S.resolve(S.TrainSettings(dataset="rmit", data=S.DataSettings(
+        rmit_crops=True, joints=["Tip1", "Tip2", "Shaft"])))
+    assert crops.data.input_size == (128, 128) and crops.data.joints == ("Tip1", "Tip2", "Shaft")
+    assert model_config(crops)["num_outputs"] == 3
+    with pytest.raises(ValueError, match="rmit_crops .* for dataset 'rmit' with method"):
+        S.resolve(S.TrainSettings(dataset="endovis", data=S.DataSettings(rmit_crops=True)))
+    with pytest.raises(ValueError, match="unknown joint 'Tip9'"):
+        S.resolve(S.TrainSettings(dataset="rmit", data=S.DataSettings(joints=("Tip9",))))
 
 
 def test_sigmoid_rampup_values():

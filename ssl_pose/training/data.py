@@ -4,7 +4,8 @@ supervised -> "labelled" (every sample labelled); mean teacher and VAT -> "mixed
 (``int(0.8 * batch)`` labelled + the rest unlabelled, mask 0); pseudo-labelling -> "pseudo"
 (the rest pseudo-labelled from ``pseudo_label.folder``, mask 1, or, with
 ``pseudo_label.zero_unlabelled_targets``, every unlabelled frame with all-zero targets, mask 1:
-the original code's behaviour).
+the original code's behaviour). ``data.joints`` keeps only those joints of every record;
+``data.rmit_crops`` cuts the labelled frames to their bounding-box crops.
 """
 from __future__ import annotations
 
@@ -12,7 +13,9 @@ from typing import Callable
 
 import tensorflow as tf
 
+from ssl_pose import config
 from ssl_pose.data import pipeline, pseudo_labels, sources
+from ssl_pose.data.records import select_joints
 from ssl_pose.training.settings import MEAN_TEACHER, PSEUDO_LABEL, VAT, TrainSettings
 
 STREAM_OF_METHOD = {"supervised": "labelled", MEAN_TEACHER: "mixed", VAT: "mixed",
@@ -41,8 +44,10 @@ def training_dataset_fn(settings: TrainSettings, source: sources.DataSource
     spec = settings.spec
     size = tuple(settings.data.input_size)
     records, _ = sources.load_split(source, "train")
+    records = select_joints(records, config.get_spec(settings.dataset), spec)
+    crop = pipeline.CropSettings() if settings.data.rmit_crops else None
     labelled = pipeline.make_frame_table([r for r in records if r.labelled], spec, size,
-                                         "labelled training frames")
+                                         "labelled training frames", crop=crop)
     stream = STREAM_OF_METHOD[settings.method]
     needs_unlabelled = stream == "mixed" or (
         stream == "pseudo" and settings.pseudo_label.zero_unlabelled_targets)

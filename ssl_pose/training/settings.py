@@ -28,6 +28,7 @@ SEMI_SUPERVISED_METHODS = (MEAN_TEACHER, VAT, PSEUDO_LABEL)
 PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 LR_SCHEDULES = ("constant", "cosine", "step")
 BEST_MODES = ("max", "min")
+CROP_INPUT_SIZE = (128, 128)  # Table 2's bounding-box crops
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,6 +118,10 @@ class DataSettings:
     paper values when None. ``label_noise``: half-width of the per-sample uniform offset added
     to the training targets (paper 0.01). ``labelled_fraction``: share of each batch that is
     labelled when a method uses unlabelled data (``int(0.8 * batch)``, REFERENCE.md section 6).
+    ``joints``: train on these joints only (None: all of the dataset's), e.g. RMIT's 3-point
+    annotation (Tip1, Tip2, Shaft) of Tables 2 and 10; the network outputs their maps (and the
+    limbs between them). ``rmit_crops``: train on the supplementary's ground-truth bounding-box
+    crops (Table 2; RMIT, supervised only; input 128 x 128 unless given).
     """
 
     data_root: str | None = None
@@ -124,6 +129,8 @@ class DataSettings:
     augment: str | None = None
     label_noise: float = 0.01
     labelled_fraction: float = 0.8
+    joints: tuple[str, ...] | None = None
+    rmit_crops: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -169,7 +176,9 @@ class TrainSettings:
 
     @property
     def spec(self) -> config.DatasetSpec:
-        return config.get_spec(self.dataset)
+        """The dataset's spec, restricted to ``data.joints`` when given."""
+        spec = config.get_spec(self.dataset)
+        return config.with_joints(spec, self.data.joints) if self.data.joints else spec
 
     @property
     def uses_unlabelled(self) -> bool:
@@ -203,10 +212,12 @@ def resolve(settings: TrainSettings) -> TrainSettings:
     if model.dropout is None:
         model = dataclasses.replace(model, dropout=spec.dropout)
     data = settings.data
+    default_size = CROP_INPUT_SIZE if data.rmit_crops else spec.input_size
     data = dataclasses.replace(
         data,
-        input_size=tuple(data.input_size or spec.input_size),
+        input_size=tuple(data.input_size or default_size),
         augment=data.augment or spec.augment_policy,
+        joints=tuple(data.joints) if data.joints else None,
     )
     loop = settings.loop
     if loop.checkpoint_every is None:
@@ -248,6 +259,13 @@ def validate(settings: TrainSettings) -> None:
                 f"labelled and {loop.batch_size - n_lab} >= 1 unlabelled samples "
                 "(use batch_size >= 2; the paper uses 5 = 4 + 1)"
             )
+    if settings.data.rmit_crops and (settings.dataset != config.RMIT or settings.uses_unlabelled):
+        raise ValueError(
+            "rmit_crops (Table 2's bounding-box crops) exists for dataset 'rmit' with method "
+            f"'supervised' only (crops need labels), got {settings.dataset!r} / "
+            f"{settings.method!r}")
+    if settings.data.joints:
+        config.with_joints(config.get_spec(settings.dataset), settings.data.joints)
     if settings.method == PSEUDO_LABEL:
         pl = settings.pseudo_label
         if not pl.folder and not pl.zero_unlabelled_targets:
@@ -289,8 +307,9 @@ def from_dict(values: dict[str, Any]) -> TrainSettings:
     for key, cls in nested.items():
         if key in kwargs:
             kwargs[key] = cls(**kwargs[key])
-    if kwargs.get("data") is not None and kwargs["data"].input_size is not None:
+    data = kwargs.get("data")
+    if data is not None:
         kwargs["data"] = dataclasses.replace(
-            kwargs["data"], input_size=tuple(kwargs["data"].input_size)
-        )
+            data, input_size=tuple(data.input_size) if data.input_size else None,
+            joints=tuple(data.joints) if data.joints else None)
     return TrainSettings(**kwargs)
