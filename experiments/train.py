@@ -26,6 +26,11 @@ step). --eval_every evaluates the test split periodically (selection by test-set
 the original did: label any table made from such a checkpoint accordingly); --best_metric keeps
 the best checkpoint under model_dir/best.
 
+Exit status: 0 when --iterations are done, 2 when stopped by SIGINT / SIGTERM (checkpoint
+written; run again to resume), 3 when a loss became NaN / Inf (the step and loss term are
+printed; the last good checkpoint is kept). Viewing the summaries needs TensorBoard
+(``pip install tensorboard``), which training itself does not.
+
 --distribute=mirrored uses every local GPU (tf.distribute.MirroredStrategy);
 --distribute=multi_worker runs one process per machine configured by TF_CONFIG
 (MultiWorkerMirroredStrategy). --batch_size is the global batch in both cases.
