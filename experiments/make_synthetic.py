@@ -25,14 +25,21 @@ from ssl_pose.data import layout
 from ssl_pose.data.synthetic import PROFILES, generate_atomically, is_synthetic_output
 
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("dataset", None, list(config.DATASETS), "Which dataset to synthesise.")
-flags.DEFINE_string("output", None, "Folder to write (the dataset root).")
-flags.DEFINE_enum("profile", "quick", list(PROFILES), "Size profile (ssl_pose/data/synthetic/profiles.py).")
-flags.DEFINE_integer("seed", 0, "Seed; the same seed gives identical data.")
-flags.DEFINE_string("contact_sheet", None, "Contact sheet PNG (default <output>/contact_sheet.png).")
-flags.DEFINE_bool("overwrite", False, "Replace a non-empty --output that is not synthetic data.")
-flags.DEFINE_integer("workers", None, "Rendering processes (default 2; 1 for tiny profiles).")
-flags.mark_flags_as_required(["dataset", "output"])
+
+
+def define_flags():
+    """Defines the command's flags (only when run as a program, so importing this module for
+    its functions never clashes with another command's flags)."""
+    flags.DEFINE_enum("dataset", None, list(config.DATASETS), "Which dataset to synthesise.")
+    flags.DEFINE_string("output", None, "Folder to write (the dataset root).")
+    flags.DEFINE_enum("profile", "quick", list(PROFILES),
+                      "Size profile (ssl_pose/data/synthetic/profiles.py).")
+    flags.DEFINE_integer("seed", 0, "Seed; the same seed gives identical data.")
+    flags.DEFINE_string("contact_sheet", None,
+                        "Contact sheet PNG (default <output>/contact_sheet.png).")
+    flags.DEFINE_bool("overwrite", False, "Replace a non-empty --output that is not synthetic data.")
+    flags.DEFINE_integer("workers", None, "Rendering processes (default 2; 1 for tiny profiles).")
+    flags.mark_flags_as_required(["dataset", "output"])
 
 
 def check_output(path: str, overwrite: bool) -> None:
@@ -128,4 +135,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     app.run(main)

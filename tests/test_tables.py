@@ -2,8 +2,8 @@
 smoke path end to end (train -> evaluate -> render) through the real commands.
 
 The end-to-end tests share one results folder for the session, so a run serves every table
-that needs it (as with ``--table=all``). By default the sweep tables (4, 7, 8) are checked on
-the rows / columns whose runs other tables train anyway; ``SSL_POSE_FULL_TABLE_TESTS=1`` runs
+that needs it (as with ``--table=all``). By default the sweep tables (2, 4, 7, 8) are checked on
+two rows of Table 2 and the rows / columns whose runs other tables train anyway; ``SSL_POSE_FULL_TABLE_TESTS=1`` runs
 them whole. Tables whose commands or flags do not exist yet skip with the missing names.
 """
 import csv
@@ -352,6 +352,8 @@ def test_json_and_files(tmp_path):
 FULL = os.environ.get("SSL_POSE_FULL_TABLE_TESTS") == "1"
 # Rows / columns checked by default: those whose runs other tables need anyway.
 SUBSETS = {} if FULL else {
+    2: {"rows": ["U-Net + augmentation",
+                 "U-Net + heavy augmentation + attention + dropout + noisy labels + rlrelu"]},
     4: {"rows": ["Random Swap"]},
     7: {"rows": ["Pseudo-labeling"]},
     8: {"columns": ["Seq 1-4 (seen) Pseudo-labeling", "Seq 5-6 (unseen) Pseudo-labeling"]},

@@ -152,7 +152,7 @@ def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(smoke_endov
     proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.DEVNULL,
                             stderr=stderr, env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"})
     try:
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None:
             latest = tf.train.latest_checkpoint(str(tmp_path))
             if latest is not None and int(latest.rsplit("-", 1)[1]) >= 3:

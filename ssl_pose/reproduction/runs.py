@@ -421,6 +421,8 @@ class Runner:
         flags.update(self.data.flags(spec.dataset))
         if spec.crops:
             flags[CROPS_FLAG] = True
+        if "joints" in dict(spec.flags):  # a run trained on a joint subset is evaluated on it
+            flags["joints"] = dict(spec.flags)["joints"]
         flags.update(dict(evaluation.flags))
         os.makedirs(out, exist_ok=True)
         trained = _read_json(os.path.join(resolved.directory, TRAIN_MARKER)) or {}

@@ -22,9 +22,9 @@ Interpretations of the paper (its text is the source; where it is silent, the ch
   displacement.
 - Table 8 uses VAT eps = 0.1 and mean teacher xi = 0.1, the settings the paper picked from
   Table 7 by test-set loss; we do not re-select them from our Table 7.
-- Table 10: DAU-Net-32-3 trained end to end on full RMIT frames (all 4 points: the train
-  command has no point subset), evaluated on the 3 points (tip1, tip2, shaft) at T = 15 px;
-  its "Avr" is the mean over those three.
+- Table 10: DAU-Net-32-3 trained end to end on full RMIT frames on the 3 points (tip1, tip2,
+  shaft; ``--joints``), evaluated on them at T = 15 px; its "Avr" is the mean over those three.
+  Table 2's crops are trained and evaluated on the same 3 points.
 - "Avr" is always the mean of the table's per-joint values (as the paper's tables and
   ``ssl_pose.metrics.summarize``).
 
@@ -159,10 +159,11 @@ VAT_EPS = {1.0: run("eps1", ENDOVIS, "vat", vat_epsilon=1.0),
 MEAN_TEACHER_XI = {1.0: run("xi1", ENDOVIS, "mean_teacher", consistency=1.0),
                    0.1: run("xi0.1", ENDOVIS, "mean_teacher", consistency=0.1)}
 RMIT_64 = run("dau-net-64-3", RMIT, model=D64)
-RMIT_32 = run("dau-net-32-3", RMIT, model=D32)
+THREE_POINTS = ("Tip1", "Tip2", "Shaft")  # RMIT's 3-point annotation (Tables 2 and 10)
+RMIT_32 = run("dau-net-32-3-3pt", RMIT, model=D32, joints=THREE_POINTS)
 
 T2_L2 = 1e-4  # the paper does not give its L2 weight
-_T2 = dict(dataset=RMIT, model=D32, crops=True)
+_T2 = dict(dataset=RMIT, model=D32, crops=True, joints=THREE_POINTS)
 T2_VARIANTS = (  # (the paper's row name, its run); each line lists every setting it changes
     ("U-Net + augmentation", run("unet-aug", **_T2, augment="geometric", attention=False,
                                  activation="relu", dropout=0.0, label_noise=0.0)),
