@@ -118,18 +118,6 @@ def output_channels(full_spec, spec, num_outputs: int) -> list[int]:
                          f"{spec.joint_names} needs {spec.num_maps} (or {full_spec.num_maps})")
 
 
-def _run_settings_input_size(checkpoint):
-    """Input size recorded by the training run of ``checkpoint`` (its settings.json), if any."""
-    from ssl_pose.model.dau_net import model_dir_of
-
-    path = os.path.join(model_dir_of(checkpoint), "settings.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        size = json.load(f).get("data", {}).get("input_size")
-    return tuple(size) if size else None
-
-
 def _batches(spec, table, input_size, predict, channels):
     """Yield (index, maps, targets) numpy batches from the network or the oracle.
 
@@ -272,7 +260,9 @@ def main(argv):
         channels = output_channels(full_spec, spec, num_outputs)
     input_size = (FLAGS.input_height, FLAGS.input_width)
     if None in input_size:
-        recorded = _run_settings_input_size(FLAGS.checkpoint) if FLAGS.checkpoint else None
+        from ssl_pose.training.settings import recorded_input_size
+
+        recorded = recorded_input_size(FLAGS.checkpoint) if FLAGS.checkpoint else None
         input_size = recorded or spec.input_size
     if depth is not None:
         from ssl_pose.model import check_input_size

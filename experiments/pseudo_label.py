@@ -48,18 +48,6 @@ flags.DEFINE_float("band_low", 400.0, "'original' rule: lower end of its TV band
 flags.DEFINE_float("band_high", 700.0, "'original' rule: upper end of its TV band at 256 x 320.")
 
 
-def run_input_size(checkpoint: str):
-    """The input size recorded in the run's settings.json, or None."""
-    from ssl_pose.model.dau_net import model_dir_of
-
-    path = os.path.join(model_dir_of(checkpoint), "settings.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        size = json.load(f).get("data", {}).get("input_size")
-    return tuple(size) if size else None
-
-
 def model_depth(checkpoint: str) -> int:
     """The network depth recorded in the run's model_config.json."""
     from ssl_pose.model import load_model_config
@@ -103,6 +91,7 @@ def main(argv):
     from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed
     from ssl_pose.training.progress import Progress
     from ssl_pose.training.pseudo_label import ConfidenceRule
+    from ssl_pose.training.settings import recorded_input_size
 
     spec = config.get_spec(FLAGS.dataset)
     try:
@@ -110,7 +99,7 @@ def main(argv):
                               (FLAGS.band_low, FLAGS.band_high))
         model, prefix = load_model(FLAGS.checkpoint)
         size = ((FLAGS.input_height, FLAGS.input_width) if FLAGS.input_height is not None
-                else run_input_size(FLAGS.checkpoint) or spec.input_size)
+                else recorded_input_size(FLAGS.checkpoint) or spec.input_size)
         check_input_size(size[0], size[1], model_depth(FLAGS.checkpoint))
         source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
                                         FLAGS.profile)

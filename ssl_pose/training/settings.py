@@ -313,3 +313,19 @@ def from_dict(values: dict[str, Any]) -> TrainSettings:
             data, input_size=tuple(data.input_size) if data.input_size else None,
             joints=tuple(data.joints) if data.joints else None)
     return TrainSettings(**kwargs)
+
+
+def recorded_input_size(checkpoint: str) -> tuple[int, int] | None:
+    """The input size a training run recorded in its ``settings.json`` (beside the checkpoint
+    directory or prefix ``checkpoint``), or None when there is none (e.g. a converted
+    original checkpoint)."""
+    import os
+
+    from ssl_pose.model.dau_net import model_dir_of
+
+    path = os.path.join(model_dir_of(checkpoint), "settings.json")
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        size = json.load(f).get("data", {}).get("input_size")
+    return tuple(size) if size else None
