@@ -32,11 +32,10 @@ def define_flags():
 
 def preview_grid(spec, table, ops, samples, seed, input_size, columns=5):
     """uint8 RGB grid, maps overlaid: per frame 'input' then each op, ``columns`` per row."""
-    import numpy as np
     import tensorflow as tf
 
     from ssl_pose import viz
-    from ssl_pose.data import augment, images, targets
+    from ssl_pose.data import augment, targets
 
     def load(row):
         kp = tf.constant(table.keypoints[row])

@@ -20,7 +20,6 @@ how many frames were kept and the TV distribution of all and of the kept frames.
 """
 from __future__ import annotations
 
-import json
 import os
 
 import numpy as np
