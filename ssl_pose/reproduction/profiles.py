@@ -6,10 +6,11 @@
     DAU-Net-64-3 or DAU-Net-32-3 as each table says, 50,000 iterations of batch 5, float32,
     the methods' own checkpoint interval (200, VAT 250). Runs on the real data only.
 ``quick`` (the default)
-    The synthetic stand-in at reduced scale, sized for a 2-core CPU: half the paper's input
-    side, DAU-Net-16-3 in place of DAU-Net-64-3 (DAU-Net-8-3 for DAU-Net-32-3), a few thousand
-    iterations, bfloat16 mixed precision. Its numbers show the pipeline works; they are not the
-    paper's experiment.
+    The synthetic stand-in at reduced scale, sized for a 2-core CPU: EndoVis 128 x 160 and
+    RMIT 96 x 128 inputs, DAU-Net-16-4 in place of DAU-Net-64-3 (DAU-Net-8-4 for DAU-Net-32-3),
+    a few thousand iterations with a cosine learning-rate decay and weight averaging, bfloat16
+    mixed precision (RMIT: 10% dropout for such short runs). Its numbers show the pipeline
+    learns; they are not the paper's experiment.
 ``smoke``
     Tiny settings (32 x 40 inputs, DAU-Net-4-3, 3 iterations) on the smoke stand-in, so that
     every table's whole path (train -> evaluate -> render) runs in about a minute; tests.
@@ -58,7 +59,7 @@ class DatasetProfile:
     extra_flags: tuple[tuple[str, object], ...] = ()
 
     def model_name(self, model: str) -> str:
-        """The name of what ``model`` becomes at this profile, e.g. "DAU-Net-16-3"."""
+        """The name of what ``model`` becomes at this profile, e.g. "DAU-Net-16-4"."""
         return f"DAU-Net-{self.features(model)}-{self.depth}"
 
     def features(self, model: str) -> int:
@@ -103,6 +104,8 @@ class Profile:
 
 
 _PAPER_FEATURES = {"DAU-Net-64-3": 64, "DAU-Net-32-3": 32}
+_QUICK_SCHEDULE = (("lr_schedule", "cosine"), ("lr_final_fraction", 0.05),
+                   ("weight_average_decay", 0.99))
 
 # The values the lead tunes live here, one row per dataset and profile.
 _TABLE = {
@@ -111,10 +114,15 @@ _TABLE = {
         config.RMIT: DatasetProfile((288, 384), 128, _PAPER_FEATURES, 3, 50_000, 5, "float32"),
     },
     QUICK: {
+        # DAU-Net-16-4 for DAU-Net-64-3: a quarter of the width, one more resolution level so
+        # the reduced-resolution network still sees enough context for the End joint (at depth
+        # 3 it never found it: README, "Quick-profile results"); short runs decay the learning
+        # rate and evaluate an average of the weights.
         config.ENDOVIS: DatasetProfile((128, 160), None, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
-                                       3, 2500, 5, "mixed_bfloat16", 500),
-        config.RMIT: DatasetProfile((144, 192), 64, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
-                                    3, 2000, 5, "mixed_bfloat16", 500),
+                                       4, 3000, 5, "mixed_bfloat16", 500, _QUICK_SCHEDULE),
+        config.RMIT: DatasetProfile((96, 128), 64, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
+                                    4, 2500, 5, "mixed_bfloat16", 500,
+                                    _QUICK_SCHEDULE + (("dropout", 0.1),)),
     },
     SMOKE: {
         config.ENDOVIS: DatasetProfile((32, 40), None, {"DAU-Net-64-3": 4, "DAU-Net-32-3": 4},

@@ -190,7 +190,7 @@ class ResolvedRun:
       train_flags: every train flag, in order (model_dir and pseudo_label_dir included).
       teacher: the resolved teacher run (pseudo-labelling), else None.
       pseudo_label_flags: every flag of the pseudo-label command (pseudo-labelling), else None.
-      model_name: what the paper model becomes at this profile (e.g. "DAU-Net-16-3").
+      model_name: what the paper model becomes at this profile (e.g. "DAU-Net-16-4").
       input_size: network input (height, width) of the run.
     """
 

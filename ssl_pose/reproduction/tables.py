@@ -153,9 +153,10 @@ def _joint_rows(dataset: str, names: tuple[str, ...] | None = None) -> tuple[Axi
 # pseudo-labelling.
 ENDOVIS_SUPERVISED = run("baseline", ENDOVIS)
 PSEUDO_LABELLING = run("tv-confident", ENDOVIS, "pseudo_label", teacher=ENDOVIS_SUPERVISED)
-VAT_EPS = {1.0: run("eps1", ENDOVIS, "vat", vat_epsilon=1.0),
-           0.1: run("eps0.1", ENDOVIS, "vat", vat_epsilon=0.1),
-           10.0: run("eps10", ENDOVIS, "vat", vat_epsilon=10.0)}
+# VAT always trains in float32: its power-iteration step xi = 1e-6 is below the resolution of
+# bfloat16 / float16 inputs, which would make every adversarial direction zero.
+VAT_EPS = {eps: run(f"eps{eps:g}", ENDOVIS, "vat", vat_epsilon=eps, precision="float32")
+           for eps in (1.0, 0.1, 10.0)}
 MEAN_TEACHER_XI = {1.0: run("xi1", ENDOVIS, "mean_teacher", consistency=1.0),
                    0.1: run("xi0.1", ENDOVIS, "mean_teacher", consistency=0.1)}
 RMIT_64 = run("dau-net-64-3", RMIT, model=D64)
