@@ -8,6 +8,13 @@ os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 ENDOVIS_LABELS_ENV = "SSL_POSE_ENDOVIS_LABELS"
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _frame_cache_in_tmp(tmp_path_factory):
+    """Keep the resized-frame cache of the whole session (and its subprocesses) in a temporary
+    folder instead of the user's ~/.cache."""
+    os.environ["SSL_POSE_CACHE_DIR"] = str(tmp_path_factory.mktemp("frame_cache"))
+
+
 @pytest.fixture(scope="session")
 def endovis_labels_dir():
     """The real EndoVis pose-label folder (train_labels/, test_labels/), or a skip."""
