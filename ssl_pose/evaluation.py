@@ -13,6 +13,7 @@ import math
 from typing import Callable, Iterable
 
 import numpy as np
+from scipy import optimize
 
 from ssl_pose import config, confidence, metrics
 from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed, postprocess
@@ -91,8 +92,6 @@ def frame_error(prediction: np.ndarray, ground_truth: np.ndarray) -> tuple[float
     Per joint type, annotated joints are matched to predicted ones by the Hungarian algorithm
     (as the paper's metric, without its threshold); the error is the mean over all matches.
     """
-    from scipy import optimize
-
     distances, missed = [], 0
     for j in range(ground_truth.shape[1]):
         g = ground_truth[:, j][~np.isnan(ground_truth[:, j]).any(axis=1)]
