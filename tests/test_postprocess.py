@@ -4,10 +4,12 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
+from scipy import ndimage
 
 from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC
 from ssl_pose.postprocess import PostprocessSettings, parse_multi, parse_single, postprocess
 from ssl_pose.postprocess import multi
+from ssl_pose.postprocess.common import flushed_copy
 from ssl_pose.postprocess.multi import Candidates
 
 SETTINGS = PostprocessSettings()
@@ -85,6 +87,21 @@ def test_nms_keeps_separate_peaks_and_drops_weak_or_dominated_ones():
         (10, 10, 0), (10, 45, 0), (30, 30, 1)]
 
 
+@pytest.mark.parametrize("window", [2, 3, 4, 20, 21])
+def test_nms_matches_scipys_maximum_filter(window):
+    # An independent reference: scipy's maximum filter (the original's; its even windows span
+    # offsets [-w/2, w/2 - 1] like cv2.dilate's) on smooth noise, a quantised copy with
+    # plateaus and a constant map (more 3 x 3 maxima than the two-stage search checks).
+    rng = np.random.default_rng(window)
+    smooth = cv2.GaussianBlur(rng.normal(size=(48, 64, 5)).astype(np.float32), (0, 0), 2.0) * 8
+    settings = PostprocessSettings(nms_window=window)
+    for maps in (smooth, np.round(smooth * 4) / 4, np.full((48, 64, 5), 0.5, np.float32)):
+        is_max = maps == ndimage.maximum_filter(maps, size=(window, window, 1), mode="reflect")
+        expected = np.flatnonzero(is_max & (maps >= multi.peak_thresholds(maps, settings)))
+        assert len(expected) > 0
+        np.testing.assert_array_equal(multi.nms_peaks(maps, settings), expected)
+
+
 def test_top_k_takes_the_most_confident_once_each():
     blurred = np.zeros((40, 200, 1), np.float32)
     values = [0.3, 0.9, 0.5, 0.7, 0.2, 0.8, 0.6]  # 7 peaks 25 px apart, raster order
@@ -107,6 +124,45 @@ def test_high_boost_only_inside_the_band():
     assert boosted[20, 20, 0] == pytest.approx(2.0 - centre, rel=1e-5)
     flat = np.full((41, 41, 1), 0.5, np.float32)
     assert multi.high_boost(flat, 800.0, SETTINGS)[20, 20, 0] == pytest.approx(0.5, rel=1e-5)
+
+
+def test_filter_maps_equals_the_two_steps_on_their_own():
+    rng = np.random.default_rng(0)
+    maps = rng.normal(0.0, 0.3, (40, 48, 9)).astype(np.float32)
+    maps[::3, ::5] = 1e-35  # below 1e-30: counts as 0 (and keeps the blur out of subnormals)
+    for tv, settings in ((None, SETTINGS), (800.0, SETTINGS),
+                         (800.0, PostprocessSettings(boost_blur_ksize=5))):
+        blurred, limbs = multi.filter_maps(maps, tv, 5, settings)
+        np.testing.assert_array_equal(blurred, multi.blur_joint_maps(maps[..., :5].copy(), settings))
+        np.testing.assert_array_equal(limbs, multi.high_boost(maps[..., 5:].copy(), tv, settings))
+        assert blurred.flags.c_contiguous and blurred.shape == (40, 48, 5) and limbs.shape == (40, 48, 4)
+
+
+def test_flushed_copy_zeroes_magnitudes_below_1e_30_of_the_chosen_channels():
+    maps = np.full((3, 4, 6), 0.5, np.float32)
+    maps[0, 0, 4] = 1e-31
+    maps[0, 1, 4] = -1e-38
+    maps[0, 2, 4] = np.nextafter(np.float32(1e-30), np.float32(0))
+    maps[0, 3, 4] = 1e-30
+    maps[1, 0, 5] = -1e-30
+    out = flushed_copy(maps[:, ::-1], slice(3, None))  # a non-contiguous view
+    assert out.shape == (3, 4, 3) and out.flags.c_contiguous and out.dtype == np.float32
+    assert out[0, ::-1, 1].tolist() == [0.0, 0.0, 0.0, np.float32(1e-30)]
+    assert out[1, -1, 2] == np.float32(-1e-30) and np.count_nonzero(out == 0.5) == out.size - 5
+    assert maps[0, 0, 4] == np.float32(1e-31)  # the input is not modified
+
+
+def test_all_limb_scores_equal_one_limb_at_a_time():
+    rng = np.random.default_rng(3)
+    limb_maps = rng.random((30, 40, 3)).astype(np.float32)
+    ends_a = [rng.integers(0, 30, (n, 2)) for n in (3, 0, 2)]
+    ends_b = [rng.integers(0, 30, (n, 2)) for n in (4, 2, 1)]
+    together = multi.all_limb_scores(ends_a, ends_b, limb_maps, SETTINGS)
+    assert [m.shape for m in together] == [(3, 4), (0, 2), (2, 1)]
+    for i, m in enumerate(together):
+        alone = multi.limb_scores(ends_a[i], ends_b[i], limb_maps[..., i], SETTINGS)
+        np.testing.assert_array_equal(m, alone)
+    assert together[2][1, 0] == pytest.approx(limb_maps[..., 2][tuple(ends_a[2][1])], abs=1.0)
 
 
 def test_limb_scores_sample_along_the_segment_in_row_col_order():

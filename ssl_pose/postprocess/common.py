@@ -48,14 +48,29 @@ def resolve_sizes(maps: np.ndarray, spec, input_size, frame_size):
 
 
 # Magnitudes below this are set to 0 before blurring: far below any threshold, and it keeps the
-# blur out of subnormal floats (rendered target maps hold many; they make OpenCV ~10x slower).
-_FLUSH_BELOW = 1e-30
+# blur out of subnormal floats (rendered target maps hold many; they make OpenCV ~50x slower).
+_FLUSH_BELOW = np.float32(1e-30)
+_LARGEST_FLUSHED = float(np.nextafter(_FLUSH_BELOW, np.float32(0)))
 
 
-def flushed_copy(maps) -> np.ndarray:
-    """A C-contiguous float32 copy of ``maps`` with values of magnitude below 1e-30 set to 0."""
-    out = np.array(maps, dtype=np.float32, order="C")
-    out[np.abs(out) < _FLUSH_BELOW] = 0.0
+def flushed_copy(maps, channels: slice = slice(None)) -> np.ndarray:
+    """A C-contiguous float32 copy of ``maps[..., channels]`` of ``(H, W, C)`` maps, with values
+    of magnitude below 1e-30 set to 0.
+
+    OpenCV gathers the channels (``cv2.mixChannels``, about twice as fast as numpy's strided
+    copy of a channel slice) and finds the small values (``cv2.inRange``; network outputs
+    seldom hold any, rendered targets many).
+    """
+    maps = np.asarray(maps, dtype=np.float32)
+    picked = range(maps.shape[-1])[channels]
+    out = np.empty(maps.shape[:2] + (len(picked),), np.float32)
+    if out.size == 0:
+        return out
+    cv2.mixChannels([maps], [out], [index for pair in enumerate(picked) for index in pair[::-1]])
+    rows = out.reshape(out.shape[0], -1)
+    small = cv2.inRange(rows, -_LARGEST_FLUSHED, _LARGEST_FLUSHED)
+    if cv2.countNonZero(small):
+        rows[small != 0] = 0.0
     return out
 
 
@@ -67,10 +82,11 @@ def blur_flushed(src: np.ndarray, ksize: int, settings: PostprocessSettings) -> 
     return out.reshape(src.shape)
 
 
-def gaussian_blur(maps: np.ndarray, ksize: int, settings: PostprocessSettings) -> np.ndarray:
-    """``blur_flushed`` of ``flushed_copy(maps)``: values of magnitude below 1e-30 count as 0;
-    ``maps`` is not modified."""
-    return blur_flushed(flushed_copy(maps), ksize, settings)
+def gaussian_blur(maps: np.ndarray, ksize: int, settings: PostprocessSettings,
+                  channels: slice = slice(None)) -> np.ndarray:
+    """``blur_flushed`` of ``flushed_copy(maps, channels)``: values of magnitude below 1e-30
+    count as 0; ``maps`` is not modified."""
+    return blur_flushed(flushed_copy(maps, channels), ksize, settings)
 
 
 def to_frame(rows_cols: np.ndarray, input_size, frame_size) -> np.ndarray:

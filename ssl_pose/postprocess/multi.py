@@ -6,6 +6,8 @@ input resolution goes through, in order:
   blur_joint_maps -> peak_thresholds / nms_peaks -> top_k_candidates -> high_boost (only in
   the uncertain TV band) -> limb_scores -> assign_limbs -> parse_instruments
 
+(``filter_maps`` runs the two filters, blur_joint_maps and high_boost, together.)
+
 Each step's docstring says where it departs from the original implementation and why. Candidate
 positions are integer (row, col) pixels of the maps until the very end, where they are mapped
 to (x, y) original-frame pixels with ``ssl_pose.coords.input_to_frame``.
@@ -101,18 +103,50 @@ def nms_peaks(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
 
     A peak is a pixel equal to the ``nms_window`` x ``nms_window`` maximum filter of its channel
     (``cv2.dilate`` with a rectangular kernel, identical to the original's
-    ``scipy.ndimage.maximum_filter``; the window spans offsets ``[-w/2, w/2 - 1]``) and at or
-    above its channel's ``peak_thresholds``. As the original.
+    ``scipy.ndimage.maximum_filter``; the window spans offsets ``[-w/2, w/2 - 1]`` and ignores
+    what lies beyond the edge) and at or above its channel's ``peak_thresholds``. As the
+    original.
+
+    Computed in two stages with the same result: a peak is also the maximum of its 3 x 3
+    neighbourhood, so the pixels that are that and pass the threshold (a few per instrument on
+    network output) are found with a 3 x 3 filter, and only their own windows are compared.
+    Beyond ``_MAX_WINDOW_CHECKS`` of them (plateaus), the full filter is used.
 
     Returns:
       int64 flat indices into ``blurred`` (C order; ``np.unravel_index`` gives (row, col,
       channel)), increasing.
     """
-    kernel = np.ones((settings.nms_window, settings.nms_window), np.uint8)
+    thresholds = peak_thresholds(blurred, settings)
+    window = settings.nms_window
+    if window > 3:
+        flat = _thresholded_maxima(blurred, np.ones((3, 3), np.uint8), thresholds)
+        if len(flat) <= _MAX_WINDOW_CHECKS:
+            return flat[_window_max(blurred, flat, window) == blurred.reshape(-1)[flat]]
+    return _thresholded_maxima(blurred, np.ones((window, window), np.uint8), thresholds)
+
+
+# More 3 x 3 maxima than this are checked with the full maximum filter (a window check gathers
+# nms_window ** 2 values per pixel).
+_MAX_WINDOW_CHECKS = 512
+
+
+def _thresholded_maxima(blurred: np.ndarray, kernel: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+    """Flat indices (increasing) of the pixels of ``(H, W, J)`` ``blurred`` equal to their
+    channel's maximum filter by ``kernel`` and at or above their channel's threshold."""
     local_max = cv2.dilate(blurred, kernel).reshape(blurred.shape)
     flat = np.flatnonzero(blurred == local_max)
-    thresholds = peak_thresholds(blurred, settings)
     return flat[blurred.reshape(-1)[flat] >= thresholds[flat % blurred.shape[-1]]]
+
+
+def _window_max(blurred: np.ndarray, flat: np.ndarray, window: int) -> np.ndarray:
+    """The ``window`` x ``window`` maximum filter of ``(H, W, J)`` ``blurred`` (offsets
+    ``[-window/2, window/2 - 1]``, clipped to the map) at the flat indices ``flat``."""
+    h, w = blurred.shape[:2]
+    rows, cols, channels = np.unravel_index(flat, blurred.shape)
+    offsets = np.arange(window) - window // 2
+    r = np.clip(rows[:, None] + offsets, 0, h - 1)[:, :, None]
+    c = np.clip(cols[:, None] + offsets, 0, w - 1)[:, None, :]
+    return blurred[r, c, channels[:, None, None]].reshape(len(flat), window * window).max(axis=1)
 
 
 def top_k_candidates(blurred: np.ndarray, peaks: np.ndarray,
@@ -154,6 +188,13 @@ def top_k_candidates(blurred: np.ndarray, peaks: np.ndarray,
     return out
 
 
+def boost_applies(tv: float | None, settings: PostprocessSettings) -> bool:
+    """Whether ``high_boost`` changes the connection maps: ``low < tv < high`` of
+    ``settings.tv_boost_band``; False for ``tv=None`` (no TV gating)."""
+    low, high = settings.tv_boost_band
+    return tv is not None and low < tv < high
+
+
 def high_boost(limb_maps: np.ndarray, tv: float | None, settings: PostprocessSettings) -> np.ndarray:
     """``m + (m - blur21(m))`` of ``(H, W, L)`` connection maps when ``low < tv < high``.
 
@@ -162,13 +203,31 @@ def high_boost(limb_maps: np.ndarray, tv: float | None, settings: PostprocessSet
     returned unchanged. As the original; the band is ``settings.tv_boost_band`` and is given for
     256 x 320 x 9 outputs (rescale it for other resolutions).
     """
-    low, high = settings.tv_boost_band
-    if tv is None or not low < tv < high:
+    if not boost_applies(tv, settings):
         return limb_maps
-    boosted = flushed_copy(limb_maps)
-    blurred = blur_flushed(boosted, settings.boost_blur_ksize, settings)
-    cv2.addWeighted(boosted, 2.0, blurred, -1.0, 0.0, dst=boosted)
-    return boosted
+    return _boost_flushed(flushed_copy(limb_maps), settings)
+
+
+def _boost_flushed(flushed: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
+    """``2 * m - blur(m)`` of a ``flushed_copy`` ``m``, written into it."""
+    blurred = blur_flushed(flushed, settings.boost_blur_ksize, settings)
+    cv2.addWeighted(flushed, 2.0, blurred, -1.0, 0.0, dst=flushed)
+    return flushed
+
+
+def filter_maps(maps: np.ndarray, tv: float | None, num_joints: int,
+                settings: PostprocessSettings) -> tuple[np.ndarray, np.ndarray]:
+    """``(blur_joint_maps(maps[..., :J]), high_boost(maps[..., J:], tv))`` of a float32
+    ``(H, W, J + L)`` output, without first copying the channel slices.
+
+    Returns:
+      the blurred joint maps, float32 C-contiguous ``(H, W, J)``; the connection maps
+      ``(H, W, L)`` (a view of ``maps`` outside the band).
+    """
+    blurred = gaussian_blur(maps, settings.multi_blur_ksize, settings, slice(0, num_joints))
+    if not boost_applies(tv, settings):
+        return blurred, maps[..., num_joints:]
+    return blurred, _boost_flushed(flushed_copy(maps, slice(num_joints, None)), settings)
 
 
 def limb_scores(rows_cols_a: np.ndarray, rows_cols_b: np.ndarray, limb_map: np.ndarray,
@@ -185,31 +244,42 @@ def limb_scores(rows_cols_a: np.ndarray, rows_cols_b: np.ndarray, limb_map: np.n
     pair -200 as soon as one sample fell outside the map. On clean two-instrument maps that
     pairs most limbs wrongly.
     """
-    n_a, n_b = len(rows_cols_a), len(rows_cols_b)
-    if n_a == 0 or n_b == 0:
-        return np.zeros((n_a, n_b), dtype=np.float64)
-    a = np.repeat(rows_cols_a.astype(np.float64), n_b, axis=0)
-    b = np.tile(rows_cols_b.astype(np.float64), (n_a, 1))
+    return all_limb_scores([rows_cols_a], [rows_cols_b], limb_map[..., None], settings)[0]
+
+
+def all_limb_scores(rows_cols_a: list[np.ndarray], rows_cols_b: list[np.ndarray],
+                    limb_maps: np.ndarray, settings: PostprocessSettings) -> list[np.ndarray]:
+    """``limb_scores`` of every limb in one vectorised pass: entry ``i`` is the float64
+    ``(n_a_i, n_b_i)`` score matrix of ``rows_cols_a[i]`` x ``rows_cols_b[i]`` (int ``(n, 2)``
+    (row, col) map pixels) on the connection map ``limb_maps[..., i]`` of ``(H, W, L)``."""
+    shapes = [(len(a), len(b)) for a, b in zip(rows_cols_a, rows_cols_b)]
+    a = np.concatenate([np.repeat(np.asarray(ra, np.float64).reshape(-1, 2), n_b, axis=0)
+                        for ra, (_, n_b) in zip(rows_cols_a, shapes)])
+    b = np.concatenate([np.tile(np.asarray(rb, np.float64).reshape(-1, 2), (n_a, 1))
+                        for rb, (n_a, _) in zip(rows_cols_b, shapes)])
+    channel = np.repeat(np.arange(len(shapes)), [n_a * n_b for n_a, n_b in shapes])
     lengths = np.hypot(*(b - a).T)
     counts = np.maximum(settings.min_limb_samples, np.ceil(lengths).astype(np.int64) + 1)
-    pair = np.repeat(np.arange(n_a * n_b), counts)
+    pair = np.repeat(np.arange(len(counts)), counts)
     step = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     t = (step / (counts[pair] - 1))[:, None]
     points = a[pair] + t * (b[pair] - a[pair])
-    values = _bilinear(limb_map, points)
-    means = np.bincount(pair, weights=values, minlength=n_a * n_b) / counts
-    return means.reshape(n_a, n_b)
+    values = _bilinear(limb_maps, points, channel[pair])
+    means = np.bincount(pair, weights=values, minlength=len(counts)) / counts
+    ends = np.cumsum([n_a * n_b for n_a, n_b in shapes])
+    return [m.reshape(shape) for m, shape in zip(np.split(means, ends[:-1]), shapes)]
 
 
-def _bilinear(image: np.ndarray, rows_cols: np.ndarray) -> np.ndarray:
-    """Bilinear interpolation of a 2-D ``image`` at float ``(n, 2)`` (row, col) inside it."""
-    h, w = image.shape
+def _bilinear(maps: np.ndarray, rows_cols: np.ndarray, channel: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of ``(H, W, C)`` ``maps`` at float ``(n, 2)`` (row, col) inside
+    them, sample ``k`` in channel ``channel[k]``."""
+    h, w = maps.shape[:2]
     r0 = np.clip(np.floor(rows_cols[:, 0]).astype(np.int64), 0, h - 1)
     c0 = np.clip(np.floor(rows_cols[:, 1]).astype(np.int64), 0, w - 1)
     r1, c1 = np.minimum(r0 + 1, h - 1), np.minimum(c0 + 1, w - 1)
     fr, fc = rows_cols[:, 0] - r0, rows_cols[:, 1] - c0
-    top = image[r0, c0] * (1 - fc) + image[r0, c1] * fc
-    bottom = image[r1, c0] * (1 - fc) + image[r1, c1] * fc
+    top = maps[r0, c0, channel] * (1 - fc) + maps[r0, c1, channel] * fc
+    bottom = maps[r1, c0, channel] * (1 - fc) + maps[r1, c1, channel] * fc
     return top * (1 - fr) + bottom * fr
 
 
@@ -335,11 +405,10 @@ def parse_multi_detailed(maps, tv: float | None, spec,
     maps = check_maps(maps, spec.num_maps, f"parse_multi({spec.name})")
     input_size, frame_size = resolve_sizes(maps, spec, input_size, frame_size)
     nj = spec.num_joints
-    blurred = blur_joint_maps(maps[..., :nj], settings)
+    blurred, limb_maps = filter_maps(maps, tv, nj, settings)
     candidates = top_k_candidates(blurred, nms_peaks(blurred, settings), settings)
-    limb_maps = high_boost(maps[..., nj:], tv, settings)
-    scores = [limb_scores(candidates[ja].rows_cols, candidates[jb].rows_cols, limb_maps[..., i], settings)
-              for i, (ja, jb) in enumerate(spec.limbs)]
+    scores = all_limb_scores([candidates[ja].rows_cols for ja, _ in spec.limbs],
+                             [candidates[jb].rows_cols for _, jb in spec.limbs], limb_maps, settings)
     limb_pairs = [assign_limbs(m, settings) for m in scores]
     frame_xy = [to_frame(c.rows_cols, input_size, frame_size) for c in candidates]
     instruments = []

@@ -30,7 +30,7 @@ def parse_single(maps, spec, settings: PostprocessSettings = PostprocessSettings
     channels = spec.num_maps if maps.ndim == 3 and maps.shape[-1] == spec.num_maps else spec.num_joints
     maps = check_maps(maps, channels, f"parse_single({spec.name})")
     input_size, frame_size = resolve_sizes(maps, spec, input_size, frame_size)
-    blurred = gaussian_blur(maps[..., :spec.num_joints], settings.single_blur_ksize, settings)
+    blurred = gaussian_blur(maps, settings.single_blur_ksize, settings, slice(0, spec.num_joints))
     h, w, j = blurred.shape
     flat = blurred.reshape(h * w, j)
     best = flat.argmax(axis=0)
