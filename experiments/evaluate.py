@@ -32,32 +32,38 @@ import sys
 from absl import app, flags, logging
 
 FLAGS = flags.FLAGS
-flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to evaluate on.")
-flags.DEFINE_string("checkpoint", None, "Our checkpoint: a model dir or a checkpoint prefix.")
-flags.DEFINE_string("original_checkpoint", None, "A TF1 checkpoint of the original repository.")
-flags.DEFINE_bool("original_ema", False, "With --original_checkpoint: load the EMA weights.")
-flags.DEFINE_bool("oracle", False, "Evaluate the rendered ground-truth maps instead of a model.")
-flags.DEFINE_float("oracle_noise", 0.0, "Std of Gaussian noise added to the oracle maps.")
-flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default synthetic.")
-flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
-flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without a data root.")
-flags.DEFINE_enum("split", "test", ["train", "test"], "Split to evaluate.")
-flags.DEFINE_enum("metric_rule", "paper", ["paper", "strict", "original"], "Matching rule.")
-flags.DEFINE_bool("rmit_crops", False, "RMIT: evaluate on the supplementary's ground-truth "
-                  "bounding-box crops (Table 2); errors still in original-frame pixels.")
-flags.DEFINE_list("joints", None, "Evaluate only these joints, e.g. Tip1,Tip2,Shaft (RMIT's "
-                  "3-point annotation, Tables 2 and 10); default: all of the dataset's.")
-flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is in the "
-                  "uncertain band (the paper's Table 6 post-processing); false: Table 5's.")
-flags.DEFINE_integer("input_height", None, "Network input height; default: the model's run "
-                     "settings, else the paper's size for the dataset.")
-flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
-flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
-flags.DEFINE_string("output_dir", None, "Where metrics.json / metrics.csv / tv_report.csv go; "
-                    "default <checkpoint dir>/eval_<split>, or results/eval for --oracle.")
-flags.DEFINE_string("predictions", None, "Write every frame's parsed instruments to this JSON.")
-flags.DEFINE_string("overlays", None, "Write frames with the parsed skeletons drawn here.")
-flags.DEFINE_integer("seed", 0, "Seed of the oracle noise.")
+
+
+def define_flags() -> None:
+    """Defines the command's flags; run() calls it, so importing the module defines none."""
+    if "oracle" in FLAGS:  # already defined in this process
+        return
+    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to evaluate on.")
+    flags.DEFINE_string("checkpoint", None, "Our checkpoint: a model dir or a checkpoint prefix.")
+    flags.DEFINE_string("original_checkpoint", None, "A TF1 checkpoint of the original repository.")
+    flags.DEFINE_bool("original_ema", False, "With --original_checkpoint: load the EMA weights.")
+    flags.DEFINE_bool("oracle", False, "Evaluate the rendered ground-truth maps instead of a model.")
+    flags.DEFINE_float("oracle_noise", 0.0, "Std of Gaussian noise added to the oracle maps.")
+    flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default synthetic.")
+    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
+    flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without a data root.")
+    flags.DEFINE_enum("split", "test", ["train", "test"], "Split to evaluate.")
+    flags.DEFINE_enum("metric_rule", "paper", ["paper", "strict", "original"], "Matching rule.")
+    flags.DEFINE_bool("rmit_crops", False, "RMIT: evaluate on the supplementary's ground-truth "
+                      "bounding-box crops (Table 2); errors still in original-frame pixels.")
+    flags.DEFINE_list("joints", None, "Evaluate only these joints, e.g. Tip1,Tip2,Shaft (RMIT's "
+                      "3-point annotation, Tables 2 and 10); default: all of the dataset's.")
+    flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is in the "
+                      "uncertain band (the paper's Table 6 post-processing); false: Table 5's.")
+    flags.DEFINE_integer("input_height", None, "Network input height; default: the model's run "
+                         "settings, else the paper's size for the dataset.")
+    flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
+    flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
+    flags.DEFINE_string("output_dir", None, "Where metrics.json / metrics.csv / tv_report.csv go; "
+                        "default <checkpoint dir>/eval_<split>, or results/eval for --oracle.")
+    flags.DEFINE_string("predictions", None, "Write every frame's parsed instruments to this JSON.")
+    flags.DEFINE_string("overlays", None, "Write frames with the parsed skeletons drawn here.")
+    flags.DEFINE_integer("seed", 0, "Seed of the oracle noise.")
 
 
 def _check_flags():
@@ -313,6 +319,7 @@ def main(argv):
 
 
 def run():
+    define_flags()
     app.run(main)
 
 

@@ -40,12 +40,20 @@ from absl import app, flags
 from experiments import tables as table_command
 
 FLAGS = flags.FLAGS
-for _name in ("profile", "results_dir", "data_root", "endovis_root", "rmit_root",
-              "endovis_labels", "force"):
-    flags.declare_key_flag(_name, flag_values=FLAGS)
-flags.DEFINE_string("output_dir", None, "Where the PNGs go; default <results_dir>/figures.")
-flags.DEFINE_integer("frames", 6, "Test frames per prediction sheet.")
-flags.DEFINE_integer("seed", 0, "Seed of the random swapping examples.")
+
+
+def define_flags() -> None:
+    """Defines the command's flags (the data and results flags of experiments.tables, and its
+    own); run() calls it, so importing the module defines none."""
+    table_command.define_flags()
+    if "frames" in FLAGS:  # already defined in this process
+        return
+    for name in ("profile", "results_dir", "data_root", "endovis_root", "rmit_root",
+                 "endovis_labels", "force"):
+        flags.declare_key_flag(name, flag_values=FLAGS)
+    flags.DEFINE_string("output_dir", None, "Where the PNGs go; default <results_dir>/figures.")
+    flags.DEFINE_integer("frames", 6, "Test frames per prediction sheet.")
+    flags.DEFINE_integer("seed", 0, "Seed of the random swapping examples.")
 
 TV_REPORT = "tv_report.csv"
 SWAP_EXAMPLES = 3
@@ -361,6 +369,7 @@ def main(argv):
 
 
 def run():
+    define_flags()
     app.run(main)
 
 

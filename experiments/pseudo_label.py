@@ -27,24 +27,28 @@ from absl import app, flags, logging
 
 FLAGS = flags.FLAGS
 
-flags.DEFINE_string("checkpoint", None, "Supervised model: run directory or checkpoint prefix.")
-flags.DEFINE_string("output", None, "Pseudo-label folder to write.")
-flags.DEFINE_bool("overwrite", False, "Replace an existing pseudo-label folder at --output.")
-flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset of the unlabelled frames.")
-flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
-                    "stand-in of --profile.")
-flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
-flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without --data_root.")
-flags.DEFINE_integer("input_height", None, "Network input height (default: the run's).")
-flags.DEFINE_integer("input_width", None, "Network input width (default: the run's).")
-flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
-flags.DEFINE_enum("rule", "paper", ["paper", "original"], "Confidence rule.")
-flags.DEFINE_float("multi_threshold", 1000.0, "TV threshold of multi-instrument frames at "
-                   "256 x 320 (the 'original' rule: its TV > threshold branch).")
-flags.DEFINE_float("single_threshold", 400.0, "TV threshold of single-instrument frames at "
-                   "256 x 320 (paper rule).")
-flags.DEFINE_float("band_low", 400.0, "'original' rule: lower end of its TV band at 256 x 320.")
-flags.DEFINE_float("band_high", 700.0, "'original' rule: upper end of its TV band at 256 x 320.")
+def define_flags() -> None:
+    """Defines the command's flags; run() calls it, so importing the module defines none."""
+    if "single_threshold" in FLAGS:  # already defined in this process
+        return
+    flags.DEFINE_string("checkpoint", None, "Supervised model: run directory or checkpoint prefix.")
+    flags.DEFINE_string("output", None, "Pseudo-label folder to write.")
+    flags.DEFINE_bool("overwrite", False, "Replace an existing pseudo-label folder at --output.")
+    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset of the unlabelled frames.")
+    flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
+                        "stand-in of --profile.")
+    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
+    flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without --data_root.")
+    flags.DEFINE_integer("input_height", None, "Network input height (default: the run's).")
+    flags.DEFINE_integer("input_width", None, "Network input width (default: the run's).")
+    flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
+    flags.DEFINE_enum("rule", "paper", ["paper", "original"], "Confidence rule.")
+    flags.DEFINE_float("multi_threshold", 1000.0, "TV threshold of multi-instrument frames at "
+                       "256 x 320 (the 'original' rule: its TV > threshold branch).")
+    flags.DEFINE_float("single_threshold", 400.0, "TV threshold of single-instrument frames at "
+                       "256 x 320 (paper rule).")
+    flags.DEFINE_float("band_low", 400.0, "'original' rule: lower end of its TV band at 256 x 320.")
+    flags.DEFINE_float("band_high", 700.0, "'original' rule: upper end of its TV band at 256 x 320.")
 
 
 def model_depth(checkpoint: str) -> int:
@@ -169,6 +173,7 @@ def main(argv):
 
 
 def run():
+    define_flags()
     app.run(main)
 
 

@@ -35,15 +35,21 @@ import sys
 from absl import app, flags
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("table", None, "Table number 1..12, or 'all'.")
-flags.DEFINE_string("profile", "quick", "Run sizes: quick, smoke or paper.")
-flags.DEFINE_string("data_root", None, "Folder holding endovis/ and rmit/ (data/README.md); "
-                    "default: the synthetic stand-in (profiles quick and smoke).")
-flags.DEFINE_string("endovis_root", None, "EndoVis root; overrides <data_root>/endovis.")
-flags.DEFINE_string("rmit_root", None, "RMIT root; overrides <data_root>/rmit.")
-flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under the root.")
-flags.DEFINE_string("results_dir", "results", "Where runs/ and tableN/ are written.")
-flags.DEFINE_bool("force", False, "Train and evaluate the requested tables' runs again.")
+
+
+def define_flags() -> None:
+    """Defines the command's flags; run() calls it, so importing the module defines none."""
+    if "results_dir" in FLAGS:  # already defined in this process
+        return
+    flags.DEFINE_string("table", None, "Table number 1..12, or 'all'.")
+    flags.DEFINE_string("profile", "quick", "Run sizes: quick, smoke or paper.")
+    flags.DEFINE_string("data_root", None, "Folder holding endovis/ and rmit/ (data/README.md); "
+                        "default: the synthetic stand-in (profiles quick and smoke).")
+    flags.DEFINE_string("endovis_root", None, "EndoVis root; overrides <data_root>/endovis.")
+    flags.DEFINE_string("rmit_root", None, "RMIT root; overrides <data_root>/rmit.")
+    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under the root.")
+    flags.DEFINE_string("results_dir", "results", "Where runs/ and tableN/ are written.")
+    flags.DEFINE_bool("force", False, "Train and evaluate the requested tables' runs again.")
 
 
 def parse_tables(value: str | None) -> list[int]:
@@ -173,6 +179,7 @@ def main(argv):
 
 
 def run():
+    define_flags()
     app.run(main)
 
 

@@ -46,73 +46,77 @@ from ssl_pose.training import settings as S
 
 FLAGS = flags.FLAGS
 
-# Data.
-flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to train on.")
-flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
-                    "stand-in of --profile.")
-flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
-flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without --data_root.")
-flags.DEFINE_integer("input_height", None, "Network input height (default: the dataset's).")
-flags.DEFINE_integer("input_width", None, "Network input width (default: the dataset's).")
-flags.DEFINE_string("augment", None, "Augmentation policy (ssl_pose.data.augment; default: the "
-                    "dataset's paper policy; 'none' disables).")
-flags.DEFINE_float("label_noise", 0.01, "Half-width of the uniform per-sample label noise.")
-flags.DEFINE_float("labelled_fraction", 0.8, "Labelled share of semi-supervised batches.")
-flags.DEFINE_list("joints", None, "Train on these joints only, e.g. Tip1,Tip2,Shaft (RMIT's "
-                  "3-point annotation, Tables 2 and 10); default: all.")
-flags.DEFINE_bool("rmit_crops", False, "RMIT: train on the supplementary's ground-truth "
-                  "bounding-box crops (Table 2), 128 x 128 unless --input_height/width.")
-# Method.
-flags.DEFINE_string("method", "supervised", f"One of {', '.join(S.METHODS)}.")
-flags.DEFINE_float("loss_scale_factor", 1.0, "Factor on the supervised loss (the original's "
-                   "batch / n_labelled is 1.25 for batch 5).")
-flags.DEFINE_float("ema_decay", 0.95, "Mean teacher: EMA decay of the teacher weights.")
-flags.DEFINE_float("consistency", 1.0, "Mean teacher: maximum consistency weight xi.")
-flags.DEFINE_integer("rampup_steps", 20_000, "Mean teacher: sigmoid ramp-up length T.")
-flags.DEFINE_float("vat_epsilon", 1.0, "VAT: perturbation norm epsilon.")
-flags.DEFINE_float("vat_xi", 1e-6, "VAT: power-iteration step xi.")
-flags.DEFINE_integer("vat_power_iterations", 1, "VAT: power iterations.")
-flags.DEFINE_string("pseudo_label_dir", None, "Pseudo-labelling: folder written by "
-                    "experiments.pseudo_label.")
-flags.DEFINE_bool("zero_unlabelled_targets", False, "Pseudo-labelling as the original code "
-                  "did: every unlabelled frame with all-zero targets, no pseudo-label folder.")
-# Model.
-flags.DEFINE_integer("base_features", 64, "DAU-Net base features.")
-flags.DEFINE_integer("depth", 3, "DAU-Net resolution levels.")
-flags.DEFINE_float("dropout", None, "Dropout rate (default: 0.1 EndoVis, 0.3 RMIT).")
-flags.DEFINE_enum("activation", "rlrelu", ["rlrelu", "lrelu", "relu"], "Activation.")
-flags.DEFINE_bool("attention", True, "Attention gates (False: plain U-Net skips).")
-flags.DEFINE_integer("dilation", 1, "Dilation rate of the main convolutions.")
-flags.DEFINE_float("l2", 0.0, "L2 kernel regularisation weight.")
-# Optimisation.
-flags.DEFINE_integer("batch_size", 5, "Global batch size.")
-flags.DEFINE_integer("iterations", 50_000, "Optimizer steps.")
-flags.DEFINE_float("learning_rate", 1e-3, "Adam learning rate.")
-flags.DEFINE_enum("lr_schedule", "constant", list(S.LR_SCHEDULES), "Learning-rate schedule.")
-flags.DEFINE_integer("lr_decay_steps", None, "Cosine length / step interval of the decay.")
-flags.DEFINE_float("lr_decay_rate", 0.1, "Step decay factor.")
-flags.DEFINE_float("lr_final_fraction", 0.0, "Cosine: final learning rate / initial.")
-flags.DEFINE_integer("warmup_steps", 0, "Linear learning-rate warm-up steps.")
-flags.DEFINE_float("weight_average_decay", None, "EMA decay of an averaged copy of the weights "
-                   "used for evaluation and written to model_dir/averaged (off by default).")
-flags.DEFINE_enum("precision", "float32", list(S.PRECISIONS), "Keras dtype policy; "
-                  "mixed_float16 adds loss scaling.")
-flags.DEFINE_integer("seed", 0, "Seed of initialisation, input pipeline and training noise.")
-flags.DEFINE_bool("deterministic", False, "Deterministic TF ops (reproducible, slower).")
-# Run.
-flags.DEFINE_string("model_dir", None, "Run directory (default runs/<dataset>-<method>).")
-flags.DEFINE_integer("checkpoint_every", None, "Checkpoint interval (default 200, VAT 250).")
-flags.DEFINE_integer("max_checkpoints", 3, "Recent checkpoints kept.")
-flags.DEFINE_integer("eval_every", 0, "Evaluate the test split every N steps (0: never).")
-flags.DEFINE_integer("eval_batch_size", 8, "Frames per evaluation batch.")
-flags.DEFINE_string("best_metric", None, "Evaluation key selecting model_dir/best, e.g. map_mse "
-                    "or seen/F1 (see the evaluation log lines).")
-flags.DEFINE_enum("best_mode", "max", ["max", "min"], "Whether larger --best_metric is better.")
-flags.DEFINE_integer("summary_every", 100, "Scalar summary interval.")
-flags.DEFINE_integer("image_summary_every", 1000, "Image summary interval.")
-flags.DEFINE_integer("log_every", 100, "Console line interval when stdout is not a terminal.")
-flags.DEFINE_enum("distribute", "none", ["none", "mirrored", "multi_worker"],
-                  "tf.distribute strategy (README.md, 'Multi-GPU and multi-machine training').")
+def define_flags() -> None:
+    """Defines the command's flags; run() calls it, so importing the module defines none."""
+    if "zero_unlabelled_targets" in FLAGS:  # already defined in this process
+        return
+    # Data.
+    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to train on.")
+    flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
+                        "stand-in of --profile.")
+    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
+    flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without --data_root.")
+    flags.DEFINE_integer("input_height", None, "Network input height (default: the dataset's).")
+    flags.DEFINE_integer("input_width", None, "Network input width (default: the dataset's).")
+    flags.DEFINE_string("augment", None, "Augmentation policy (ssl_pose.data.augment; default: the "
+                        "dataset's paper policy; 'none' disables).")
+    flags.DEFINE_float("label_noise", 0.01, "Half-width of the uniform per-sample label noise.")
+    flags.DEFINE_float("labelled_fraction", 0.8, "Labelled share of semi-supervised batches.")
+    flags.DEFINE_list("joints", None, "Train on these joints only, e.g. Tip1,Tip2,Shaft (RMIT's "
+                      "3-point annotation, Tables 2 and 10); default: all.")
+    flags.DEFINE_bool("rmit_crops", False, "RMIT: train on the supplementary's ground-truth "
+                      "bounding-box crops (Table 2), 128 x 128 unless --input_height/width.")
+    # Method.
+    flags.DEFINE_string("method", "supervised", f"One of {', '.join(S.METHODS)}.")
+    flags.DEFINE_float("loss_scale_factor", 1.0, "Factor on the supervised loss (the original's "
+                       "batch / n_labelled is 1.25 for batch 5).")
+    flags.DEFINE_float("ema_decay", 0.95, "Mean teacher: EMA decay of the teacher weights.")
+    flags.DEFINE_float("consistency", 1.0, "Mean teacher: maximum consistency weight xi.")
+    flags.DEFINE_integer("rampup_steps", 20_000, "Mean teacher: sigmoid ramp-up length T.")
+    flags.DEFINE_float("vat_epsilon", 1.0, "VAT: perturbation norm epsilon.")
+    flags.DEFINE_float("vat_xi", 1e-6, "VAT: power-iteration step xi.")
+    flags.DEFINE_integer("vat_power_iterations", 1, "VAT: power iterations.")
+    flags.DEFINE_string("pseudo_label_dir", None, "Pseudo-labelling: folder written by "
+                        "experiments.pseudo_label.")
+    flags.DEFINE_bool("zero_unlabelled_targets", False, "Pseudo-labelling as the original code "
+                      "did: every unlabelled frame with all-zero targets, no pseudo-label folder.")
+    # Model.
+    flags.DEFINE_integer("base_features", 64, "DAU-Net base features.")
+    flags.DEFINE_integer("depth", 3, "DAU-Net resolution levels.")
+    flags.DEFINE_float("dropout", None, "Dropout rate (default: 0.1 EndoVis, 0.3 RMIT).")
+    flags.DEFINE_enum("activation", "rlrelu", ["rlrelu", "lrelu", "relu"], "Activation.")
+    flags.DEFINE_bool("attention", True, "Attention gates (False: plain U-Net skips).")
+    flags.DEFINE_integer("dilation", 1, "Dilation rate of the main convolutions.")
+    flags.DEFINE_float("l2", 0.0, "L2 kernel regularisation weight.")
+    # Optimisation.
+    flags.DEFINE_integer("batch_size", 5, "Global batch size.")
+    flags.DEFINE_integer("iterations", 50_000, "Optimizer steps.")
+    flags.DEFINE_float("learning_rate", 1e-3, "Adam learning rate.")
+    flags.DEFINE_enum("lr_schedule", "constant", list(S.LR_SCHEDULES), "Learning-rate schedule.")
+    flags.DEFINE_integer("lr_decay_steps", None, "Cosine length / step interval of the decay.")
+    flags.DEFINE_float("lr_decay_rate", 0.1, "Step decay factor.")
+    flags.DEFINE_float("lr_final_fraction", 0.0, "Cosine: final learning rate / initial.")
+    flags.DEFINE_integer("warmup_steps", 0, "Linear learning-rate warm-up steps.")
+    flags.DEFINE_float("weight_average_decay", None, "EMA decay of an averaged copy of the weights "
+                       "used for evaluation and written to model_dir/averaged (off by default).")
+    flags.DEFINE_enum("precision", "float32", list(S.PRECISIONS), "Keras dtype policy; "
+                      "mixed_float16 adds loss scaling.")
+    flags.DEFINE_integer("seed", 0, "Seed of initialisation, input pipeline and training noise.")
+    flags.DEFINE_bool("deterministic", False, "Deterministic TF ops (reproducible, slower).")
+    # Run.
+    flags.DEFINE_string("model_dir", None, "Run directory (default runs/<dataset>-<method>).")
+    flags.DEFINE_integer("checkpoint_every", None, "Checkpoint interval (default 200, VAT 250).")
+    flags.DEFINE_integer("max_checkpoints", 3, "Recent checkpoints kept.")
+    flags.DEFINE_integer("eval_every", 0, "Evaluate the test split every N steps (0: never).")
+    flags.DEFINE_integer("eval_batch_size", 8, "Frames per evaluation batch.")
+    flags.DEFINE_string("best_metric", None, "Evaluation key selecting model_dir/best, e.g. map_mse "
+                        "or seen/F1 (see the evaluation log lines).")
+    flags.DEFINE_enum("best_mode", "max", ["max", "min"], "Whether larger --best_metric is better.")
+    flags.DEFINE_integer("summary_every", 100, "Scalar summary interval.")
+    flags.DEFINE_integer("image_summary_every", 1000, "Image summary interval.")
+    flags.DEFINE_integer("log_every", 100, "Console line interval when stdout is not a terminal.")
+    flags.DEFINE_enum("distribute", "none", ["none", "mirrored", "multi_worker"],
+                      "tf.distribute strategy (README.md, 'Multi-GPU and multi-machine training').")
 
 
 def settings_from_flags() -> S.TrainSettings:
@@ -252,6 +256,7 @@ def main(argv):
 
 
 def run():
+    define_flags()
     app.run(main)
 
 

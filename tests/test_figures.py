@@ -251,6 +251,7 @@ def _figures_in_process(args):
 
     from experiments import figures as command
 
+    command.define_flags()
     argv = ["experiments.figures"] + args
     flags.FLAGS(argv)
     try:

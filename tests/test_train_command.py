@@ -64,6 +64,7 @@ import json, sys
 from absl import app
 from experiments import train as cmd
 
+cmd.define_flags()
 results = []
 for argv in json.loads(sys.argv[1]):
     try:
