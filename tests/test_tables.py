@@ -7,6 +7,7 @@ two rows of Table 2 and the rows / columns whose runs other tables train anyway;
 them whole. Tables whose commands or flags do not exist yet skip with the missing names.
 """
 import csv
+import dataclasses
 import io
 import json
 import os
@@ -424,6 +425,23 @@ def test_table_end_to_end(number, e2e):
         assert [f.split("-")[1] for f in folders] == sorted(definition.rules), folders
     if number == 6:  # Table 5 trained the same run: its training is reused
         assert [s["reused"] for s in doc["runs"][0]["steps"] if s["step"] == "training"] == [True]
+
+
+def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
+    # Table 5 evaluates its run under two metric rules; the second asks for the training again
+    # and gets the cache. The table that trained the run says so; a later table says reused.
+    results, builder = e2e
+    fresh = tables.run("fresh-for-steps", tables.ENDOVIS, dropout=0.2)
+    table5 = tables.get_table(5)
+    definition = dataclasses.replace(
+        table5, columns=tuple(dataclasses.replace(c, run=fresh) for c in table5.columns))
+
+    def training_steps():
+        (record,) = builder.build(definition).runs
+        return [(s["reused"], s["wall_time_s"] > 0) for s in record["steps"] if s["step"] == "training"]
+
+    assert training_steps() == [(False, True)]
+    assert training_steps() == [(True, True)]
 
 
 def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir):

@@ -41,7 +41,7 @@ from ssl_pose.reproduction import paper_numbers as pn
 from ssl_pose.reproduction.render import Column, Panel, TableResult
 from ssl_pose.reproduction.runs import (
     CROPS_FLAG, EVALUATE_MODULE, PSEUDO_LABEL_MODULE, TRAIN_MODULE, CommandError, EvalSpec,
-    Runner, RunSpec, command_flags, git_commit, run)
+    Runner, RunSpec, StepRecord, command_flags, git_commit, run)
 
 ENDOVIS, RMIT = config.ENDOVIS, config.RMIT
 D64, D32 = "DAU-Net-64-3", "DAU-Net-32-3"
@@ -405,6 +405,7 @@ class TableBuilder:
         self.runner.data.check({s.dataset for s in table.runs()})
         self.check(table)
         eval_flags, extra_notes = self._eval_flags(table)
+        since = {key: len(records) for key, records in self.runner.steps.items()}
         paper = table.paper
         joints = table.joints()
         metrics_by_run: dict[tuple, dict] = {}
@@ -434,7 +435,7 @@ class TableBuilder:
                                 tuple(columns), ours, published))
         return TableResult(table.number, table.title, self._header(table),
                            panels, list(table.notes) + extra_notes,
-                           self._run_records(table, metrics_by_run))
+                           self._run_records(table, metrics_by_run, since))
 
     def _header(self, table: TableDef) -> list[str]:
         data = self.runner.data
@@ -457,20 +458,24 @@ class TableBuilder:
         lines.append(f"Code: commit {git_commit()}.")
         return lines
 
-    def _steps(self, key: str) -> list[dict]:
-        """The latest record of each step of run ``key`` (a run reused by several tables
-        records a cache hit per table)."""
-        latest = {s.step: s for s in self.runner.steps.get(key, [])}
-        return [dataclasses.asdict(s) for s in latest.values()]
+    def _steps(self, key: str, since: dict[str, int]) -> list[dict]:
+        """The first record of each step of run ``key`` made while this table was built
+        (``since``: the runner's record counts before): a run this table trained, then reused
+        for its second metric rule, is reported as trained; one an earlier table trained, as
+        reused."""
+        first: dict[str, StepRecord] = {}
+        for record in self.runner.steps.get(key, [])[since.get(key, 0):]:
+            first.setdefault(record.step, record)
+        return [dataclasses.asdict(s) for s in first.values()]
 
-    def _run_records(self, table: TableDef, metrics_by_run: dict) -> list[dict]:
+    def _run_records(self, table: TableDef, metrics_by_run: dict, since: dict[str, int]) -> list[dict]:
         commit = git_commit()
         records = []
         for spec in table.runs():
             resolved = self.runner.resolve(spec)
             evaluations = {e.folder: m for (s, e), m in metrics_by_run.items() if s == spec}
-            steps = self._steps(resolved.key)
-            teacher_steps = self._steps(resolved.teacher.key) if resolved.teacher else []
+            steps = self._steps(resolved.key, since)
+            teacher_steps = self._steps(resolved.teacher.key, since) if resolved.teacher else []
             records.append({
                 "key": resolved.key, "directory": resolved.directory,
                 "name": spec.name, "dataset": spec.dataset, "method": spec.method,
