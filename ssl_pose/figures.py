@@ -90,7 +90,7 @@ def attention_row(image: np.ndarray, gates: dict[str, np.ndarray],
     for name, gate in gates.items():
         gate = np.asarray(gate, np.float32)
         tiles.append(attention_overlay(image, gate))
-        captions.append(f"{name} {gate.shape[1]}x{gate.shape[0]}: "
+        captions.append(f"{name} {gate.shape[0]}x{gate.shape[1]}: "
                         f"{gate.min():.2f}..{gate.max():.2f}")
     return tiles, captions
 

@@ -104,9 +104,7 @@ def contact_sheet(
         h = int(round(img.shape[0] * tile_width / img.shape[1]))
         tile = cv2.resize(img, (tile_width, h), interpolation=cv2.INTER_AREA)
         if captions is not None:
-            for colour, width in (((0, 0, 0), 4), ((255, 255, 255), 1)):
-                cv2.putText(tile, captions[k], (8, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
-                            colour, width, cv2.LINE_AA)
+            draw_caption(tile, captions[k], (8, 24))
         tiles.append(tile)
     rows = [tiles[i:i + columns] for i in range(0, len(tiles), columns)]
     heights = [max(t.shape[0] for t in row) for row in rows]
@@ -119,6 +117,21 @@ def contact_sheet(
             sheet[y:y + tile.shape[0], x:x + tile_width] = tile
         y += height + gap
     return sheet
+
+
+def draw_caption(image: np.ndarray, text: str, origin: tuple[int, int], scale: float = 0.6) -> None:
+    """Draws white ``text`` with a black outline into uint8 ``(H, W, 3)`` ``image``, in place;
+    ``origin`` is the (x, y) pixel of the text's bottom-left corner.
+
+    The outline is the text's own mask dilated by 2 pixels: drawing the text a second time
+    with a thicker pen would not do, as OpenCV widens the letter spacing with the thickness.
+    """
+    mask = np.zeros(image.shape[:2], np.uint8)
+    cv2.putText(mask, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, 255, 1, cv2.LINE_AA)
+    outline = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    for alpha, value in ((outline, 0.0), (mask, 255.0)):
+        weight = (alpha.astype(np.float32) / 255.0)[..., None]
+        image[...] = np.round(image * (1.0 - weight) + value * weight).astype(np.uint8)
 
 
 def overlay_maps(image: np.ndarray, maps: np.ndarray, spec: DatasetSpec,
