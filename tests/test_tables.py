@@ -427,6 +427,15 @@ def test_table_end_to_end(number, e2e):
         assert [s["reused"] for s in doc["runs"][0]["steps"] if s["step"] == "training"] == [True]
 
 
+def test_three_point_tables_train_on_the_three_points(tmp_path):
+    # Tables 2 and 10 are RMIT's 3-point annotation: trained and evaluated on tip1, tip2, shaft.
+    for spec in [tables.RMIT_32] + [spec for _, spec in tables.T2_VARIANTS]:
+        assert runs.resolve(spec, _smoke_data(), str(tmp_path)).train_flags["joints"] == \
+            ("Tip1", "Tip2", "Shaft")
+    assert "3-point annotation" in tables.get_table(10).notes[0]
+    assert "joints" not in runs.resolve(tables.RMIT_64, _smoke_data(), str(tmp_path)).train_flags
+
+
 def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
     # Table 5 evaluates its run under two metric rules; the second asks for the training again
     # and gets the cache. The table that trained the run says so; a later table says reused.

@@ -288,8 +288,8 @@ TABLES: dict[int, TableDef] = {t.number: t for t in (
         _joint_rows(RMIT, ("Tip1", "Tip2", "Shaft")),
         (Axis(D32, run=RMIT_32, group="all", metrics=PR_RMSE, paper_column=(D32,)),
          Axis(pn.DU, metrics=PR_RMSE, paper_column=(pn.DU,), published_only=True)),
-        notes=("Trained end to end on full frames with all 4 points (the train command has "
-               "no point subset); evaluated on tip1, tip2 and shaft.",)),
+        notes=("Trained end to end on full frames with RMIT's 3-point annotation (tip1, tip2, "
+               "shaft: --joints) and evaluated on those points.",)),
     TableDef(
         11, "EndoVis pseudo-labelling, seen instruments", "Keypoint", _joint_rows(ENDOVIS),
         _metric_columns(PSEUDO_LABELLING, ("seen",)), rules=("paper", "original"),
