@@ -126,13 +126,14 @@ def test_high_boost_only_inside_the_band():
     assert multi.high_boost(flat, 800.0, SETTINGS)[20, 20, 0] == pytest.approx(0.5, rel=1e-5)
 
 
-def test_filter_maps_equals_the_two_steps_on_their_own():
+def test_the_filters_on_channel_slices_equal_them_on_copies():
     rng = np.random.default_rng(0)
     maps = rng.normal(0.0, 0.3, (40, 48, 9)).astype(np.float32)
     maps[::3, ::5] = 1e-35  # below 1e-30: counts as 0 (and keeps the blur out of subnormals)
     for tv, settings in ((None, SETTINGS), (800.0, SETTINGS),
                          (800.0, PostprocessSettings(boost_blur_ksize=5))):
-        blurred, limbs = multi.filter_maps(maps, tv, 5, settings)
+        blurred = multi.blur_joint_maps(maps, settings, slice(0, 5))
+        limbs = multi.high_boost(maps, tv, settings, slice(5, None))
         np.testing.assert_array_equal(blurred, multi.blur_joint_maps(maps[..., :5].copy(), settings))
         np.testing.assert_array_equal(limbs, multi.high_boost(maps[..., 5:].copy(), tv, settings))
         assert blurred.flags.c_contiguous and blurred.shape == (40, 48, 5) and limbs.shape == (40, 48, 4)

@@ -6,8 +6,6 @@ input resolution goes through, in order:
   blur_joint_maps -> peak_thresholds / nms_peaks -> top_k_candidates -> high_boost (only in
   the uncertain TV band) -> limb_scores -> assign_limbs -> parse_instruments
 
-(``filter_maps`` runs the two filters, blur_joint_maps and high_boost, together.)
-
 Each step's docstring says where it departs from the original implementation and why. Candidate
 positions are integer (row, col) pixels of the maps until the very end, where they are mapped
 to (x, y) original-frame pixels with ``ssl_pose.coords.input_to_frame``.
@@ -72,14 +70,16 @@ class MultiParse:
     limb_pairs_xy: list[np.ndarray]
 
 
-def blur_joint_maps(joint_maps: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
-    """Gaussian blur (21x21, OpenCV's sigma 3.5 by default) of ``(H, W, J)`` float32 joint maps.
+def blur_joint_maps(joint_maps: np.ndarray, settings: PostprocessSettings,
+                    channels: slice = slice(None)) -> np.ndarray:
+    """Gaussian blur (21x21, OpenCV's sigma 3.5 by default) of the ``(H, W, J)`` float32 joint
+    maps ``joint_maps[..., channels]`` (a slice of a whole output: no copy of it first).
 
     As the original (its kernel size was written ``T + 1`` with the metric threshold T = 20),
     except the border: zeros beyond the edge by default instead of OpenCV's mirror, which pulls
     peaks near the edge onto it (``PostprocessSettings.blur_border``).
     """
-    return gaussian_blur(joint_maps, settings.multi_blur_ksize, settings)
+    return gaussian_blur(joint_maps, settings.multi_blur_ksize, settings, channels)
 
 
 def peak_thresholds(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
@@ -188,46 +188,24 @@ def top_k_candidates(blurred: np.ndarray, peaks: np.ndarray,
     return out
 
 
-def boost_applies(tv: float | None, settings: PostprocessSettings) -> bool:
-    """Whether ``high_boost`` changes the connection maps: ``low < tv < high`` of
-    ``settings.tv_boost_band``; False for ``tv=None`` (no TV gating)."""
-    low, high = settings.tv_boost_band
-    return tv is not None and low < tv < high
-
-
-def high_boost(limb_maps: np.ndarray, tv: float | None, settings: PostprocessSettings) -> np.ndarray:
-    """``m + (m - blur21(m))`` of ``(H, W, L)`` connection maps when ``low < tv < high``.
+def high_boost(limb_maps: np.ndarray, tv: float | None, settings: PostprocessSettings,
+               channels: slice = slice(None)) -> np.ndarray:
+    """``m + (m - blur21(m))`` of the ``(H, W, L)`` connection maps ``m = limb_maps[...,
+    channels]`` (a slice of a whole output: no copy of it first) when ``low < tv < high``.
 
     ``tv`` is the total variation of the raw output (``ssl_pose.confidence``); ``None`` means no
-    TV gating (the paper's plain post-processing of Table 5); outside the band the maps are
-    returned unchanged. As the original; the band is ``settings.tv_boost_band`` and is given for
-    256 x 320 x 9 outputs (rescale it for other resolutions).
+    TV gating (the paper's plain post-processing of Table 5); outside the band ``m`` is
+    returned unchanged (``limb_maps`` itself, or a view of its channels). As the original; the
+    band is ``settings.tv_boost_band`` and is given for 256 x 320 x 9 outputs (rescale it for
+    other resolutions).
     """
-    if not boost_applies(tv, settings):
-        return limb_maps
-    return _boost_flushed(flushed_copy(limb_maps), settings)
-
-
-def _boost_flushed(flushed: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
-    """``2 * m - blur(m)`` of a ``flushed_copy`` ``m``, written into it."""
-    blurred = blur_flushed(flushed, settings.boost_blur_ksize, settings)
-    cv2.addWeighted(flushed, 2.0, blurred, -1.0, 0.0, dst=flushed)
-    return flushed
-
-
-def filter_maps(maps: np.ndarray, tv: float | None, num_joints: int,
-                settings: PostprocessSettings) -> tuple[np.ndarray, np.ndarray]:
-    """``(blur_joint_maps(maps[..., :J]), high_boost(maps[..., J:], tv))`` of a float32
-    ``(H, W, J + L)`` output, without first copying the channel slices.
-
-    Returns:
-      the blurred joint maps, float32 C-contiguous ``(H, W, J)``; the connection maps
-      ``(H, W, L)`` (a view of ``maps`` outside the band).
-    """
-    blurred = gaussian_blur(maps, settings.multi_blur_ksize, settings, slice(0, num_joints))
-    if not boost_applies(tv, settings):
-        return blurred, maps[..., num_joints:]
-    return blurred, _boost_flushed(flushed_copy(maps, slice(num_joints, None)), settings)
+    low, high = settings.tv_boost_band
+    if tv is None or not low < tv < high:
+        return limb_maps if channels == slice(None) else limb_maps[..., channels]
+    boosted = flushed_copy(limb_maps, channels)
+    blurred = blur_flushed(boosted, settings.boost_blur_ksize, settings)
+    cv2.addWeighted(boosted, 2.0, blurred, -1.0, 0.0, dst=boosted)
+    return boosted
 
 
 def limb_scores(rows_cols_a: np.ndarray, rows_cols_b: np.ndarray, limb_map: np.ndarray,
@@ -405,8 +383,9 @@ def parse_multi_detailed(maps, tv: float | None, spec,
     maps = check_maps(maps, spec.num_maps, f"parse_multi({spec.name})")
     input_size, frame_size = resolve_sizes(maps, spec, input_size, frame_size)
     nj = spec.num_joints
-    blurred, limb_maps = filter_maps(maps, tv, nj, settings)
+    blurred = blur_joint_maps(maps, settings, slice(0, nj))
     candidates = top_k_candidates(blurred, nms_peaks(blurred, settings), settings)
+    limb_maps = high_boost(maps, tv, settings, slice(nj, None))
     scores = all_limb_scores([candidates[ja].rows_cols for ja, _ in spec.limbs],
                              [candidates[jb].rows_cols for _, jb in spec.limbs], limb_maps, settings)
     limb_pairs = [assign_limbs(m, settings) for m in scores]
