@@ -129,9 +129,11 @@ def draw_caption(image: np.ndarray, text: str, origin: tuple[int, int], scale: f
     mask = np.zeros(image.shape[:2], np.uint8)
     cv2.putText(mask, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, 255, 1, cv2.LINE_AA)
     outline = cv2.dilate(mask, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    x, y, w, h = cv2.boundingRect(outline)
+    box = image[y:y + h, x:x + w]
     for alpha, value in ((outline, 0.0), (mask, 255.0)):
-        weight = (alpha.astype(np.float32) / 255.0)[..., None]
-        image[...] = np.round(image * (1.0 - weight) + value * weight).astype(np.uint8)
+        weight = (alpha[y:y + h, x:x + w].astype(np.float32) / 255.0)[..., None]
+        box[...] = np.round(box * (1.0 - weight) + value * weight).astype(np.uint8)
 
 
 def overlay_maps(image: np.ndarray, maps: np.ndarray, spec: DatasetSpec,
