@@ -111,6 +111,39 @@ def test_profiles_sizes():
         "DAU-Net-4-3"
     with pytest.raises(ValueError, match="unknown profile 'huge'"):
         profiles.get_profile("huge")
+    with pytest.raises(ValueError, match="unknown scale 'tiny'"):
+        paper.dataset("endovis", "tiny")
+
+
+def test_sweep_scale_trains_smaller_at_quick_and_shares_the_model_elsewhere(tmp_path):
+    quick = profiles.get_profile("quick")
+    main, sweep = quick.dataset("endovis"), quick.dataset("endovis", "sweep")
+    assert sweep.input_size[0] * sweep.input_size[1] < main.input_size[0] * main.input_size[1]
+    assert sweep.iterations < main.iterations
+    assert quick.dataset("rmit", "sweep") == quick.dataset("rmit")  # no RMIT sweep table
+    main_run = runs.run("baseline", "endovis")
+    sweep_run = runs.run("baseline", "endovis", scale="sweep")
+    q = runs.DataConfig(quick)
+    resolved = runs.resolve(sweep_run, q, str(tmp_path))
+    assert resolved.key.startswith("endovis-supervised-sweep-baseline-")
+    assert (resolved.train_flags["input_height"], resolved.train_flags["input_width"]) == \
+        sweep.input_size
+    assert resolved.train_flags["iterations"] == sweep.iterations
+    assert resolved.digest != runs.resolve(main_run, q, str(tmp_path)).digest
+    paper = runs.DataConfig(profiles.get_profile("paper"), str(tmp_path))
+    assert runs.resolve(sweep_run, paper, str(tmp_path)).key == \
+        runs.resolve(main_run, paper, str(tmp_path)).key
+    with pytest.raises(ValueError, match="unknown scale 'big'"):
+        runs.run("x", "endovis", scale="big")
+
+
+def test_sweep_tables_use_the_sweep_scale_and_their_own_teacher():
+    for number in (4, 7, 8):
+        assert {r.scale for r in tables.get_table(number).runs()} == {"sweep"}, number
+    teachers = {r.teacher for n in (7, 8) for r in tables.get_table(n).runs() if r.teacher}
+    assert teachers == {tables.SWEEP_SUPERVISED}
+    for number in (3, 5, 6, 9, 10, 11, 12):
+        assert {r.scale for r in tables.get_table(number).runs()} == {"main"}, number
 
 
 def _smoke_data():
@@ -257,7 +290,7 @@ def test_table_layout_from_metrics(tmp_path, fake_python):
     assert table5.panels[1].ours[(0, 0)] == pytest.approx((25.0,))  # original rule: 0.25
     assert any("without the TV-gated" in n for n in table5.notes)
     assert tables.get_table(4).subset(rows=["Random Swap"]).runs() == [
-        tables.ENDOVIS_SUPERVISED]
+        tables.SWEEP_SUPERVISED]
 
 
 def test_sweep_and_rmit_layouts_from_metrics(tmp_path, fake_python):
@@ -490,3 +523,23 @@ def test_paper_profile_needs_the_real_data(tmp_path):
     assert data.flags("rmit") == {"data_root": str(tmp_path / "rmit")}
     assert data.description("rmit").startswith("real data at data_root=")
     data.check({"endovis", "rmit"})
+
+
+def test_header_names_the_sweep_scale_and_its_sizes(tmp_path):
+    def header(profile, number):
+        data = runs.DataConfig(profiles.get_profile(profile),
+                               **({"endovis_root": str(tmp_path)} if profile == "paper" else {}))
+        return tables.TableBuilder(runs.Runner(str(tmp_path), data))._header(
+            tables.get_table(number))
+
+    quick = profiles.get_profile("quick")
+    (h, w), (mh, mw) = (quick.dataset("endovis", s).input_size for s in ("sweep", "main"))
+    table7 = header("quick", 7)
+    assert (f"Profile quick, endovis: DAU-Net-64-3 trained as DAU-Net-16-4; {h}x{w} inputs; "
+            f"{quick.dataset('endovis', 'sweep').iterations} iterations of batch 5; "
+            "mixed_bfloat16.") in table7
+    sweep = [line for line in table7 if line.startswith("Sweep scale:")]
+    assert len(sweep) == 1 and "6 models" in sweep[0]
+    assert f"({mh}x{mw} inputs, {quick.dataset('endovis').iterations} iterations)" in sweep[0]
+    assert not any(h.startswith("Sweep scale:") for h in header("quick", 9))
+    assert not any(h.startswith("Sweep scale:") for h in header("paper", 7))

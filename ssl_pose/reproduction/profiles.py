@@ -11,6 +11,14 @@
     a few thousand iterations with a cosine learning-rate decay and weight averaging, bfloat16
     mixed precision (RMIT: 10% dropout for such short runs). Its numbers show the pipeline
     learns; they are not the paper's experiment.
+
+    The quick profile has a second, smaller **sweep scale** for the EndoVis tables that train
+    many models (Tables 4, 7, 8: five, six and four models, three of them VAT, whose step
+    costs 2.5-3 supervised steps): 64 x 80 inputs and 1,000 iterations, so that each of
+    those tables fits an hour on a 2-core CPU. Its models are compared with each other within
+    their tables; they are not the models of Tables 5, 6, 9, 11, 12 (README, "Quick-profile
+    results"). The paper and smoke profiles have no separate sweep scale: a sweep run there is
+    the main run with the same settings, and shares its cached model.
 ``smoke``
     Tiny settings (32 x 40 inputs, DAU-Net-4-3, 3 iterations) on the smoke stand-in, so that
     every table's whole path (train -> evaluate -> render) runs in about a minute; tests.
@@ -27,6 +35,8 @@ import dataclasses
 from ssl_pose import config
 
 PAPER, QUICK, SMOKE = "paper", "quick", "smoke"
+MAIN, SWEEP = "main", "sweep"
+SCALES = (MAIN, SWEEP)
 PROFILES = (QUICK, SMOKE, PAPER)
 DEFAULT_PROFILE = QUICK
 MODELS = ("DAU-Net-64-3", "DAU-Net-32-3")
@@ -90,16 +100,25 @@ class Profile:
       real_data: True when the runs need the real datasets (--data_root); False when they use
         the synthetic stand-in of ``synthetic_profile``.
       synthetic_profile: profile of the synthetic stand-in (ssl_pose.data.synthetic).
-      datasets: dataset name -> DatasetProfile.
+      datasets: dataset name -> DatasetProfile of the main scale.
+      sweep_datasets: dataset name -> DatasetProfile of the sweep scale, where it differs from
+        the main one.
     """
 
     name: str
     real_data: bool
     synthetic_profile: str | None
     datasets: dict[str, DatasetProfile]
+    sweep_datasets: dict[str, DatasetProfile] = dataclasses.field(default_factory=dict)
 
-    def dataset(self, name: str) -> DatasetProfile:
+    def dataset(self, name: str, scale: str = MAIN) -> DatasetProfile:
+        """Run sizes of dataset ``name`` at ``scale`` ("main" or "sweep"; a dataset without a
+        sweep entry uses its main sizes); ValueError naming an unknown dataset or scale."""
         config.get_spec(name)
+        if scale not in SCALES:
+            raise ValueError(f"unknown scale {scale!r}; expected one of {SCALES}")
+        if scale == SWEEP and name in self.sweep_datasets:
+            return self.sweep_datasets[name]
         return self.datasets[name]
 
 
@@ -132,9 +151,16 @@ _TABLE = {
     },
 }
 
+# The quick profile's sweep scale (module docstring): a quarter of the main scale's pixels and a
+# third of its iterations. Measured here: 5.8 supervised and about 2.3 VAT steps per second.
+_QUICK_SWEEP = {
+    config.ENDOVIS: DatasetProfile((64, 80), None, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
+                                   4, 1000, 5, "mixed_bfloat16", 250, _QUICK_SCHEDULE),
+}
+
 PROFILE_TABLE: dict[str, Profile] = {
     PAPER: Profile(PAPER, True, None, _TABLE[PAPER]),
-    QUICK: Profile(QUICK, False, "quick", _TABLE[QUICK]),
+    QUICK: Profile(QUICK, False, "quick", _TABLE[QUICK], _QUICK_SWEEP),
     SMOKE: Profile(SMOKE, False, "smoke", _TABLE[SMOKE]),
 }
 

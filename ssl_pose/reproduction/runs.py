@@ -12,7 +12,8 @@ streamed through, and caches the result::
 (the first only for pseudo-labelling, whose teacher is another run, trained first).
 
 Cache: a run lives in ``<results_dir>/runs/<key>/`` with ``key = <dataset>-<method>-<name>-
-<hash>``; the hash (12 hex digits of SHA-256) covers the run's resolved settings: every flag
+<hash>`` (``<name>`` prefixed with "sweep-" for a sweep-scale run whose sizes differ from the
+main run's); the hash (12 hex digits of SHA-256) covers the run's resolved settings: every flag
 passed to the train command except its output folders, the profile, the data source (the
 synthetic stand-in's profile and generator version, or the real data folders), the package
 version, and, for pseudo-labelling, the teacher's hash and the pseudo-label flags. Source code
@@ -41,7 +42,7 @@ from typing import Any
 
 import ssl_pose
 from ssl_pose import config
-from ssl_pose.reproduction.profiles import Profile
+from ssl_pose.reproduction.profiles import MAIN, SCALES, Profile
 
 TRAIN_MODULE = "experiments.train"
 EVALUATE_MODULE = "experiments.evaluate"
@@ -76,6 +77,8 @@ class RunSpec:
       crops: train and evaluate on RMIT bounding-box crops (Table 2).
       teacher: pseudo-labelling only: the supervised run whose predictions become the labels.
       pseudo_label_flags: extra flags of the pseudo-label command, ``(name, value)`` pairs.
+      scale: the profile's "main" or "sweep" run sizes (``profiles``: the quick profile trains
+        the many models of the sweep tables smaller).
     """
 
     name: str
@@ -86,9 +89,13 @@ class RunSpec:
     crops: bool = False
     teacher: "RunSpec | None" = None
     pseudo_label_flags: tuple[tuple[str, Any], ...] = ()
+    scale: str = MAIN
 
     def __post_init__(self):
         config.get_spec(self.dataset)
+        if self.scale not in SCALES:
+            raise ValueError(f"run {self.name!r}: unknown scale {self.scale!r}; expected one "
+                             f"of {SCALES}")
         if (self.method == "pseudo_label") != (self.teacher is not None):
             raise ValueError(f"run {self.name!r}: a teacher run is given exactly when the method "
                              f"is pseudo_label (method {self.method!r})")
@@ -98,10 +105,10 @@ class RunSpec:
 
 def run(name: str, dataset: str, method: str = "supervised", model: str = "DAU-Net-64-3", *,
         crops: bool = False, teacher: RunSpec | None = None, pseudo_label_flags=None,
-        **flags) -> RunSpec:
+        scale: str = MAIN, **flags) -> RunSpec:
     """A RunSpec in one line: ``run("dropout", "rmit", model="DAU-Net-32-3", dropout=0.3)``."""
     return RunSpec(name, dataset, method, model, tuple(sorted(flags.items())), crops, teacher,
-                   tuple(sorted((pseudo_label_flags or {}).items())))
+                   tuple(sorted((pseudo_label_flags or {}).items())), scale)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -231,7 +238,7 @@ def settings_hash(settings: dict) -> str:
 
 def resolve(spec: RunSpec, data: DataConfig, results_dir: str) -> ResolvedRun:
     """The concrete run of ``spec``: flags, settings, key and folder (nothing is run)."""
-    dataset_profile = data.profile.dataset(spec.dataset)
+    dataset_profile = data.profile.dataset(spec.dataset, spec.scale)
     teacher = resolve(spec.teacher, data, results_dir) if spec.teacher is not None else None
     flags: dict[str, Any] = {"dataset": spec.dataset, "method": spec.method}
     flags.update(data.flags(spec.dataset))
@@ -257,8 +264,11 @@ def resolve(spec: RunSpec, data: DataConfig, results_dir: str) -> ResolvedRun:
     digest = settings_hash(settings)
     runs_dir = os.path.join(os.path.abspath(results_dir), "runs")
     same = sorted(glob.glob(os.path.join(glob.escape(runs_dir), f"*-{digest}")))
+    # A sweep run is named as such only where its sizes differ from the main run's.
+    scaled = dataset_profile != data.profile.dataset(spec.dataset, MAIN)
+    name = f"{spec.scale}-{spec.name}" if scaled else spec.name
     key = (os.path.basename(same[0]) if same
-           else f"{_slug(f'{spec.dataset}-{spec.method}-{spec.name}')}-{digest}")
+           else f"{_slug(f'{spec.dataset}-{spec.method}-{name}')}-{digest}")
     directory = os.path.join(runs_dir, key)
     if pl_flags is not None:
         pl_flags["output"] = os.path.join(directory, PSEUDO_LABEL_DIR)

@@ -14,12 +14,16 @@ Interpretations of the paper (its text is the source; where it is silent, the ch
   augmentation" is the geometric policy without attention, with ReLU, no dropout and no label
   noise; "+ dropout" is 30% (the paper's RMIT rate) and replaces L2; the L2 weight is not in
   the paper (``T2_L2``); activations are ReLU until the "lrelu" / "rlrelu" rows.
+- Tables 4, 7, 8 train their models at the profile's sweep scale (``profiles``): at the quick
+  profile smaller than the other tables' models, so that each table fits its hour; their
+  pseudo-labelling teacher is Table 4's "Random Swap" run at that scale. At the paper profile
+  the sweep scale is the main one, and Table 8's pseudo-labelling is Tables 11 and 12's.
 - Table 4: the paper's cumulative story. "30% dropout" is the RMIT setup (heavy augmentation,
   30% dropout); "Dilated Conv" adds dilation 2 to it; "10% dropout" reverts the dilation (it
   "does not improve"), lowers dropout to 10% and removes the colour augmentations (geometric
-  policy); "Random Swap" adds random swapping (the EndoVis policy: this is the supervised
-  EndoVis baseline of Tables 5, 6, 9); "Elastic Disp." replaces random swapping by elastic
-  displacement.
+  policy); "Random Swap" adds random swapping (the EndoVis policy: the supervised EndoVis
+  baseline of Tables 5, 6, 9, here at the sweep scale); "Elastic Disp." replaces random
+  swapping by elastic displacement.
 - Table 8 uses VAT eps = 0.1 and mean teacher xi = 0.1, the settings the paper picked from
   Table 7 by test-set loss; we do not re-select them from our Table 7.
 - Table 10: DAU-Net-32-3 trained end to end on full RMIT frames on the 3 points (tip1, tip2,
@@ -38,6 +42,7 @@ import math
 
 from ssl_pose import config
 from ssl_pose.reproduction import paper_numbers as pn
+from ssl_pose.reproduction.profiles import MAIN, SWEEP
 from ssl_pose.reproduction.render import Column, Panel, TableResult
 from ssl_pose.reproduction.runs import (
     CROPS_FLAG, EVALUATE_MODULE, PSEUDO_LABEL_MODULE, TRAIN_MODULE, CommandError, EvalSpec,
@@ -149,16 +154,23 @@ def _joint_rows(dataset: str, names: tuple[str, ...] | None = None) -> tuple[Axi
 
 
 # --- runs ---------------------------------------------------------------------------------
-# The supervised EndoVis baseline (the paper's final EndoVis setup): Tables 4-6, 9, teacher of
-# pseudo-labelling.
+# The supervised EndoVis baseline (the paper's final EndoVis setup): Tables 5, 6, 9, and the
+# teacher of the pseudo-labelling of Tables 9, 11, 12.
 ENDOVIS_SUPERVISED = run("baseline", ENDOVIS)
 PSEUDO_LABELLING = run("tv-confident", ENDOVIS, "pseudo_label", teacher=ENDOVIS_SUPERVISED)
+# Tables 4, 7 and 8 train many models each, so their runs use the profile's sweep scale
+# (profiles.py; at the paper profile it is the main scale and the models are shared). Their
+# own supervised baseline is Table 4's "Random Swap" row and the pseudo-labelling teacher.
+SWEEP_SUPERVISED = run("baseline", ENDOVIS, scale=SWEEP)
+SWEEP_PSEUDO_LABELLING = run("tv-confident", ENDOVIS, "pseudo_label", teacher=SWEEP_SUPERVISED,
+                             scale=SWEEP)
 # VAT always trains in float32: its power-iteration step xi = 1e-6 is below the resolution of
 # bfloat16 / float16 inputs, which would make every adversarial direction zero.
-VAT_EPS = {eps: run(f"eps{eps:g}", ENDOVIS, "vat", vat_epsilon=eps, precision="float32")
+VAT_EPS = {eps: run(f"eps{eps:g}", ENDOVIS, "vat", vat_epsilon=eps, precision="float32",
+                    scale=SWEEP)
            for eps in (1.0, 0.1, 10.0)}
-MEAN_TEACHER_XI = {1.0: run("xi1", ENDOVIS, "mean_teacher", consistency=1.0),
-                   0.1: run("xi0.1", ENDOVIS, "mean_teacher", consistency=0.1)}
+MEAN_TEACHER_XI = {xi: run(f"xi{xi:g}", ENDOVIS, "mean_teacher", consistency=xi, scale=SWEEP)
+                   for xi in (1.0, 0.1)}
 RMIT_64 = run("dau-net-64-3", RMIT, model=D64)
 THREE_POINTS = ("Tip1", "Tip2", "Shaft")  # RMIT's 3-point annotation (Tables 2 and 10)
 RMIT_32 = run("dau-net-32-3-3pt", RMIT, model=D32, joints=THREE_POINTS)
@@ -190,18 +202,19 @@ T2_VARIANTS = (  # (the paper's row name, its run); each line lists every settin
         "rlrelu", **_T2, augment="rmit_heavy", attention=True, activation="rlrelu",
         dropout=0.3, label_noise=0.01)),
 )
+_T4 = dict(dataset=ENDOVIS, scale=SWEEP)
 T4_VARIANTS = (
-    ("30% dropout", run("dropout30", ENDOVIS, dropout=0.3, augment="rmit_heavy")),
-    ("Dilated Conv", run("dilated", ENDOVIS, dropout=0.3, augment="rmit_heavy", dilation=2)),
-    ("10% dropout", run("dropout10", ENDOVIS, dropout=0.1, augment="geometric")),
-    ("Random Swap", ENDOVIS_SUPERVISED),
-    ("Elastic Disp.", run("elastic", ENDOVIS, augment="endovis_elastic")),
+    ("30% dropout", run("dropout30", **_T4, dropout=0.3, augment="rmit_heavy")),
+    ("Dilated Conv", run("dilated", **_T4, dropout=0.3, augment="rmit_heavy", dilation=2)),
+    ("10% dropout", run("dropout10", **_T4, dropout=0.1, augment="geometric")),
+    ("Random Swap", SWEEP_SUPERVISED),
+    ("Elastic Disp.", run("elastic", **_T4, augment="endovis_elastic")),
 )
 T7_VARIANTS = (
     ("VAT (ε = 1)", VAT_EPS[1.0]),
     ("VAT (ε = 0.1)", VAT_EPS[0.1]),
     ("VAT (ε = 10)", VAT_EPS[10.0]),
-    ("Pseudo-labeling", PSEUDO_LABELLING),
+    ("Pseudo-labeling", SWEEP_PSEUDO_LABELLING),
     ("Mean teacher (ξ = 1)", MEAN_TEACHER_XI[1.0]),
     ("Mean teacher (ξ = 0.1)", MEAN_TEACHER_XI[0.1]),
 )
@@ -244,7 +257,8 @@ TABLES: dict[int, TableDef] = {t.number: t for t in (
     _mse_table(4, "EndoVis, DAU-Net-64-3: test-set MSE of the regularisation and augmentation "
                "variants", T4_VARIANTS,
                ("Cumulative: see ssl_pose/reproduction/tables.py for each row's settings; "
-                "'Random Swap' is the supervised baseline of Tables 5, 6 and 9.",)),
+                "'Random Swap' is the supervised baseline (at the sweep scale: the teacher of "
+                "Tables 7 and 8's pseudo-labelling).",)),
     TableDef(
         5, "EndoVis supervised baseline, seen and unseen instruments", "Keypoint",
         _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("seen", "unseen")),
@@ -269,7 +283,8 @@ TABLES: dict[int, TableDef] = {t.number: t for t in (
         tuple(Axis(f"{_GROUP_TITLES[g]} {name}", run=spec, group=g, metrics=F1_RMSE,
                    paper_column=(g, name))
               for g in ("seen", "unseen")
-              for name, spec in (("VAT", VAT_EPS[0.1]), ("Pseudo-labeling", PSEUDO_LABELLING),
+              for name, spec in (("VAT", VAT_EPS[0.1]),
+                                 ("Pseudo-labeling", SWEEP_PSEUDO_LABELLING),
                                  ("Mean Teacher", MEAN_TEACHER_XI[0.1]))),
         rules=("paper", "original"),
         notes=("VAT eps = 0.1 and mean teacher xi = 0.1: the paper's choices from Table 7 "
@@ -441,16 +456,23 @@ class TableBuilder:
         data = self.runner.data
         profile = data.profile
         lines = []
-        datasets = sorted({s.dataset for s in table.runs()})
-        for dataset in datasets:
-            dp = profile.dataset(dataset)
-            models = sorted({s.model for s in table.runs() if s.dataset == dataset})
-            sizes = ", ".join(f"{m} trained as {dp.model_name(m)}" for m in models)
-            crops = any(s.crops for s in table.runs() if s.dataset == dataset)
+        for dataset, scale in sorted({(s.dataset, s.scale) for s in table.runs()}):
+            dp = profile.dataset(dataset, scale)
+            specs = [s for s in table.runs() if (s.dataset, s.scale) == (dataset, scale)]
+            sizes = ", ".join(f"{m} trained as {dp.model_name(m)}"
+                              for m in sorted({s.model for s in specs}))
+            crops = any(s.crops for s in specs)
             size = (f"{dp.crop_size}x{dp.crop_size} crops" if crops
                     else f"{dp.input_size[0]}x{dp.input_size[1]} inputs")
             lines.append(f"Profile {profile.name}, {dataset}: {sizes}; {size}; "
                          f"{dp.iterations} iterations of batch {dp.batch_size}; {dp.precision}.")
+            main = profile.dataset(dataset, MAIN)
+            if dp != main:
+                lines.append(
+                    f"Sweep scale: this table's {len(specs)} models are trained smaller than "
+                    f"the {dataset} models of the other tables ({main.input_size[0]}x"
+                    f"{main.input_size[1]} inputs, {main.iterations} iterations) so that the "
+                    "table fits the profile's time budget; compare its rows with each other.")
             lines.append(f"Data ({dataset}): {data.description(dataset)}.")
         if data.synthetic:
             lines.append("SYNTHETIC data: our numbers are not comparable with the paper's.")
