@@ -6,6 +6,7 @@ STAMP := $(VENV)/.installed
 PROFILE ?= quick
 DATA_ROOT ?=
 TABLE_FLAGS = --profile=$(PROFILE) $(if $(DATA_ROOT),--data_root=$(DATA_ROOT))
+SWEEP_FLAGS = $(if $(filter main,$(SWEEP_SCALE)),--nosweep_scale)
 
 .PHONY: install test bench table1 tables figures clean-venv
 
@@ -31,14 +32,15 @@ clean-venv:
 
 # --- paper tables 2-12 (experiments/tables.py; README.md, "Paper tables") ---
 # make table5 [PROFILE=quick|smoke|paper] [DATA_ROOT=DIR holding endovis/ and rmit/]
+# make table7 SWEEP_SCALE=main: Tables 4, 7, 8 at the main scale, not the quick sweep scale
 PAPER_TABLES := table2 table3 table4 table5 table6 table7 table8 table9 table10 table11 table12
 .PHONY: $(PAPER_TABLES)
 
 $(PAPER_TABLES): table%: $(STAMP)
-	$(PY) -m experiments.tables --table=$* $(TABLE_FLAGS)
+	$(PY) -m experiments.tables --table=$* $(TABLE_FLAGS) $(SWEEP_FLAGS)
 
 tables: $(STAMP)
-	$(PY) -m experiments.tables --table=all $(TABLE_FLAGS)
+	$(PY) -m experiments.tables --table=all $(TABLE_FLAGS) $(SWEEP_FLAGS)
 # --- end of paper tables ---
 
 # --- paper figures (experiments/figures.py; README.md, "Figures") ---

@@ -2,7 +2,7 @@
 
     python -m experiments.tables --table=N [--profile=quick|smoke|paper] [--data_root=DIR]
         [--endovis_root=DIR] [--rmit_root=DIR] [--endovis_labels=DIR]
-        [--results_dir=results] [--force]
+        [--results_dir=results] [--force] [--nosweep_scale]
     python -m experiments.tables --table=all ...
 
 N is 1..12 (numbered as in the paper's source); ``all`` makes every table in order, carrying
@@ -16,7 +16,9 @@ Profiles (ssl_pose/reproduction/profiles.py): ``quick`` (default) trains reduced
 synthetic stand-in; ``smoke`` tiny ones (tests); ``paper`` the paper's settings on the real
 data, which it requires: --data_root=DIR holding DIR/endovis/ and DIR/rmit/ in the layouts of
 data/README.md, or --endovis_root / --rmit_root (and --endovis_labels when the EndoVis labels
-live elsewhere).
+live elsewhere). The quick profile trains the many models of Tables 4, 7 and 8 at a smaller
+sweep scale so that each fits an hour on a 2-core CPU; --nosweep_scale trains them at the
+main scale.
 
 Runs go through the commands a user would type (python -m experiments.train / evaluate /
 pseudo_label), their output streamed through. Trained models are cached in
@@ -50,6 +52,9 @@ def define_flags() -> None:
     flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under the root.")
     flags.DEFINE_string("results_dir", "results", "Where runs/ and tableN/ are written.")
     flags.DEFINE_bool("force", False, "Train and evaluate the requested tables' runs again.")
+    flags.DEFINE_bool("sweep_scale", True, "Train Tables 4, 7 and 8 at the profile's smaller "
+                      "sweep scale (quick: EndoVis 64x80, 1000 steps; profiles.py); "
+                      "--nosweep_scale trains them at the main scale of the other tables.")
 
 
 def parse_tables(value: str | None) -> list[int]:
@@ -69,9 +74,10 @@ def parse_tables(value: str | None) -> list[int]:
     return [number]
 
 
-def data_config(profile_name: str, data_root, endovis_root, rmit_root, endovis_labels):
+def data_config(profile_name: str, data_root, endovis_root, rmit_root, endovis_labels,
+                sweep_scale: bool = True):
     """The DataConfig of the data flags; UsageError for folders given to a synthetic profile
-    or missing folders."""
+    or missing folders. ``sweep_scale`` False: the profile's sweep runs at its main scale."""
     from ssl_pose.reproduction.profiles import get_profile
     from ssl_pose.reproduction.runs import DataConfig
 
@@ -79,6 +85,8 @@ def data_config(profile_name: str, data_root, endovis_root, rmit_root, endovis_l
         profile = get_profile(profile_name)
     except ValueError as e:
         raise app.UsageError(str(e)) from None
+    if not sweep_scale:
+        profile = profile.without_sweep()
     if data_root is not None:
         endovis_root = endovis_root or os.path.join(data_root, "endovis")
         rmit_root = rmit_root or os.path.join(data_root, "rmit")
@@ -150,7 +158,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     numbers = parse_tables(FLAGS.table)
     data = data_config(FLAGS.profile, FLAGS.data_root, FLAGS.endovis_root, FLAGS.rmit_root,
-                       FLAGS.endovis_labels)
+                       FLAGS.endovis_labels, sweep_scale=FLAGS.sweep_scale)
     from ssl_pose.reproduction import render
     from ssl_pose.reproduction.runs import CommandError, Runner
     from ssl_pose.reproduction.tables import TableBuilder, TableUnavailable, get_table

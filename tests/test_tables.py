@@ -133,6 +133,9 @@ def test_sweep_scale_trains_smaller_at_quick_and_shares_the_model_elsewhere(tmp_
     paper = runs.DataConfig(profiles.get_profile("paper"), str(tmp_path))
     assert runs.resolve(sweep_run, paper, str(tmp_path)).key == \
         runs.resolve(main_run, paper, str(tmp_path)).key
+    unswept = runs.DataConfig(quick.without_sweep())
+    assert runs.resolve(sweep_run, unswept, str(tmp_path)).key == \
+        runs.resolve(main_run, q, str(tmp_path)).key
     with pytest.raises(ValueError, match="unknown scale 'big'"):
         runs.run("x", "endovis", scale="big")
 
@@ -509,6 +512,15 @@ def test_tables_command_rejects_bad_flags():
                            "--profile=smoke", "--rmit_root=/nonexistent"], cwd=REPO,
                           capture_output=True, text=True)
     assert proc.returncode != 0 and "runs on the synthetic stand-in" in proc.stderr
+
+
+def test_nosweep_scale_trains_the_sweep_tables_at_the_main_scale():
+    from experiments.tables import data_config
+
+    swept = data_config("quick", None, None, None, None).profile
+    unswept = data_config("quick", None, None, None, None, sweep_scale=False).profile
+    assert swept.dataset("endovis", "sweep") != swept.dataset("endovis")
+    assert unswept.dataset("endovis", "sweep") == unswept.dataset("endovis")
 
 
 def test_paper_profile_needs_the_real_data(tmp_path):

@@ -18,7 +18,9 @@
     those tables fits an hour on a 2-core CPU. Its models are compared with each other within
     their tables; they are not the models of Tables 5, 6, 9, 11, 12 (README, "Quick-profile
     results"). The paper and smoke profiles have no separate sweep scale: a sweep run there is
-    the main run with the same settings, and shares its cached model.
+    the main run with the same settings, and shares its cached model. ``Profile.without_sweep``
+    (``experiments.tables --nosweep_scale``) does the same for the quick profile, for a machine
+    with time to spare.
 ``smoke``
     Tiny settings (32 x 40 inputs, DAU-Net-4-3, 3 iterations) on the smoke stand-in, so that
     every table's whole path (train -> evaluate -> render) runs in about a minute; tests.
@@ -120,6 +122,10 @@ class Profile:
         if scale == SWEEP and name in self.sweep_datasets:
             return self.sweep_datasets[name]
         return self.datasets[name]
+
+    def without_sweep(self) -> "Profile":
+        """This profile with the sweep scale equal to the main one (``--nosweep_scale``)."""
+        return dataclasses.replace(self, sweep_datasets={})
 
 
 _PAPER_FEATURES = {"DAU-Net-64-3": 64, "DAU-Net-32-3": 32}
