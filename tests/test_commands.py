@@ -32,4 +32,4 @@ def test_importing_the_commands_defines_no_flags():
     # experiments.figures takes the data and results flags of experiments.tables.
     assert set(found["figures"]) == {
         "table", "profile", "data_root", "endovis_root", "rmit_root", "endovis_labels",
-        "results_dir", "force", "output_dir", "frames", "seed"}
+        "results_dir", "force", "sweep_scale", "output_dir", "frames", "seed"}
