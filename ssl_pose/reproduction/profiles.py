@@ -157,11 +157,12 @@ _TABLE = {
     },
 }
 
-# The quick profile's sweep scale (module docstring): a quarter of the main scale's pixels and a
-# third of its iterations. Measured here: 5.8 supervised and about 2.3 VAT steps per second.
+# The quick profile's sweep scale (module docstring): the main quick EndoVis run at a quarter of
+# its pixels and a third of its iterations. Measured here: 5.8 supervised and about 2.3 VAT
+# steps per second.
 _QUICK_SWEEP = {
-    config.ENDOVIS: DatasetProfile((64, 80), None, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
-                                   4, 1000, 5, "mixed_bfloat16", 250, _QUICK_SCHEDULE),
+    config.ENDOVIS: dataclasses.replace(_TABLE[QUICK][config.ENDOVIS], input_size=(64, 80),
+                                        iterations=1000, checkpoint_every=250),
 }
 
 PROFILE_TABLE: dict[str, Profile] = {
