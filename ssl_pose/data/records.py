@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -52,3 +53,56 @@ def select_joints(records, full_spec, spec) -> list[FrameRecord]:
         return list(records)
     columns = [full_spec.joint_index(n) for n in spec.joint_names]
     return [dataclasses.replace(r, keypoints=r.keypoints[:, columns]) for r in records]
+
+
+def validation_size(n_labelled: int, fraction: float) -> int:
+    """Labelled frames of one sequence that the validation split holds: ``ceil(fraction * n)``.
+
+    Rounded up so that every sequence with a labelled frame contributes at least one. The
+    product is rounded to 6 decimals first, so float noise cannot add a frame (0.7 * 10 is 7).
+    """
+    check_validation_fraction(fraction)
+    return math.ceil(round(fraction * n_labelled, 6))
+
+
+def check_validation_fraction(fraction: float) -> None:
+    """Raise ValueError unless ``0 < fraction < 1``."""
+    if not 0.0 < fraction < 1.0:
+        raise ValueError(
+            f"validation_fraction must be in (0, 1): the share of each training sequence's "
+            f"labelled frames held out for validation (e.g. 0.1), got {fraction}")
+
+
+def split_validation(records, fraction: float) -> tuple[list[FrameRecord], list[FrameRecord]]:
+    """``(training, validation)``: a held-out validation split of one split's records.
+
+    The validation split is, per sequence, the first ``validation_size(n, fraction)`` of its n
+    labelled frames in frame order: one contiguous block. A block, not every k-th labelled frame,
+    because labelled frames are a few video frames apart (EndoVis: mostly every 5th, some
+    consecutive) and neighbours are near-duplicates: interleaved validation frames would each have an almost
+    identical training frame, so selecting on them would reward memorisation. The block
+    touches training frames only at its one boundary. It sits at the start of the sequence, the
+    part farthest from the test frames (RMIT's test half directly follows its train half), so
+    the selection does not look at near-duplicates of test frames either. The choice depends on
+    sequence and frame numbers only: the same records always give the same split.
+
+    ``training`` keeps every other record in its order, unlabelled frames included (also those
+    inside the block: their images, without labels, may still feed the unlabelled stream).
+    ``validation`` holds labelled records only, in record order.
+
+    Raises ValueError for a fraction outside (0, 1), or when no labelled frame would be left
+    for training.
+    """
+    records = list(records)
+    by_sequence: dict[int, list[FrameRecord]] = {}
+    for r in sorted((r for r in records if r.labelled), key=lambda r: (r.sequence, r.frame_index)):
+        by_sequence.setdefault(r.sequence, []).append(r)
+    held = {id(r) for frames in by_sequence.values()
+            for r in frames[: validation_size(len(frames), fraction)]}
+    training = [r for r in records if id(r) not in held]
+    if by_sequence and not any(r.labelled for r in training):
+        raise ValueError(
+            f"validation_fraction {fraction} holds out all {len(held)} labelled frames "
+            f"(sequences {sorted(by_sequence)}, ceil(fraction * n) per sequence): none is left "
+            "to train on; lower it, or train without --best_split=validation")
+    return training, [r for r in records if id(r) in held]

@@ -4,6 +4,11 @@ Every command that reads data (train, evaluate, pseudo_label, tables, figures) r
 flags through ``resolve_source`` so that "no data root given" means the same thing everywhere:
 the synthetic stand-in of the chosen profile, generated on first use and labelled as synthetic
 in every output.
+
+A source may hold out a validation split (``validation_fraction``, ``records.split_validation``):
+then ``load_split(source, "train")`` leaves those labelled frames out, so every reader of the
+training split (labelled stream, random-swap partners, unlabelled stream) goes without them, and
+``load_split(source, "validation")`` returns them.
 """
 from __future__ import annotations
 
@@ -11,7 +16,9 @@ import dataclasses
 
 from ssl_pose import config
 from ssl_pose.data import layout
-from ssl_pose.data.records import FrameRecord
+from ssl_pose.data.records import FrameRecord, check_validation_fraction, split_validation
+
+SPLITS = ("train", "validation", "test")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -24,6 +31,8 @@ class DataSource:
       labels_dir: EndoVis label folder (``train_labels/``, ``test_labels/``); None for RMIT.
       synthetic: whether this is the synthetic stand-in.
       description: one line for logs and table headers.
+      validation_fraction: share of each training sequence's labelled frames held out as the
+        validation split; 0 holds out none (the train split has all of them).
     """
 
     dataset: str
@@ -31,6 +40,11 @@ class DataSource:
     labels_dir: str | None
     synthetic: bool
     description: str
+    validation_fraction: float = 0.0
+
+    def __post_init__(self):
+        if self.validation_fraction:
+            check_validation_fraction(self.validation_fraction)
 
 
 def resolve_source(dataset: str, data_root: str | None = None, labels_dir: str | None = None,
@@ -61,7 +75,31 @@ def resolve_source(dataset: str, data_root: str | None = None, labels_dir: str |
 
 
 def load_split(source: DataSource, split: str) -> tuple[list[FrameRecord], object]:
-    """All records of ``split`` ("train" or "test") and the loader's summary."""
+    """The records of ``split`` (one of SPLITS) and the loader's summary.
+
+    "train": the training split without the held-out validation frames (all of it when
+    ``source.validation_fraction`` is 0); "validation": the held-out labelled frames; "test":
+    the test split. The summary is that of the loaded label files (for "train" and
+    "validation": of the whole training split).
+
+    Raises ValueError for an unknown split, or "validation" from a source holding none out.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+    if split == "test":
+        return _load_labels(source, "test")
+    if split == "validation" and not source.validation_fraction:
+        raise ValueError(f"{source.description} holds out no validation split: give a "
+                         "validation_fraction in (0, 1)")
+    records, summary = _load_labels(source, "train")
+    if not source.validation_fraction:
+        return records, summary
+    training, validation = split_validation(records, source.validation_fraction)
+    return (training if split == "train" else validation), summary
+
+
+def _load_labels(source: DataSource, split: str) -> tuple[list[FrameRecord], object]:
+    """All records of the dataset's own ``split`` ("train" or "test") and the summary."""
     if source.dataset == config.ENDOVIS:
         from ssl_pose.data.endovis import load_endovis_split
 
