@@ -15,6 +15,7 @@ import json
 from typing import Any
 
 from ssl_pose import config
+from ssl_pose.data.records import check_validation_fraction
 
 SUPERVISED = "supervised"
 MEAN_TEACHER = "mean_teacher"
@@ -28,6 +29,8 @@ SEMI_SUPERVISED_METHODS = (MEAN_TEACHER, VAT, PSEUDO_LABEL)
 PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 LR_SCHEDULES = ("constant", "cosine", "step")
 BEST_MODES = ("max", "min")
+VALIDATION, TEST = "validation", "test"
+BEST_SPLITS = (VALIDATION, TEST)
 CROP_INPUT_SIZE = (128, 128)  # Table 2's bounding-box crops
 
 
@@ -122,6 +125,10 @@ class DataSettings:
     annotation (Tip1, Tip2, Shaft) of Tables 2 and 10; the network outputs their maps (and the
     limbs between them). ``rmit_crops``: train on the supplementary's ground-truth bounding-box
     crops (Table 2; RMIT, supervised only; input 128 x 128 unless given).
+    ``validation_fraction``: share of each training sequence's labelled frames held out as the
+    validation split (``ssl_pose.data.records.split_validation``) when the run evaluates on it
+    (``TrainSettings.holds_out_validation``); ``validation_frames``: how many frames that held
+    out, recorded by the train command (0: none held out, training used every labelled frame).
     """
 
     data_root: str | None = None
@@ -131,6 +138,8 @@ class DataSettings:
     labelled_fraction: float = 0.8
     joints: tuple[str, ...] | None = None
     rmit_crops: bool = False
+    validation_fraction: float = 0.1
+    validation_frames: int = 0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +149,10 @@ class LoopSettings:
     ``checkpoint_every=None`` means the original's interval: 200, or 250 for VAT.
     ``eval_every=0`` disables periodic evaluation; ``best_metric`` names the key of the
     evaluation dict whose best value (``best_mode`` max/min) is kept under ``model_dir/best``.
+    ``best_split``: the split that periodic evaluation, and so the best checkpoint, uses:
+    "validation" (default; held out of the training frames, ``DataSettings``) or "test", the
+    original code's practice (the paper chose the checkpoints of Tables 4 and 7 by test-set
+    loss; results selected that way must be labelled as such).
     ``loss_scale_factor`` multiplies the supervised loss: 1.0 follows the paper; the original
     code's extra ``batch / n_labelled`` factor (1.25 for batch 5) is reached with 1.25.
     """
@@ -152,6 +165,7 @@ class LoopSettings:
     eval_every: int = 0
     best_metric: str | None = None
     best_mode: str = "max"
+    best_split: str = VALIDATION
     summary_every: int = 100
     image_summary_every: int = 1000
     log_every: int = 100
@@ -191,6 +205,15 @@ class TrainSettings:
         if not self.uses_unlabelled:
             return self.loop.batch_size
         return int(self.data.labelled_fraction * self.loop.batch_size)
+
+    @property
+    def holds_out_validation(self) -> bool:
+        """Whether training leaves out the validation split: periodic evaluation runs on it.
+
+        Without periodic evaluation (no checkpoint selection) training uses every labelled
+        frame.
+        """
+        return bool(self.loop.eval_every) and self.loop.best_split == VALIDATION
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -234,7 +257,8 @@ def validate(settings: TrainSettings) -> None:
 
     Checks the method, dataset, precision, schedule, batch split (``int(fraction * batch) >= 1``
     labelled and ``>= 1`` unlabelled sample when unlabelled data is used), pseudo-labelling's
-    data source, and positive intervals. See README.md, "Training".
+    data source, the best-checkpoint split and validation fraction (in (0, 1)), and positive
+    intervals. See README.md, "Training".
     """
     if settings.method not in METHODS:
         raise ValueError(f"unknown method {settings.method!r}; expected one of {METHODS}")
@@ -248,6 +272,9 @@ def validate(settings: TrainSettings) -> None:
         )
     if loop.best_mode not in BEST_MODES:
         raise ValueError(f"best_mode must be one of {BEST_MODES}, got {loop.best_mode!r}")
+    if loop.best_split not in BEST_SPLITS:
+        raise ValueError(f"best_split must be one of {BEST_SPLITS}, got {loop.best_split!r}")
+    check_validation_fraction(settings.data.validation_fraction)
     if loop.batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {loop.batch_size}")
     if settings.uses_unlabelled:
