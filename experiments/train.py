@@ -22,9 +22,12 @@ The run directory (--model_dir) receives settings.json (every resolved setting),
 model_config.json, checkpoints every --checkpoint_every steps and on SIGINT / SIGTERM, and
 TensorBoard summaries under train/. Running again with the same --model_dir resumes from its
 latest checkpoint (step, optimizer state, random state; the input position follows from the
-step). --eval_every evaluates the test split periodically (selection by test-set results, as
-the original did: label any table made from such a checkpoint accordingly); --best_metric keeps
-the best checkpoint under model_dir/best.
+step). --eval_every evaluates --best_split periodically and --best_metric keeps the best
+checkpoint under model_dir/best. The default split, validation, is held out of the training
+frames (--validation_fraction of each training sequence's labelled frames, a contiguous block,
+``ssl_pose.data.records.split_validation``); --best_split=test selects by test-set results, as
+the original did: label anything made from such a checkpoint accordingly. Without
+--eval_every nothing is held out and training uses every labelled frame.
 
 Exit status: 0 when --iterations are done, 2 when stopped by SIGINT / SIGTERM (checkpoint
 written; run again to resume), 3 when a loss became NaN / Inf (the step and loss term are
@@ -37,6 +40,7 @@ printed; the last good checkpoint is kept). Viewing the summaries needs TensorBo
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import os
 
@@ -107,7 +111,16 @@ def define_flags() -> None:
     flags.DEFINE_string("model_dir", None, "Run directory (default runs/<dataset>-<method>).")
     flags.DEFINE_integer("checkpoint_every", None, "Checkpoint interval (default 200, VAT 250).")
     flags.DEFINE_integer("max_checkpoints", 3, "Recent checkpoints kept.")
-    flags.DEFINE_integer("eval_every", 0, "Evaluate the test split every N steps (0: never).")
+    flags.DEFINE_integer("eval_every", 0, "Evaluate --best_split every N steps (0: never; then "
+                         "training uses every labelled frame).")
+    flags.DEFINE_enum("best_split", S.LoopSettings.best_split, list(S.BEST_SPLITS),
+                      "Split of --eval_every / --best_metric: validation (held out of the "
+                      "training frames) or test (selection by test-set results, the original's "
+                      "practice; label results made so).")
+    flags.DEFINE_float("validation_fraction", S.DataSettings.validation_fraction,
+                       "Share of each training sequence's labelled frames held out as the "
+                       "validation split (a contiguous block at its start; ceil(fraction * n) "
+                       "frames) when --eval_every evaluates on it.")
     flags.DEFINE_integer("eval_batch_size", 8, "Frames per evaluation batch.")
     flags.DEFINE_string("best_metric", None, "Evaluation key selecting model_dir/best, e.g. map_mse "
                         "or seen/F1 (see the evaluation log lines).")
@@ -139,12 +152,14 @@ def settings_from_flags() -> S.TrainSettings:
                             augment=FLAGS.augment, label_noise=FLAGS.label_noise,
                             labelled_fraction=FLAGS.labelled_fraction,
                             joints=tuple(FLAGS.joints) if FLAGS.joints else None,
-                            rmit_crops=FLAGS.rmit_crops),
+                            rmit_crops=FLAGS.rmit_crops,
+                            validation_fraction=FLAGS.validation_fraction),
         loop=S.LoopSettings(
             iterations=FLAGS.iterations, batch_size=FLAGS.batch_size,
             loss_scale_factor=FLAGS.loss_scale_factor, checkpoint_every=FLAGS.checkpoint_every,
             max_checkpoints=FLAGS.max_checkpoints, eval_every=FLAGS.eval_every,
             best_metric=FLAGS.best_metric, best_mode=FLAGS.best_mode,
+            best_split=FLAGS.best_split,
             summary_every=FLAGS.summary_every, image_summary_every=FLAGS.image_summary_every,
             log_every=FLAGS.log_every, seed=FLAGS.seed, deterministic=FLAGS.deterministic,
             precision=FLAGS.precision),
@@ -181,33 +196,57 @@ def make_strategy(name: str):
     return tf.distribute.get_strategy()
 
 
-def make_evaluate_fn(settings: S.TrainSettings, source, batch_size: int):
-    """``(model, step) -> metrics`` over the labelled test split: ``map_mse`` (Tables 4 / 7) and
-    ``<group>/<metric>`` of the joint average ("Avr") under the paper's rule."""
-    from ssl_pose import config, evaluation
-    from ssl_pose.data import pipeline, sources
-    from ssl_pose.data.records import select_joints
+class PeriodicEvaluation:
+    """``(model, step) -> metrics`` over the labelled frames of ``settings.loop.best_split`` of
+    ``source``: ``map_mse`` (Tables 4 / 7) and ``<group>/<metric>`` of the joint average ("Avr")
+    under the paper's rule.
 
-    spec, size = settings.spec, tuple(settings.data.input_size)
-    records, _ = sources.load_split(source, "test")
-    records = select_joints([r for r in records if r.labelled],
-                            config.get_spec(settings.dataset), spec)
-    crop = pipeline.CropSettings() if settings.data.rmit_crops else None
-    table = pipeline.make_frame_table(records, spec, size, "labelled test frames", crop=crop)
-    data = pipeline.build_eval_dataset(spec, table, size, batch_size)
+    ``records``: the evaluated frames (readable ones), in evaluation order. ``metric_names``:
+    the keys a call returns. The groups are the test-sequence groups of the paper's tables
+    that hold a frame of the split; validation frames come from training sequences, so their
+    groups are "seen" and "all" (same frames), never "unseen".
+    """
 
-    def evaluate_fn(model, step):
+    def __init__(self, settings: S.TrainSettings, source, batch_size: int):
+        from ssl_pose import config, metrics
+        from ssl_pose.data import pipeline, sources
+        from ssl_pose.data.records import select_joints
+
+        self.split = settings.loop.best_split
+        self.spec, self.size = settings.spec, tuple(settings.data.input_size)
+        records, _ = sources.load_split(source, self.split)
+        records = select_joints([r for r in records if r.labelled],
+                                config.get_spec(settings.dataset), self.spec)
+        crop = pipeline.CropSettings() if settings.data.rmit_crops else None
+        self.table = pipeline.make_frame_table(records, self.spec, self.size,
+                                               f"labelled {self.split} frames", crop=crop)
+        self.records = self.table.records
+        self.data = pipeline.build_eval_dataset(self.spec, self.table, self.size, batch_size)
+        groups = [name for name, members in metrics.sequence_groups(self.spec).items()
+                  if any(r.sequence in members for r in self.records)]
+        self.metric_names = ["map_mse"] + [f"{g}/{m}" for g in groups
+                                           for m in metrics.METRIC_NAMES]
+
+    def __call__(self, model, step) -> dict:
+        from ssl_pose import evaluation
+
         batches = ((b["index"].numpy(), model(b["image"], training=False).numpy(),
-                    b["targets"].numpy()) for b in data)
-        result = evaluation.evaluate(batches, list(table.records), spec, size,
-                                     skipped=len(table.skipped))
+                    b["targets"].numpy()) for b in self.data)
+        result = evaluation.evaluate(batches, list(self.records), self.spec, self.size,
+                                     skipped=len(self.table.skipped))
         metrics = {"map_mse": result.map_mse}
         for group, rows in result.groups.items():
             for name, value in rows["Avr"].items():
                 metrics[f"{group}/{name}"] = value
         return metrics
 
-    return evaluate_fn
+
+def held_out_line(records) -> str:
+    """The log line naming how many labelled training frames were held out, per sequence."""
+    counts = collections.Counter(r.sequence for r in records)
+    per_sequence = ", ".join(f"train{s}: {counts[s]}" for s in sorted(counts))
+    return (f"validation split: {len(records)} labelled training frames held out of training "
+            f"({per_sequence})")
 
 
 def main(argv):
@@ -233,13 +272,29 @@ def main(argv):
                                         FLAGS.profile, seed=0)
         if source.root is None:
             raise ValueError("training needs the frames: give --data_root (data/README.md)")
+        if settings.holds_out_validation:
+            source = dataclasses.replace(
+                source, validation_fraction=settings.data.validation_fraction)
+        held_out = (sources.load_split(source, "validation")[0]
+                    if settings.holds_out_validation else [])
         dataset_fn, info = training_dataset_fn(settings, source)
-        evaluate_fn = (make_evaluate_fn(settings, source, FLAGS.eval_batch_size)
+        evaluate_fn = (PeriodicEvaluation(settings, source, FLAGS.eval_batch_size)
                        if settings.loop.eval_every else None)
+        if evaluate_fn is not None and settings.loop.best_metric not in (
+                None, *evaluate_fn.metric_names):
+            raise ValueError(
+                f"--best_metric={settings.loop.best_metric} is not among the results of "
+                f"evaluating the {settings.loop.best_split} split: "
+                f"{', '.join(evaluate_fn.metric_names)}")
     except (ValueError, FileNotFoundError) as e:
         raise app.UsageError(str(e)) from None
-    settings = dataclasses.replace(
-        settings, data=dataclasses.replace(settings.data, data_root=source.root))
+    settings = dataclasses.replace(settings, data=dataclasses.replace(
+        settings.data, data_root=source.root, validation_frames=len(held_out)))
+    if held_out:
+        print(held_out_line(held_out))
+    elif evaluate_fn is not None:
+        print("periodic evaluation on the test split (the original's practice): a checkpoint "
+              "selected by it is selected by test-set results; label results accordingly")
     print(f"{settings.method} on {settings.dataset}: {info['labelled']} labelled + "
           f"{info['others']} training frames ({info['stream']} stream) from "
           f"{source.description}; {strategy.num_replicas_in_sync} replica(s); "
