@@ -55,8 +55,28 @@ def test_run_writes_resolved_settings_and_resumes(sup_run):
     assert settings["mean_teacher"] == {"ema_decay": 0.95, "consistency": 1.0,
                                         "rampup_steps": 20_000}
     assert settings["data"]["data_root"].endswith("endovis-smoke")
+    # no periodic evaluation: nothing held out, all 5 smoke labelled frames train
+    assert settings["data"]["validation_frames"] == 0 and "held out" not in first
+    assert "supervised on endovis: 5 labelled" in first
     assert (model_dir / "ckpt-4.index").is_file() and (model_dir / "ckpt-2.index").is_file()
     assert os.listdir(model_dir / "train")
+
+
+def test_selection_run_holds_out_and_evaluates_the_validation_split(synthetic_data_dir, tmp_path):
+    model_dir = tmp_path / "selected"
+    out = _train([*TINY, "--iterations=2", "--eval_every=1", "--best_metric=map_mse",
+                  "--best_mode=min", f"--model_dir={model_dir}"], synthetic_data_dir)
+    # smoke: 2, 1, 1, 1 labelled frames per training sequence; ceil(0.1 * n) = 1 each
+    assert ("validation split: 4 labelled training frames held out of training "
+            "(train1: 1, train2: 1, train3: 1, train4: 1)") in out
+    assert "supervised on endovis: 1 labelled" in out
+    assert "step 2 evaluation: " in out and "seen/f1=" in out and "unseen/" not in out
+    settings = json.loads((model_dir / "settings.json").read_text())
+    assert settings["loop"]["best_split"] == "validation"
+    assert settings["data"]["validation_fraction"] == 0.1
+    assert settings["data"]["validation_frames"] == 4
+    best = json.loads((model_dir / "best" / "best.json").read_text())
+    assert best["metric"] == "map_mse" and best["step"] in (1, 2)
 
 
 BAD_INPUTS = '''
@@ -91,6 +111,10 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
         (["--base_features=8", f"--model_dir={model_dir}"], "different architecture"),
         (["--distribute=multi_worker"], "needs the TF_CONFIG"),
         (["--input_height=31"], "expected multiples of 2"),
+        (["--validation_fraction=0"], "validation_fraction must be in (0, 1)"),
+        (["--validation_fraction=1"], "validation_fraction must be in (0, 1)"),
+        (["--eval_every=1", "--best_metric=unseen/f1"],
+         "--best_metric=unseen/f1 is not among the results of evaluating the validation split"),
     ]
     argvs = [[*TINY, f"--model_dir={fresh}", "--iterations=1", *args] for args, _ in cases]
     env = _env(synthetic_data_dir)
