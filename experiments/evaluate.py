@@ -18,6 +18,9 @@ unseen instruments; RMIT: Table 3, precision / recall / RMSE). Writes ``metrics.
 only the labels) to check the post-processing and metrics end to end; ``--oracle_noise=S`` adds
 Gaussian noise of standard deviation S to those maps first.
 
+``--split=validation`` evaluates the labelled training frames a run held out for checkpoint
+selection (``ssl_pose.data.records.split_validation``; the train command's --best_split).
+
 Without --data_root / --endovis_labels the synthetic stand-in (--profile) is used. The paper's
 metric rule does not reproduce the EndoVis numbers the original code computed; use
 --metric_rule=original to compare with those (README.md, "Metric rules").
@@ -25,6 +28,7 @@ metric rule does not reproduce the EndoVis numbers the original code computed; u
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import os
 import sys
@@ -47,7 +51,11 @@ def define_flags() -> None:
     flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default synthetic.")
     flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
     flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without a data root.")
-    flags.DEFINE_enum("split", "test", ["train", "test"], "Split to evaluate.")
+    flags.DEFINE_enum("split", "test", ["train", "validation", "test"], "Split to evaluate; "
+                      "validation: the labelled training frames held out by --validation_fraction.")
+    flags.DEFINE_float("validation_fraction", None, "With --split=validation: the share of each "
+                       "training sequence's labelled frames held out; default: the one the "
+                       "--checkpoint run held out, else the train command's default.")
     flags.DEFINE_enum("metric_rule", "paper", ["paper", "strict", "original"], "Matching rule.")
     flags.DEFINE_bool("rmit_crops", False, "RMIT: evaluate on the supplementary's ground-truth "
                       "bounding-box crops (Table 2); errors still in original-frame pixels.")
@@ -81,6 +89,22 @@ def _check_flags():
         path = getattr(FLAGS, name)
         if path and not (os.path.exists(path) or os.path.exists(path + ".index")):
             raise app.UsageError(f"--{name}={path}: no such checkpoint directory or prefix")
+
+
+def _validation_fraction() -> float:
+    """The held-out share of --split=validation (see the flag); notes when the --checkpoint run
+    trained on those frames (it held none out)."""
+    from ssl_pose.training.settings import DataSettings, recorded_data_settings
+
+    if FLAGS.validation_fraction is not None:
+        return FLAGS.validation_fraction
+    recorded = recorded_data_settings(FLAGS.checkpoint) if FLAGS.checkpoint else None
+    if recorded and recorded.get("validation_frames"):
+        return recorded["validation_fraction"]
+    if recorded is not None:
+        print(f"note: the run of {FLAGS.checkpoint} held out no validation frames: it trained "
+              "on the frames of this validation split")
+    return DataSettings.validation_fraction
 
 
 def _build_model(spec):
@@ -255,6 +279,11 @@ def main(argv):
     if source.root is None and not FLAGS.oracle:
         raise app.UsageError("evaluating a network needs the frames: give --data_root "
                              "(see data/README.md), or use --oracle for labels only")
+    if FLAGS.split == "validation":
+        try:
+            source = dataclasses.replace(source, validation_fraction=_validation_fraction())
+        except ValueError as e:
+            raise app.UsageError(str(e)) from None
     records, summary = sources.load_split(source, FLAGS.split)
     records = select_joints([r for r in records if r.labelled], full_spec, spec)
     print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from {source.description}")

@@ -342,10 +342,10 @@ def from_dict(values: dict[str, Any]) -> TrainSettings:
     return TrainSettings(**kwargs)
 
 
-def recorded_input_size(checkpoint: str) -> tuple[int, int] | None:
-    """The input size a training run recorded in its ``settings.json`` (beside the checkpoint
-    directory or prefix ``checkpoint``), or None when there is none (e.g. a converted
-    original checkpoint)."""
+def recorded_data_settings(checkpoint: str) -> dict | None:
+    """The ``data`` settings a training run recorded in its ``settings.json`` (beside the
+    checkpoint directory or prefix ``checkpoint``), or None when there is none (e.g. a
+    converted original checkpoint)."""
     import os
 
     from ssl_pose.model.dau_net import model_dir_of
@@ -354,5 +354,10 @@ def recorded_input_size(checkpoint: str) -> tuple[int, int] | None:
     if not os.path.isfile(path):
         return None
     with open(path) as f:
-        size = json.load(f).get("data", {}).get("input_size")
+        return json.load(f).get("data", {})
+
+
+def recorded_input_size(checkpoint: str) -> tuple[int, int] | None:
+    """The input size a training run recorded (``recorded_data_settings``), or None."""
+    size = (recorded_data_settings(checkpoint) or {}).get("input_size")
     return tuple(size) if size else None
