@@ -123,7 +123,7 @@ def define_flags() -> None:
                        "frames) when --eval_every evaluates on it.")
     flags.DEFINE_integer("eval_batch_size", 8, "Frames per evaluation batch.")
     flags.DEFINE_string("best_metric", None, "Evaluation key selecting model_dir/best, e.g. map_mse "
-                        "or seen/F1 (see the evaluation log lines).")
+                        "or seen/f1 (see the evaluation log lines).")
     flags.DEFINE_enum("best_mode", "max", ["max", "min"], "Whether larger --best_metric is better.")
     flags.DEFINE_integer("summary_every", 100, "Scalar summary interval.")
     flags.DEFINE_integer("image_summary_every", 1000, "Image summary interval.")
