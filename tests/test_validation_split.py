@@ -153,6 +153,16 @@ def test_labelled_stream_yields_every_training_frame_and_no_validation_frame(
     assert set(frame_keys(images, reference_images)) == TRAINING_KEYS
 
 
+def test_a_run_that_holds_out_validation_leaves_it_out_of_any_source(marked_root):
+    """The settings decide: a source that names no fraction still loses the validation frames
+    when the run selects on the validation split."""
+    settings = tiny_settings(eval_every=1, best_metric="map_mse", best_mode="min")
+    plain = sources.resolve_source("endovis", data_root=marked_root)
+    assert training_dataset_fn(settings, plain)[1]["labelled"] == len(TRAINING_KEYS)
+    assert training_dataset_fn(tiny_settings(), plain)[1]["labelled"] == (
+        len(TRAINING_KEYS) + len(VALIDATION_KEYS))
+
+
 def test_mixed_stream_keeps_the_unlabelled_frames(marked_root, reference_images):
     settings = tiny_settings("mean_teacher")
     dataset_fn, info = training_dataset_fn(settings, marked_source(marked_root, FRACTION))

@@ -9,6 +9,7 @@ the original code's behaviour). ``data.joints`` keeps only those joints of every
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Callable
 
 import tensorflow as tf
@@ -39,8 +40,13 @@ def training_dataset_fn(settings: TrainSettings, source: sources.DataSource
     that step. ``info`` describes the frames used (``labelled`` count, ``others`` text,
     ``skipped`` unreadable count, ``stream``) for the run's log. Raises ValueError before any
     training when the split has no labelled frames, or a semi-supervised method finds no
-    unlabelled ones (RMIT has none: the paper trains it supervised only).
+    unlabelled ones (RMIT has none: the paper trains it supervised only). When
+    ``settings.holds_out_validation``, the labelled frames of the validation split
+    (``data.validation_fraction``) are left out, whatever ``source`` says.
     """
+    if settings.holds_out_validation:
+        source = dataclasses.replace(source,
+                                     validation_fraction=settings.data.validation_fraction)
     spec = settings.spec
     size = tuple(settings.data.input_size)
     records, _ = sources.load_split(source, "train")
