@@ -4,7 +4,8 @@
         --original_checkpoint=PATH/model.ckpt-50000 [--data_root=DIR] [--metric_rule=paper]
         [--output_dir=DIR] [--overlays=DIR] [--disagreements=8] [--overwrite]
     python -m experiments.compare_checkpoints --checkpoint=RUN_1 --checkpoint_b=RUN_2 ...
-    python -m experiments.compare_checkpoints --original_checkpoint=P1 --original_checkpoint_b=P2 ...
+    python -m experiments.compare_checkpoints --original_checkpoint=P1
+        --original_checkpoint_b=P2 --original_ema_b ...
 
 The two sides are the two of --checkpoint, --original_checkpoint, --checkpoint_b and
 --original_checkpoint_b that are given, A first in that order: ``--checkpoint=X
@@ -68,7 +69,8 @@ def define_flags() -> None:
                         "prefix (when --checkpoint and --original_checkpoint are not both given).")
     flags.DEFINE_string("original_checkpoint_b", None, "Side B, a TF1 checkpoint of the original "
                         "repository.")
-    flags.DEFINE_bool("original_ema_b", False, "With --original_checkpoint_b: load the EMA weights.")
+    flags.DEFINE_bool("original_ema_b", False, "With --original_checkpoint_b: load the EMA "
+                      "weights.")
     flags.DEFINE_integer("disagreements", 8, "How many frames whose parses differ most are "
                          "listed (and drawn with --overlays).")
     flags.DEFINE_bool("overwrite", False, "Replace the outputs of an earlier comparison in "
@@ -149,7 +151,8 @@ def _check_output(folder: str, names: tuple[str, ...] | None) -> None:
 
 def _load(side: Side):
     """(Keras model, depth, recorded input size or None); UsageError naming the side."""
-    from ssl_pose.model import build_dau_net, load_model, load_model_config, load_original_checkpoint
+    from ssl_pose.model import (build_dau_net, load_model, load_model_config,
+                                load_original_checkpoint)
     from ssl_pose.model.dau_net import model_dir_of
     from ssl_pose.model.original_checkpoint import infer_original_config
     from ssl_pose.training.settings import recorded_input_size
@@ -197,12 +200,17 @@ def _predictor(model):
 
 def _batches(spec, table, input_size, predictors, channels):
     """Yield (index, maps A, maps B, targets) numpy batches; ``channels[k]`` are side k's
-    output channels holding ``spec``'s maps."""
+    output channels holding ``spec``'s maps. Shows the frames done on a progress line."""
     from ssl_pose.data import pipeline
+    from ssl_pose.training.progress import Progress
 
+    progress, done = Progress(len(table), log_every=max(len(table) // 10, 1)), 0
     for batch in pipeline.build_eval_dataset(spec, table, input_size, FLAGS.batch_size):
         maps = [p(batch["image"]).numpy()[..., c] for p, c in zip(predictors, channels)]
+        done += len(maps[0])
+        progress.update(done, {})
         yield batch["index"].numpy(), maps[0], maps[1], batch["targets"].numpy()
+    progress.close()
 
 
 def _number(v, digits: int) -> str:
@@ -321,23 +329,11 @@ def _write_overlays(worst, sides, spec, folder) -> None:
     print(f"overlays: {written} of the {len(worst)} most disagreeing frames written to {folder}")
 
 
-def main(argv):
-    del argv
-    sides = _check_flags()
-    output_dir = FLAGS.output_dir or os.path.join("results", "compare")
-    _check_output(output_dir, OUTPUT_FILES)
-    if FLAGS.overlays:
-        _check_output(FLAGS.overlays, None)
-    from ssl_pose import comparison, config, evaluation
-    from ssl_pose.data import pipeline, sources
-    from ssl_pose.data.records import select_joints
+def _networks(sides, full_spec, spec):
+    """(predict functions, output channels, input size, where the size came from) of both
+    sides, every check done; UsageError naming the side otherwise."""
     from ssl_pose.model import check_input_size
-    from ssl_pose.training.progress import Progress
 
-    full_spec = config.get_spec(FLAGS.dataset)
-    spec = config.with_joints(full_spec, FLAGS.joints) if FLAGS.joints else full_spec
-    if FLAGS.rmit_crops and spec.name != config.RMIT:
-        raise app.UsageError("--rmit_crops exists for --dataset=rmit only")
     loaded = [_load(s) for s in sides]
     channels = []
     for side, (model, _, _) in zip(sides, loaded):
@@ -351,6 +347,14 @@ def main(argv):
             check_input_size(input_size[0], input_size[1], depth)
         except ValueError as e:
             raise app.UsageError(f"--{side.flag} (side {side.name}): {e}") from None
+    return [_predictor(m) for m, _, _ in loaded], channels, input_size, size_from
+
+
+def _frame_table(full_spec, spec, input_size):
+    """(data source, frame table) of the labelled frames of --split."""
+    from ssl_pose.data import pipeline, sources
+    from ssl_pose.data.records import select_joints
+
     source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
                                     FLAGS.profile)
     if source.root is None:
@@ -358,26 +362,16 @@ def main(argv):
                              "(see data/README.md)")
     records, _ = sources.load_split(source, FLAGS.split)
     records = select_joints([r for r in records if r.labelled], full_spec, spec)
-    for side in sides:
-        print(f"{side.name}: {side.described}")
-    print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from "
-          f"{source.description}; input {input_size[0]} x {input_size[1]} ({size_from})")
+    print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from {source.description}")
     crop = pipeline.CropSettings() if FLAGS.rmit_crops else None
-    table = pipeline.make_frame_table(records, spec, input_size, f"{FLAGS.split} frames",
-                                      crop=crop)
-    progress = Progress(len(table), log_every=max(len(table) // 10, 1))
-    done = [0]
+    return source, pipeline.make_frame_table(records, spec, input_size,
+                                             f"{FLAGS.split} frames", crop=crop)
 
-    def on_batch(n):
-        done[0] += n
-        progress.update(done[0], {})
 
-    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost)
-    batches = _batches(spec, table, input_size, [_predictor(m) for m, _, _ in loaded], channels)
-    pair = comparison.evaluate_pair(batches, list(table.records), spec, input_size, settings,
-                                    skipped=len(table.skipped), on_batch=on_batch,
-                                    windows=table.windows)
-    progress.close()
+def _report(pair, sides, spec, source, input_size, size_from, output_dir):
+    """Prints the comparison and writes its files; returns the most disagreeing frames."""
+    from ssl_pose import comparison
+
     frames = comparison.compare_frames(pair)
     worst = comparison.most_disagreeing(frames, FLAGS.disagreements)
     rows = comparison.metric_rows(pair.a.groups, pair.b.groups)
@@ -397,6 +391,32 @@ def main(argv):
                "frames_compared": [dict(zip(FRAME_COLUMNS, _frame_values(f))) for f in frames]}
     _write(output_dir, text, summary, rows, frames)
     print(f"wrote {output_dir}/" + ", ".join(OUTPUT_FILES))
+    return worst
+
+
+def main(argv):
+    del argv
+    sides = _check_flags()
+    output_dir = FLAGS.output_dir or os.path.join("results", "compare")
+    _check_output(output_dir, OUTPUT_FILES)
+    if FLAGS.overlays:
+        _check_output(FLAGS.overlays, None)
+    from ssl_pose import comparison, config, evaluation
+
+    full_spec = config.get_spec(FLAGS.dataset)
+    spec = config.with_joints(full_spec, FLAGS.joints) if FLAGS.joints else full_spec
+    if FLAGS.rmit_crops and spec.name != config.RMIT:
+        raise app.UsageError("--rmit_crops exists for --dataset=rmit only")
+    predictors, channels, input_size, size_from = _networks(sides, full_spec, spec)
+    for side in sides:
+        print(f"{side.name}: {side.described}")
+    print(f"input {input_size[0]} x {input_size[1]} ({size_from})")
+    source, table = _frame_table(full_spec, spec, input_size)
+    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost)
+    pair = comparison.evaluate_pair(_batches(spec, table, input_size, predictors, channels),
+                                    list(table.records), spec, input_size, settings,
+                                    skipped=len(table.skipped), windows=table.windows)
+    worst = _report(pair, sides, spec, source, input_size, size_from, output_dir)
     if FLAGS.overlays:
         _write_overlays(worst, sides, spec, FLAGS.overlays)
     return 0

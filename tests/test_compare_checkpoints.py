@@ -263,3 +263,43 @@ def test_an_error_is_one_line_on_the_command_line(smoke_endovis_root, tmp_path):
     assert f"--checkpoint={tmp_path / 'a'} (side A): no such checkpoint directory or prefix" \
         in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+def test_parse_displacement_matches_each_joint_type_by_hand():
+    from ssl_pose.comparison import parse_displacement
+
+    nan = np.nan
+    a = np.array([[[0, 0], [10, 0]]], float)  # one instrument, two joints
+    b = np.array([[[3, 4], [nan, nan]], [[100, 100], [10, 1]]], float)
+    # joint 0: (0, 0) pairs with (3, 4) at 5 px, (100, 100) has no partner; joint 1: 1 px
+    assert parse_displacement(a, b) == (5.0, 3.0, 1)
+    largest, mean, unmatched = parse_displacement(a, np.zeros((0, 2, 2)))
+    assert np.isnan(largest) and np.isnan(mean) and unmatched == 2
+    with pytest.raises(ValueError, match=r"\(n_a, J, 2\) and \(n_b, J, 2\).*\(1, 2, 2\) and "
+                                         r"\(1, 3, 2\)"):
+        parse_displacement(a, np.zeros((1, 3, 2)))
+
+
+def test_pair_evaluation_differences_and_a_failing_source():
+    from ssl_pose import comparison, evaluation
+    from ssl_pose.data.records import FrameRecord
+
+    spec = config.ENDOVIS_SPEC
+    records = [FrameRecord("endovis", "test", 1, k, "x.png", np.zeros((0, 5, 2), np.float32),
+                           (), True) for k in range(3)]
+    maps_a = np.zeros((3, 16, 20, 9), np.float32)
+    maps_b = maps_a.copy()
+    maps_b[1, 4, 5, :5] = 1.0  # five channels, one unit peak each: TV 5 * 4, MSD 5 / (16*20*9)
+    pair = comparison.evaluate_pair([(np.arange(3), maps_a, maps_b, None)], records, spec,
+                                    (16, 20), evaluation.EvalSettings())
+    np.testing.assert_allclose(pair.map_msd, [0, 5 / (16 * 20 * 9), 0])
+    frames = comparison.compare_frames(pair)
+    assert [f.tv_difference for f in frames] == [0, pytest.approx(20.0), 0]
+    assert [f.record for f in frames] == records
+
+    def failing():
+        yield np.arange(1), maps_a[:1], maps_b[:1], None
+        raise OSError("frame source gone")
+
+    with pytest.raises(OSError, match="frame source gone"):
+        comparison.evaluate_pair(failing(), records, spec, (16, 20))
