@@ -11,6 +11,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 
@@ -97,6 +98,71 @@ def test_sweep_tables_keep_the_papers_row_order():
     for number in (2, 4, 7):
         assert [r.title for r in tables.get_table(number).rows] == list(
             pn.paper_table(number).rows)
+
+
+# Table 4, by the paper's description of its steps: (row, the row it builds on, the model
+# settings that step changes as {name: (before, after)}, the augmentation ops it adds / removes
+# as (stage, op) pairs). The first row is RMIT's setup on EndoVis's geometric augmentation.
+_PAPER_COLOUR_STAGE = {(3, op) for op in (
+    "brightness", "contrast", "saturation", "histogram_equalization", "blur", "gaussian_noise",
+    "pepper", "salt", "speckle", "random_erasing", "none")}
+_T4_STEPS = (
+    ("Dilated Conv", "30% dropout", {"dilation": (1, 2)}, set(), set()),
+    ("10% dropout", "30% dropout", {"dropout": (0.3, 0.1)}, set(), _PAPER_COLOUR_STAGE),
+    ("Random Swap", "10% dropout", {}, {(2, "random_swap")}, set()),
+    ("Elastic Disp.", "Random Swap", {}, {(2, "elastic")}, {(2, "random_swap")}),
+)
+# The train command's values for EndoVis when a flag is not passed (the paper's).
+_ENDOVIS_TRAIN_DEFAULTS = {"dropout": 0.1, "dilation": 1, "augment": "endovis"}
+
+
+def _t4_rows(tmp_path):
+    """Table 4 row title -> (train flags with the command's defaults filled in, {(stage, op)})."""
+    from ssl_pose.data import augment
+    data = runs.DataConfig(profiles.get_profile("quick"))
+    out = {}
+    for row in tables.get_table(4).rows:
+        flags = dict(_ENDOVIS_TRAIN_DEFAULTS)
+        flags.update(runs.resolve(row.run, data, str(tmp_path)).train_flags)
+        del flags["model_dir"]
+        ops = {(n, op) for n, stage in enumerate(augment.policy_stages(flags.pop("augment")), 1)
+               for op in stage}
+        out[row.title] = flags, ops
+    return out
+
+
+def test_table4_rows_change_only_what_the_papers_step_names(tmp_path):
+    rows = _t4_rows(tmp_path)
+    assert len(rows) == 5
+    for title, base, changes, added, removed in _T4_STEPS:
+        flags, ops = rows[title]
+        base_flags, base_ops = rows[base]
+        differing = {k for k in flags.keys() | base_flags.keys()
+                     if flags.get(k) != base_flags.get(k)}
+        assert differing == set(changes), title
+        for name, (before, after) in changes.items():
+            assert (base_flags[name], flags[name]) == (before, after), (title, name)
+        assert (ops - base_ops, base_ops - ops) == (added, removed), title
+    flags, ops = rows["30% dropout"]
+    assert flags["dropout"] == 0.3 and flags["dilation"] == 1
+    # EndoVis's geometric augmentation (rotation by 20 degrees) with RMIT's colour stage.
+    assert {op for n, op in ops if n == 2} == {"translate", "rotate20", "none", "swap_sides"}
+    assert {op for n, op in ops if n == 1} == {"none", "hflip", "vflip"}
+    assert {(n, op) for n, op in ops if n == 3} == _PAPER_COLOUR_STAGE
+
+
+def test_table4_note_lists_each_rows_settings_and_op_lists(tmp_path):
+    rows = _t4_rows(tmp_path)
+    notes = [n for n in tables.get_table(4).notes if n.split(":")[0] in rows]
+    assert [n.split(":")[0] for n in notes] == list(rows)
+    for note in notes:
+        flags, ops = rows[note.split(":")[0]]
+        assert f": dropout {flags['dropout']:g}, dilation {flags['dilation']};" in note
+        listed = {(int(n), re.sub(r" \(.*?\)", "", op))
+                  for n, body in re.findall(r"stage (\d) one of \{(.*?)\}", note)
+                  for op in re.sub(r"\(.*?\)", lambda m: m[0].replace(",", ";"), body)
+                  .split(", ")}
+        assert listed == ops, note
 
 
 # --- profiles and cache keys -----------------------------------------------------------------

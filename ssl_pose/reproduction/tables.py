@@ -18,12 +18,16 @@ Interpretations of the paper (its text is the source; where it is silent, the ch
   profile smaller than the other tables' models, so that each table fits its hour; their
   pseudo-labelling teacher is Table 4's "Random Swap" run at that scale. At the paper profile
   the sweep scale is the main one, and Table 8's pseudo-labelling is Tables 11 and 12's.
-- Table 4: the paper's cumulative story. "30% dropout" is the RMIT setup (heavy augmentation,
-  30% dropout); "Dilated Conv" adds dilation 2 to it; "10% dropout" reverts the dilation (it
-  "does not improve"), lowers dropout to 10% and removes the colour augmentations (geometric
-  policy); "Random Swap" adds random swapping (the EndoVis policy: the supervised EndoVis
-  baseline of Tables 5, 6, 9, here at the sweep scale); "Elastic Disp." replaces random
-  swapping by elastic displacement.
+- Table 4: the paper's cumulative story, each row changing from the one it builds on only
+  what the paper says that step changed (``T4_SETTINGS_NOTES`` lists every row's settings).
+  "30% dropout" is "the exact setup from the previous section" (RMIT's: 30% dropout, its
+  colour and noise augmentations) on EndoVis's geometric augmentation (rotation by 20
+  degrees, not RMIT's 10: the paper's EndoVis list; the later steps change no geometric op),
+  without random swapping, which comes later; "Dilated Conv" adds dilation 2; "10% dropout"
+  builds on "30% dropout" (the dilation "does not improve"), lowers dropout to 10% and, in
+  the same step of the paper, removes the colour augmentations; "Random Swap" adds random
+  swapping (the EndoVis policy: the supervised EndoVis baseline of Tables 5, 6, 9, here at
+  the sweep scale); "Elastic Disp." replaces random swapping by elastic displacement.
 - Table 8 uses VAT eps = 0.1 and mean teacher xi = 0.1, the settings the paper picked from
   Table 7 by test-set loss; we do not re-select them from our Table 7.
 - Table 10: DAU-Net-32-3 trained end to end on full RMIT frames on the 3 points (tip1, tip2,
@@ -203,12 +207,31 @@ T2_VARIANTS = (  # (the paper's row name, its run); each line lists every settin
         dropout=0.3, label_noise=0.01)),
 )
 _T4 = dict(dataset=ENDOVIS, scale=SWEEP)
-T4_VARIANTS = (
-    ("30% dropout", run("dropout30", **_T4, dropout=0.3, augment="rmit_heavy")),
-    ("Dilated Conv", run("dilated", **_T4, dropout=0.3, augment="rmit_heavy", dilation=2)),
-    ("10% dropout", run("dropout10", **_T4, dropout=0.1, augment="geometric")),
+T4_VARIANTS = (  # the augmentation policies are ssl_pose/data/augment/policies.py's
+    ("30% dropout", run("dropout30", **_T4, dropout=0.3, augment="endovis_heavy")),
+    ("Dilated Conv", run("dilated", **_T4, dropout=0.3, augment="endovis_heavy", dilation=2)),
+    ("10% dropout", run("dropout10", **_T4, dropout=0.1, augment="endovis_no_random_swap")),
     ("Random Swap", SWEEP_SUPERVISED),
     ("Elastic Disp.", run("elastic", **_T4, augment="endovis_elastic")),
+)
+# Table 4's note: each row's settings and its policy's op lists, one choice per stage
+# (tests/test_tables.py checks them against T4_VARIANTS and the policies).
+_T4_FLIPS = "stage 1 one of {none, hflip, vflip}"
+_T4_GEOMETRIC = ("translate (shift in [-5, 4] px), rotate20 (angle in [-20, 19] degrees), none, "
+                 "swap_sides")
+_T4_COLOUR = ("stage 3 one of {brightness, contrast, saturation, histogram_equalization, blur, "
+              "gaussian_noise, pepper, salt, speckle, random_erasing, none}")
+T4_SETTINGS_NOTES = (
+    f"30% dropout: dropout 0.3, dilation 1; policy endovis_heavy: {_T4_FLIPS}, stage 2 one of "
+    f"{{{_T4_GEOMETRIC}}}, {_T4_COLOUR}.",
+    f"Dilated Conv: dropout 0.3, dilation 2; policy endovis_heavy: {_T4_FLIPS}, stage 2 one of "
+    f"{{{_T4_GEOMETRIC}}}, {_T4_COLOUR}.",
+    f"10% dropout: dropout 0.1, dilation 1; policy endovis_no_random_swap: {_T4_FLIPS}, "
+    f"stage 2 one of {{{_T4_GEOMETRIC}}}.",
+    f"Random Swap: dropout 0.1, dilation 1; policy endovis: {_T4_FLIPS}, stage 2 one of "
+    f"{{{_T4_GEOMETRIC}, random_swap}}.",
+    f"Elastic Disp.: dropout 0.1, dilation 1; policy endovis_elastic: {_T4_FLIPS}, stage 2 one "
+    f"of {{{_T4_GEOMETRIC}, elastic}}.",
 )
 T7_VARIANTS = (
     ("VAT (ε = 1)", VAT_EPS[1.0]),
@@ -256,9 +279,10 @@ TABLES: dict[int, TableDef] = {t.number: t for t in (
         notes=("Pixel error is the RMSE of the detected joints, original-frame pixels.",)),
     _mse_table(4, "EndoVis, DAU-Net-64-3: test-set MSE of the regularisation and augmentation "
                "variants", T4_VARIANTS,
-               ("Cumulative: see ssl_pose/reproduction/tables.py for each row's settings; "
-                "'Random Swap' is the supervised baseline (at the sweep scale: the teacher of "
-                "Tables 7 and 8's pseudo-labelling).",)),
+               ("Cumulative: each row changes one step of the paper's from the row it builds "
+                "on (Dilated Conv and 10% dropout on 30% dropout, the next rows on their "
+                "predecessor); 'Random Swap' is the supervised baseline (at the sweep scale: "
+                "the teacher of Tables 7 and 8's pseudo-labelling).",) + T4_SETTINGS_NOTES),
     TableDef(
         5, "EndoVis supervised baseline, seen and unseen instruments", "Keypoint",
         _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("seen", "unseen")),

@@ -6,16 +6,23 @@ geometric ops; stage 3 (RMIT "heavy") one of the photometric ops.
 
 Stage 1 of every policy but "none" is {none, hflip, vflip}; the policies differ in the rest:
   * "endovis": stage 2 {translate, rotate20, none, swap_sides, random_swap};
+  * "endovis_no_random_swap": stage 2 {translate, rotate20, none, swap_sides};
   * "endovis_elastic": stage 2 {translate, rotate20, none, swap_sides, elastic};
+  * "endovis_heavy": stage 2 as "endovis_no_random_swap"; stage 3 as "rmit_heavy";
   * "rmit_heavy": stage 2 {translate, rotate10, none}; stage 3 {brightness, contrast,
     saturation, histogram_equalization, blur, gaussian_noise, pepper, salt, speckle,
     random_erasing, none};
   * "geometric": stage 2 {translate, rotate10, none};
   * "none": no stage at all.
 
-"endovis_elastic" is Table 4's elastic-displacement variant; "geometric" is Table 2's
-"augmentation" rows (RMIT without stage 3). The original's RMIT stage 3 lacked the noise and
-erasing ops; the paper's full list is used. Functions taking a policy accept its name or a
+The EndoVis policies share one geometric stage (the paper's EndoVis list: flip, translation,
+rotation by 20 degrees; swap sides as the original composed it) and differ in one op each, so
+that each step of Table 4 changes only what its row names: "endovis_heavy" (its "30% dropout"
+and "Dilated Conv" rows: the RMIT setup's colour and noise stage on EndoVis's geometric ops)
+-> "endovis_no_random_swap" ("10% dropout": colour augmentation removed) -> "endovis"
+("Random Swap") -> "endovis_elastic" ("Elastic Disp.": elastic displacement in place of
+random swapping). "geometric" is Table 2's "augmentation" rows (RMIT without stage 3). The
+original's RMIT stage 3 lacked the noise and erasing ops; the paper's full list is used. Functions taking a policy accept its name or a
 ``Policy`` value (e.g. from ``policy_without_keypoint_ops``, for frames without keypoints).
 
 Randomness: ``seed`` (int32/int64, shape [2]) is split into one choice seed and one op seed per
@@ -83,13 +90,15 @@ class Policy:
                 )
 
 
+_ENDOVIS_GEOMETRIC = ("translate", "rotate20", "none", "swap_sides")
+
 POLICIES = {
     p.name: p
     for p in (
-        Policy("endovis", (_FLIPS, ("translate", "rotate20", "none", "swap_sides", RANDOM_SWAP))),
-        Policy(
-            "endovis_elastic", (_FLIPS, ("translate", "rotate20", "none", "swap_sides", "elastic"))
-        ),
+        Policy("endovis", (_FLIPS, _ENDOVIS_GEOMETRIC + (RANDOM_SWAP,))),
+        Policy("endovis_no_random_swap", (_FLIPS, _ENDOVIS_GEOMETRIC)),
+        Policy("endovis_elastic", (_FLIPS, _ENDOVIS_GEOMETRIC + ("elastic",))),
+        Policy("endovis_heavy", (_FLIPS, _ENDOVIS_GEOMETRIC, _PHOTOMETRIC)),
         Policy("rmit_heavy", (_FLIPS, ("translate", "rotate10", "none"), _PHOTOMETRIC)),
         Policy("geometric", (_FLIPS, ("translate", "rotate10", "none"))),
         Policy("none", ()),
