@@ -113,6 +113,36 @@ def test_pseudo_stream_reads_the_soft_targets_of_a_pseudo_label_folder(tables, t
     values = sorted(float(b["targets"][4].mean()) for b in batches)
     np.testing.assert_allclose(values, [0.25, 0.5])
     assert all(b["label_mask"].tolist() == [1, 1, 1, 1, 1] for b in batches)
+    # With label noise, each pseudo target is its stored value (0.25 or 0.5 everywhere) plus
+    # one offset in [-0.01, 0.01] on every pixel.
+    noisy = _take(pipeline.build_train_dataset(
+        "pseudo", SPEC, labelled, dataclasses.replace(settings, label_noise=0.01),
+        pseudo_folder=str(tmp_path)), 2)
+    for batch in noisy:
+        target = batch["targets"][4]
+        stored = 0.25 if abs(target.mean() - 0.25) < 0.02 else 0.5
+        offset = target - stored
+        np.testing.assert_allclose(offset, offset.flat[0], atol=1e-6)
+        assert 0.0 < abs(offset.flat[0]) <= 0.01
+
+
+def test_original_zero_targets_carry_the_per_sample_label_noise(tables):
+    labelled, unlabelled = tables
+    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.01,
+                                         zero_pseudo_targets=True)
+    batches = _take(pipeline.build_train_dataset("pseudo", SPEC, labelled, settings,
+                                                 unlabelled=unlabelled), 4)
+    offsets = []
+    for batch in batches:
+        assert batch["label_mask"].tolist() == [1, 1, 1, 1, 1]
+        target = batch["targets"][4]
+        np.testing.assert_array_equal(target, np.full(target.shape, target.flat[0]))
+        offsets.append(float(target.flat[0]))
+    assert all(0.0 < abs(u) <= 0.01 for u in offsets) and len(set(offsets)) == 4
+    quiet = _take(pipeline.build_train_dataset(
+        "pseudo", SPEC, labelled, dataclasses.replace(settings, label_noise=0.0),
+        unlabelled=unlabelled), 2)
+    assert all(not b["targets"][4].any() for b in quiet)
 
 
 def test_bad_stream_settings_are_refused_before_work(tables):

@@ -10,6 +10,11 @@ Three training streams (REFERENCE.md section 6), each a dataset of batch dicts
 - ``pseudo``: the same split, the rest pseudo-labelled (mask 1, soft targets read from a
   pseudo-label folder, see ``ssl_pose.data.pseudo_labels``), for pseudo-labelling.
 
+Every training target (mask 1: labelled, pseudo-labelled, or the original's zero targets) gets
+the label noise: one ``u ~ U(-label_noise, label_noise)`` per sample added to every pixel of its
+maps. The original code added it to its zero pseudo-targets too; the unlabelled samples of
+"mixed" (mask 0, targets unused) stay zero.
+
 Resumable by construction: sample ``i`` of a stream is a pure function of ``(seed, i)`` (its
 record comes from a seeded per-epoch permutation, its augmentation from stateless random ops
 seeded with ``(seed, i)``), so ``build_train_dataset(..., start_step=N)`` yields exactly the
@@ -46,8 +51,8 @@ class PipelineSettings:
       seed: base seed of every random choice in the pipeline.
       parallel_calls: parallelism of the per-sample map (``tf.data.AUTOTUNE`` by default).
       zero_pseudo_targets: the original's pseudo-labelling behaviour (REFERENCE.md section 6):
-        every unlabelled frame is used, with all-zero targets, instead of the confident
-        pseudo labels.
+        every unlabelled frame is used, with zero targets plus the label noise, instead of
+        the confident pseudo labels.
     """
 
     input_size: tuple[int, int]
@@ -289,6 +294,7 @@ def _unlabelled(image_fn, n: int, spec, settings: PipelineSettings, stream: int,
     ``image_fn(row) -> (H, W, 3)`` loads row ``row``'s frame; ``maps_fn(row) -> (H, W, C)``
     supplies soft targets (pseudo labels); without it the targets are zeros and the mask 0,
     unless ``settings.zero_pseudo_targets`` asks for the original's zero-target supervision.
+    Supervised samples (mask 1) get the label noise, as labelled ones do.
     """
     policy = augment.policy_without_keypoint_ops(settings.augment_policy)
     input_size = tuple(settings.input_size)
@@ -307,7 +313,7 @@ def _unlabelled(image_fn, n: int, spec, settings: PipelineSettings, stream: int,
                   "keypoints": empty_kp}
         sample = augment.apply_policy(sample, policy, aug_seed)
         maps = sample["maps"]
-        if maps_fn is not None:
+        if supervised:
             maps = _label_noise(maps, settings.label_noise, noise_seed)
         return {"image": sample["image"], "targets": maps,
                 "label_mask": tf.constant(1.0 if supervised else 0.0)}

@@ -21,7 +21,10 @@ fixed-shape peak is linear in the image scale): e.g. 1000 at 256 x 320 is 125 at
 The loss side: the pipeline marks labelled and pseudo-labelled samples ``label_mask = 1``, so
 the loss is the supervised masked MSE over every sample of the batch. With
 ``pseudo_label.zero_unlabelled_targets`` (the original code's behaviour), the pipeline instead
-feeds every unlabelled frame with all-zero targets, also with ``label_mask = 1``.
+feeds every unlabelled frame with zero targets, also with ``label_mask = 1``. Pseudo targets
+and zero targets get the training label noise as labelled targets do (one per-sample offset
+``U(-label_noise, label_noise)`` on every pixel, ``ssl_pose.data.pipeline``), as the original's
+zero targets did: the zero targets are therefore not exactly zero.
 """
 from __future__ import annotations
 
