@@ -8,6 +8,7 @@ each transformed keypoint.
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 import pytest
 import tensorflow as tf
@@ -327,67 +328,171 @@ def test_photometric_ops_change_only_the_image_and_stay_in_range(name):
     np.testing.assert_array_equal(op(s, _seed(1))["image"].numpy(), img)
 
 
-def test_enhance_factors_follow_pil_definitions():
-    img = np.random.RandomState(0).uniform(-1, 1, (H, W, 3)).astype(np.float32)
-    s = _sample(image=img)
-    u = (img + 1) * 127.5
-    for n in range(3):
-        got = (photometric.brightness(s, _seed(n))["image"].numpy() + 1) * 127.5
-        f = got[u > 10] / u[u > 10]
-        assert np.ptp(f) < 1e-4 and 0.7 <= f.mean() <= 1.0
-        luma = u @ np.array([0.299, 0.587, 0.114], np.float32)
-        got = (photometric.contrast(s, _seed(n))["image"].numpy() + 1) * 127.5
-        f = (got - luma.mean()) / (u - luma.mean())
-        assert np.ptp(f[np.abs(u - luma.mean()) > 10]) < 1e-3 and 0.7 <= np.median(f) <= 1.0
-    gray = np.repeat(img[..., :1], 3, axis=-1)
-    out = photometric.saturation(_sample(image=gray), _seed(0))["image"].numpy()
-    np.testing.assert_allclose(out, gray, atol=1e-5)
-
-
-def test_histogram_equalization_hand_computed_lut_and_constant_channel():
-    levels = np.array([10, 10, 10, 20, 30, 40], np.float32)
-    img = np.stack([levels, levels[::-1], np.full(6, 100.0)], axis=-1)[None] / 127.5 - 1.0
+def _image_sample(image):
+    """A sample of any image size (maps and keypoints are not read by photometric ops)."""
     kp = np.full((1, 5, 2), NAN, np.float32)
-    s = {"image": tf.constant(img), "maps": tf.zeros([1, 6, 1]), "keypoints": tf.constant(kp)}
-    out = (photometric.histogram_equalization(s)["image"].numpy()[0] + 1.0) * 127.5
-    # cdf(10, 20, 30, 40) = 3, 4, 5, 6, cdf_min = 3: lut = 255 * (0, 1, 2, 3) / 3.
-    np.testing.assert_allclose(out[:, 0], [0, 0, 0, 85, 170, 255], atol=1e-3)
-    np.testing.assert_allclose(out[:, 1], [255, 170, 85, 0, 0, 0], atol=1e-3)
-    np.testing.assert_allclose(out[:, 2], 100.0, atol=1e-3)
+    h, w = image.shape[:2]
+    return {"image": tf.constant(image, tf.float32), "maps": tf.zeros([h, w, 1]),
+            "keypoints": tf.constant(kp)}
 
 
-def test_blur_is_opencv_gaussian_3x3_or_5x5():
-    img = -np.ones((H, W, 3), np.float32)
-    img[16, 32] = 1.0
-    centres = set()
-    for n in range(8):
-        out = photometric.blur(_sample(image=img), _seed(n))["image"].numpy()
-        centres.add(round(float(out[16, 32, 0]), 4))
-        np.testing.assert_allclose((out + 1).sum(axis=(0, 1)), 2.0, rtol=1e-5)  # mass kept
-    # 1-D centre weights: 3x3 sigma 0.8 -> 1 / (1 + 2 e^{-1/1.28}); 5x5 sigma 1.1 ->
-    # 1 / (1 + 2 e^{-1/2.42} + 2 e^{-4/2.42}); the impulse keeps 2 * c^2 above -1.
-    c3 = 1 / (1 + 2 * math.exp(-1 / 1.28))
-    c5 = 1 / (1 + 2 * math.exp(-1 / 2.42) + 2 * math.exp(-4 / 2.42))
-    assert centres == {round(-1 + 2 * c3 ** 2, 4), round(-1 + 2 * c5 ** 2, 4)}
+def _levels(image):
+    return (np.asarray(image, np.float64) + 1.0) * 127.5
 
 
-def test_pepper_and_salt_set_about_five_percent_of_values():
-    s = _sample(image=np.zeros((H, W, 3), np.float32))
-    for op, value in ((photometric.pepper, -1.0), (photometric.salt, 1.0)):
-        img = op(s, _seed(3))["image"].numpy()
-        changed = img != 0.0
-        assert np.all(img[changed] == value)
-        assert 0.03 < changed.mean() < 0.07
+def _drawn_factor(n):
+    """The enhance factor f ~ U(0.7, 1) an op draws from ``_seed(n)`` (its own stateless draw)."""
+    return float(tf.random.stateless_uniform([], _seed(n), minval=0.7, maxval=1.0))
 
 
-def test_random_erasing_fills_one_rectangle_with_noise():
-    s = _sample(image=np.zeros((H, W, 3), np.float32))
-    for n in range(5):
-        img = photometric.random_erasing(s, _seed(n))["image"].numpy()
-        rows, cols = np.nonzero(np.any(img != 0.0, axis=-1))
-        r0, r1, c0, c1 = rows.min(), rows.max() + 1, cols.min(), cols.max() + 1
-        assert np.all(img[r0:r1, c0:c1] != 0.0)  # a full rectangle of noise
-        assert 0.02 * H * W * 0.5 <= (r1 - r0) * (c1 - c0) <= 0.4 * H * W * 1.5
+def test_brightness_contrast_saturation_scale_by_the_drawn_factor():
+    img = np.random.RandomState(0).uniform(-1, 1, (H, W, 3)).astype(np.float32)
+    u = _levels(img)
+    luma = u @ np.array([0.299, 0.587, 0.114])  # ITU-R 601, as PIL
+    factors = [_drawn_factor(n) for n in range(6)]
+    assert all(0.7 <= f <= 1.0 for f in factors) and np.ptp(factors) > 0.05
+    for n, f in enumerate(factors):
+        s = _sample(image=img)
+        # PIL Brightness: blend with black; Contrast: with the mean luma; Color: with each
+        # pixel's luma. f <= 1 keeps every blend inside [0, 255]: nothing is clipped.
+        expected = {"brightness": f * u,
+                    "contrast": luma.mean() + f * (u - luma.mean()),
+                    "saturation": luma[..., None] + f * (u - luma[..., None])}
+        for name, want in expected.items():
+            got = _levels(policies.OPS[name](s, _seed(n))["image"].numpy())
+            np.testing.assert_allclose(got, want, atol=2e-3, err_msg=f"{name} seed {n}")
+
+
+def test_histogram_equalization_is_opencvs_and_flattens_the_cdf():
+    rng = np.random.RandomState(1)
+    # A skewed histogram: levels concentrated near black (CDF far from linear).
+    levels = np.clip(255 * rng.uniform(0, 1, (H, W, 3)) ** 3, 0, 255).round().astype(np.uint8)
+    out = photometric.histogram_equalization(_image_sample(levels / 127.5 - 1.0))["image"]
+    out = _levels(out.numpy())
+    for c in range(3):
+        want = cv2.equalizeHist(np.ascontiguousarray(levels[..., c]))
+        np.testing.assert_allclose(out[..., c], want, atol=1e-3, err_msg=f"channel {c}")
+
+    def cdf_gap(values):
+        """Largest |CDF(v) - v / 255| over the levels present above the lowest, the CDF being
+        that of the values above the lowest level (equalisation maps the lowest to 0)."""
+        v = np.sort(values.ravel())
+        v = v[v > v[0]]
+        at = np.unique(v)
+        return np.max(np.abs(np.searchsorted(v, at, side="right") / v.size - at / 255.0))
+
+    for c in range(3):
+        assert cdf_gap(levels[..., c].astype(np.float64)) > 0.3
+        # Equalised: linear up to the rounding of the lookup table to whole levels.
+        assert cdf_gap(out[..., c]) <= 0.5 / 255 + 1e-9
+
+
+def _laplacian_variance(image):
+    """Variance of the 4-neighbour Laplacian over the interior pixels of each channel."""
+    lap = (image[:-2, 1:-1] + image[2:, 1:-1] + image[1:-1, :-2] + image[1:-1, 2:]
+           - 4 * image[1:-1, 1:-1])
+    return float(np.var(lap))
+
+
+def test_blur_is_opencvs_gaussian_and_lowers_the_laplacian_variance_by_the_kernels_factor():
+    img = np.random.RandomState(2).uniform(-1, 1, (96, 96, 3)).astype(np.float32)
+    laplacian = np.array([[0, 1, 0], [1, -4, 1], [0, 1, 0]], np.float64)
+    sizes = set()
+    for n in range(6):
+        size = 5 if int(tf.random.stateless_uniform([], _seed(n), 0, 2, tf.int32)) else 3
+        sizes.add(size)
+        out = photometric.blur(_image_sample(img), _seed(n))["image"].numpy()
+        sigma = {3: 0.8, 5: 1.1}[size]
+        want = cv2.GaussianBlur(img, (size, size), sigma, borderType=cv2.BORDER_REFLECT_101)
+        np.testing.assert_allclose(out, want, atol=1e-5, err_msg=f"seed {n}: {size}x{size}")
+        # White noise of variance v: Laplacian variance v * sum(L^2) before the blur, and
+        # v * sum((L * G)^2) after (G the 2-D kernel), interior pixels only.
+        g = cv2.getGaussianKernel(size, sigma)
+        lg = cv2.filter2D(np.pad(laplacian, size), -1, g @ g.T, borderType=cv2.BORDER_CONSTANT)
+        factor = np.sum(lg ** 2) / np.sum(laplacian ** 2)
+        ratio = _laplacian_variance(out[4:-4, 4:-4]) / _laplacian_variance(img[4:-4, 4:-4])
+        assert ratio == pytest.approx(factor, rel=0.1), (size, ratio, factor)
+    assert sizes == {3, 5}
+
+
+def test_gaussian_noise_is_additive_with_the_stated_std():
+    img = np.zeros((128, 128, 3), np.float32)  # mid grey: 0.05-std noise is never clipped
+    noise = photometric.gaussian_noise(_image_sample(img), _seed(4))["image"].numpy() - img
+    assert noise.std() == pytest.approx(0.05, rel=0.03)  # 49,152 values: SE 0.3 %
+    assert abs(noise.mean()) < 0.002
+    assert abs(np.corrcoef(noise[:, :-1].ravel(), noise[:, 1:].ravel())[0, 1]) < 0.03
+    # Additive: the same draw on a brighter image moves it by the same amounts.
+    bright = photometric.gaussian_noise(_image_sample(img + 0.5), _seed(4))["image"].numpy()
+    np.testing.assert_allclose(bright - 0.5, noise, atol=1e-6)
+
+
+@pytest.mark.parametrize("name, value", [("pepper", -1.0), ("salt", 1.0)])
+def test_pepper_and_salt_set_five_percent_of_the_values_to_the_extreme(name, value):
+    img = np.random.RandomState(5).uniform(-0.9, 0.9, (128, 128, 3)).astype(np.float32)
+    out = policies.OPS[name](_image_sample(img), _seed(5))["image"].numpy()
+    hit = out != img
+    np.testing.assert_array_equal(out[hit], value)
+    # 49,152 values, each hit with probability 0.05: SE 0.1 %.
+    assert hit.mean() == pytest.approx(0.05, abs=0.004)
+    # Each channel value independently: a pixel has some channel hit with 1 - 0.95^3.
+    assert hit.any(axis=-1).mean() == pytest.approx(1 - 0.95 ** 3, abs=0.008)
+
+
+def test_speckle_is_multiplicative_with_the_stated_std():
+    unit = np.empty((128, 128, 3), np.float32)
+    unit[:, :64], unit[:, 64:] = 0.2, 0.6  # [0, 1] intensities; 0.6 * (1 + n) < 1 up to 6.7 std
+    unit[0, 0] = 0.0
+    out = photometric.speckle(_image_sample(unit * 2 - 1), _seed(6))["image"].numpy()
+    out_unit = (out + 1) / 2
+    for band in (slice(0, 64), slice(64, 128)):
+        v = unit[1:, band]
+        relative = (out_unit[1:, band] - v) / v  # n of v + v * n
+        assert relative.std() == pytest.approx(0.1, rel=0.04)
+        assert abs(relative.mean()) < 0.004
+    # Multiplicative: the absolute change scales with the intensity (0.6 / 0.2 = 3), and black
+    # stays black.
+    dark, light = (np.std(out_unit[1:, b] - unit[1:, b]) for b in (slice(0, 64), slice(64, 128)))
+    assert light / dark == pytest.approx(3.0, rel=0.06)
+    assert out[0, 0].tolist() == [-1.0, -1.0, -1.0]
+
+
+def _erasing_draws(n, h, w):
+    """(rect height, rect width, top, left, area fraction, aspect) random erasing draws from
+    ``_seed(n)``: its four split seeds, area ~ U(0.02, 0.4) * h * w, aspect ~ U(0.3, 1/0.3),
+    sides sqrt(area * aspect) x sqrt(area / aspect) rounded and clipped to the frame."""
+    s_area, s_aspect, s_pos, _ = tf.unstack(tf.random.experimental.stateless_split(_seed(n), 4))
+    fraction = float(tf.random.stateless_uniform([], s_area, 0.02, 0.4))
+    aspect = float(tf.random.stateless_uniform([], s_aspect, 0.3, 1 / 0.3))
+    area = fraction * h * w
+    rh = int(min(max(round(math.sqrt(area * aspect)), 1), h))
+    rw = int(min(max(round(math.sqrt(area / aspect)), 1), w))
+    pos = tf.random.stateless_uniform([2], s_pos).numpy()
+    return rh, rw, int(pos[0] * (h - rh + 1)), int(pos[1] * (w - rw + 1)), fraction, aspect
+
+
+def test_random_erasing_fills_a_rectangle_of_the_drawn_size_with_uniform_noise():
+    h, w = 64, 128
+    img = np.zeros((h, w, 3), np.float32)
+    fractions, aspects = [], []
+    for n in range(12):
+        rh, rw, top, left, fraction, aspect = _erasing_draws(n, h, w)
+        fractions.append(fraction)
+        aspects.append(aspect)
+        out = photometric.random_erasing(_image_sample(img), _seed(n))["image"].numpy()
+        erased = np.any(out != 0.0, axis=-1)
+        want = np.zeros((h, w), bool)
+        want[top:top + rh, left:left + rw] = True
+        np.testing.assert_array_equal(erased, want, err_msg=f"seed {n}")
+        fill = out[want]
+        assert fill.min() >= -1.0 and fill.max() <= 1.0
+        if fill.size >= 500:  # uniform on [-1, 1]: mean 0, std 1 / sqrt(3)
+            assert abs(fill.mean()) < 0.1 and fill.std() == pytest.approx(3 ** -0.5, rel=0.1)
+        # Unless clipped to the frame, the rectangle has the drawn area and aspect ratio.
+        if rh < h and rw < w:
+            assert rh * rw == pytest.approx(fraction * h * w, rel=1 / min(rh, rw))
+            assert rh / rw == pytest.approx(aspect, rel=1 / min(rh, rw))
+    assert 0.02 <= min(fractions) and max(fractions) <= 0.4 and np.ptp(fractions) > 0.2
+    assert 0.3 <= min(aspects) and max(aspects) <= 1 / 0.3
 
 
 # ----------------------------------------------------------------------------- policies

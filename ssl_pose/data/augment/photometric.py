@@ -10,8 +10,11 @@ Magnitudes (the paper names the ops but gives no magnitudes):
     the per-pixel luma; ITU-R 601 luma ``0.299 R + 0.587 G + 0.114 B``), without 8-bit rounding.
   * histogram equalisation: OpenCV's ``equalizeHist`` formula applied to each RGB channel of the
     image quantised to 256 levels (the original equalised the luma of YUV instead).
-  * blur: Gaussian 3x3 or 5x5 (equally likely) with OpenCV's default sigma for that size
-    (0.8 / 1.1 px) and reflect-101 borders (the original used a PIL sharpness blend).
+  * blur: Gaussian 3x3 or 5x5 (equally likely) of sigma 0.8 / 1.1 px, the sigma OpenCV derives
+    from the size (``0.3 * ((size - 1) / 2 - 1) + 0.8``), and reflect-101 borders: OpenCV's
+    ``GaussianBlur`` with that sigma given (given sigma 0, OpenCV uses the binomial kernels
+    [1, 2, 1] / 4 and [1, 4, 6, 4, 1] / 16 at these sizes instead). The original used a PIL
+    sharpness blend.
   * Gaussian noise: additive, std ``GAUSSIAN_NOISE_STD`` = 0.05 in [-1, 1] units (6.4 grey
     levels); speckle: ``u + u * n`` on [0, 1] intensities with ``n ~ N(0, 0.1^2)``
     (scikit-image's default variance 0.01); pepper / salt: each value independently set to -1 /
@@ -105,7 +108,8 @@ def histogram_equalization(sample, seed=None):
 
 
 def _blur_kernel(size):
-    """OpenCV's 1-D Gaussian for ``size`` and sigma 0, zero-padded to length 5."""
+    """The normalised 1-D Gaussian of ``size`` taps and OpenCV's sigma for that size, zero-padded
+    to length 5."""
     sigma = 0.3 * ((size - 1) * 0.5 - 1.0) + 0.8
     t = tf.range(-(size // 2), size // 2 + 1, dtype=tf.float32)
     k = tf.exp(-tf.square(t) / (2.0 * sigma * sigma))
