@@ -506,6 +506,8 @@ def test_unknown_policy_lists_the_names():
 def test_random_swap_policy_requires_a_partner():
     assert augment.policy_needs_partner("endovis")
     assert not augment.policy_needs_partner("endovis_elastic")
+    assert not augment.policy_needs_partner("endovis_no_random_swap")
+    assert not augment.policy_needs_partner("endovis_heavy")
     with pytest.raises(ValueError, match="needs a partner"):
         augment.apply_policy(_sample(RIGHT_TOOL), "endovis", _seed(0))
 
