@@ -16,14 +16,15 @@ Stage 1 of every policy but "none" is {none, hflip, vflip}; the policies differ 
   * "none": no stage at all.
 
 The EndoVis policies share one geometric stage (the paper's EndoVis list: flip, translation,
-rotation by 20 degrees; swap sides as the original composed it) and differ in one op each, so
-that each step of Table 4 changes only what its row names: "endovis_heavy" (its "30% dropout"
+rotation by 20 degrees; swap sides as the original composed it), so that each step of Table 4
+changes only what the paper says it changed: "endovis_heavy" (its "30% dropout"
 and "Dilated Conv" rows: the RMIT setup's colour and noise stage on EndoVis's geometric ops)
 -> "endovis_no_random_swap" ("10% dropout": colour augmentation removed) -> "endovis"
 ("Random Swap") -> "endovis_elastic" ("Elastic Disp.": elastic displacement in place of
 random swapping). "geometric" is Table 2's "augmentation" rows (RMIT without stage 3). The
-original's RMIT stage 3 lacked the noise and erasing ops; the paper's full list is used. Functions taking a policy accept its name or a
-``Policy`` value (e.g. from ``policy_without_keypoint_ops``, for frames without keypoints).
+original's RMIT stage 3 lacked the noise and erasing ops; the paper's full list is used.
+Functions taking a policy accept its name or a ``Policy`` value (e.g. from
+``policy_without_keypoint_ops``, for frames without keypoints).
 
 Randomness: ``seed`` (int32/int64, shape [2]) is split into one choice seed and one op seed per
 stage, so ``stage_choices(policy, seed)`` gives the same choices ``apply_policy`` makes. A
