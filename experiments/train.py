@@ -10,8 +10,8 @@ r"""Train DAU-Net supervised or with one of the paper's semi-supervised methods.
 Methods (REFERENCE.md section 6; README.md, "Training"): supervised (labelled frames only);
 mean_teacher and vat (batches of int(0.8 * batch) labelled + the rest unlabelled frames);
 pseudo_label (the rest from a pseudo-label folder written by ``experiments.pseudo_label``, or,
-with --zero_unlabelled_targets, every unlabelled frame with all-zero targets as the original
-code did).
+with --zero_unlabelled_targets, every unlabelled frame with zero targets plus the label noise, as
+the original code did).
 
 Defaults are the paper's: Adam 1e-3 constant, 50,000 iterations, batch 5, DAU-Net-64-3, the
 dataset's input size, dropout and augmentation policy (flags left unset mean "the paper's value
@@ -83,7 +83,8 @@ def define_flags() -> None:
     flags.DEFINE_string("pseudo_label_dir", None, "Pseudo-labelling: folder written by "
                         "experiments.pseudo_label.")
     flags.DEFINE_bool("zero_unlabelled_targets", False, "Pseudo-labelling as the original code "
-                      "did: every unlabelled frame with all-zero targets, no pseudo-label folder.")
+                      "did: every unlabelled frame with zero targets plus the label "
+                      "noise, no pseudo-label folder.")
     # Model.
     flags.DEFINE_integer("base_features", 64, "DAU-Net base features.")
     flags.DEFINE_integer("depth", 3, "DAU-Net resolution levels.")

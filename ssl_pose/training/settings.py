@@ -105,7 +105,8 @@ class PseudoLabelSettings:
 
     ``folder``: a pseudo-label folder written by ``python -m experiments.pseudo_label``.
     ``zero_unlabelled_targets``: the original code's behaviour (REFERENCE.md section 6): every
-    unlabelled training frame is used, each with all-zero target maps, and no folder is needed.
+    unlabelled training frame is used, each with zero target maps plus the label noise (as every
+    training target), and no folder is needed.
     Its published pseudo-labelling numbers are those of this setting.
     """
 
