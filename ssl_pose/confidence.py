@@ -4,11 +4,13 @@
 variation of one image over all its channels, computed on the raw network output at network
 resolution (equal to ``tf.image.total_variation``). Low TV means flat maps, i.e. low confidence.
 
-The paper's absolute thresholds (700, 1000 for multi-instrument frames, 400 for single ones)
-were set for 256 x 320 x 9 EndoVis outputs. The TV of a fixed-shape peak (a blob whose size is a
-fixed fraction of the frame) grows linearly with the image scale: its pixel differences shrink
-as 1/s while their number grows as s**2. ``scale_tv_threshold`` applies that rule to move a
-threshold to another output size. Thresholds are not rescaled for a different channel count.
+The paper's absolute thresholds are stated for each dataset's own paper outputs
+(``paper_output_size``): 700, 1000 (multi-instrument frames) and 400 (single-instrument frames)
+for EndoVis's 256 x 320 x 9 outputs, 400 for RMIT's 288 x 384 x 4. The TV of a fixed-shape peak
+(a blob whose size is a fixed fraction of the frame) grows linearly with the image scale: its
+pixel differences shrink as 1/s while their number grows as s**2. ``scale_tv_threshold``
+applies that rule to move a threshold to another output size. Thresholds are not rescaled for a
+different channel count.
 """
 from __future__ import annotations
 
@@ -17,7 +19,18 @@ import math
 import numpy as np
 import tensorflow as tf
 
-PAPER_OUTPUT_SIZE = (256, 320)
+from ssl_pose import config
+
+PAPER_OUTPUT_SIZE = config.ENDOVIS_SPEC.input_size  # EndoVis's, for which 700 / 1000 are stated
+
+
+def paper_output_size(spec: config.DatasetSpec, crops: bool = False) -> tuple[int, int]:
+    """(height, width) of the outputs for which the paper states ``spec``'s post-processing
+    sizes and TV thresholds: the dataset's paper input (``spec.input_size``: EndoVis 256 x 320,
+    RMIT 288 x 384), or Table 2's bounding-box crops (128 x 128) with ``crops``."""
+    from ssl_pose.training.settings import CROP_INPUT_SIZE  # here: ssl_pose.training imports us
+
+    return tuple(CROP_INPUT_SIZE) if crops else tuple(spec.input_size)
 
 
 def _rank_error(shape) -> ValueError:
@@ -54,16 +67,18 @@ def total_variation_np(maps) -> np.ndarray | np.float64:
     return vertical + horizontal
 
 
-def scale_tv_threshold(threshold: float, from_size=PAPER_OUTPUT_SIZE, to_size=None) -> float:
+def scale_tv_threshold(threshold: float, from_size=None, to_size=None) -> float:
     """Moves a TV threshold set for ``from_size`` outputs to ``to_size`` outputs.
 
-    Sizes are (height, width) in output pixels. The factor is the side-length ratio
-    ``to / from`` (TV of a fixed-shape peak is linear in the image scale); for sizes of
-    different aspect ratios it is ``sqrt(to_area / from_area)``, the geometric mean of the two
-    side ratios (which equals the side ratio for proportional sizes). ``to_size`` is required.
+    Sizes are (height, width) in output pixels; ``from_size`` is the size the threshold is
+    stated for (``paper_output_size`` for the paper's), ``to_size`` the outputs' own. The factor
+    is the side-length ratio ``to / from`` (TV of a fixed-shape peak is linear in the image
+    scale); for sizes of different aspect ratios it is ``sqrt(to_area / from_area)``, the
+    geometric mean of the two side ratios (which equals the side ratio for proportional sizes).
     """
-    if to_size is None:
-        raise ValueError("scale_tv_threshold needs to_size=(height, width) of the outputs")
+    for name, size in (("from_size", from_size), ("to_size", to_size)):
+        if size is None:
+            raise ValueError(f"scale_tv_threshold needs {name}=(height, width) of the outputs")
     for name, size in (("from_size", from_size), ("to_size", to_size)):
         if len(size) != 2 or any(not isinstance(v, (int, np.integer)) or v < 2 for v in size):
             raise ValueError(f"{name} must be (height, width) with integers >= 2, got {size!r}")

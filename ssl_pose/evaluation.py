@@ -26,10 +26,10 @@ class EvalSettings:
 
     Attributes:
       rule: metric rule, one of ``ssl_pose.metrics.RULES``.
-      postprocess: post-processing settings; its TV band is for 256 x 320 outputs and is
-        rescaled to the evaluated resolution with ``confidence.scale_tv_threshold``.
+      postprocess: post-processing settings, stated for the dataset's own paper input; moved
+        to the evaluated resolution by ``scaled_postprocess`` (its TV band always).
       scale_postprocess_sizes: also scale the blur kernels and NMS window (pixels of the maps)
-        by the side ratio to 256 x 320, for networks run at reduced resolution (kept odd).
+        there, for networks run at another resolution than the paper's.
       tv_boost: gate the high-boost of the connection maps by the output's TV (the paper's
         modified post-processing of Table 6); False parses without it (Table 5).
     """
@@ -54,36 +54,56 @@ class FrameResult:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class EvaluationResult:
-    """Metrics of a split: ``groups[name]`` is ``metrics.summarize`` of that sequence group."""
+    """Metrics of a split: ``groups[name]`` is ``metrics.summarize`` of that sequence group;
+    ``postprocess`` the settings the frames were parsed with (after ``scaled_postprocess``);
+    ``shared_joints`` the sum of ``shared_joints`` over the frames."""
 
     rule: str
     groups: dict
     map_mse: float
     frames: list
     skipped: int
+    postprocess: PostprocessSettings
+    shared_joints: int
 
 
 def scaled_postprocess(settings: PostprocessSettings, spec: config.DatasetSpec, input_size,
-                       scale_sizes: bool) -> PostprocessSettings:
-    """``settings`` moved from the paper's 256 x 320 outputs to ``input_size`` outputs.
+                       scale_sizes: bool, crops: bool = False) -> PostprocessSettings:
+    """``settings`` moved from the outputs they are stated for to ``input_size`` outputs.
 
-    The TV band always follows ``confidence.scale_tv_threshold``; with ``scale_sizes`` the
-    kernel sizes and NMS window (pixels of the maps) shrink by the same side ratio.
+    The paper states the kernel sizes, the NMS window and the TV band for each dataset's own
+    paper input (``confidence.paper_output_size``: EndoVis 256 x 320, RMIT 288 x 384, Table 2's
+    128 x 128 crops with ``crops``), so at that size ``settings`` are returned unchanged. At
+    another size the TV band follows ``confidence.scale_tv_threshold`` from that size, and with
+    ``scale_sizes`` every blur kernel and the NMS window are multiplied by the same factor,
+    ``sqrt(input area / paper area)``, then rounded to the nearest integer (halves up): a kernel
+    size that is even becomes the next odd one, the window is at least 2.
     """
-    if tuple(input_size) == confidence.PAPER_OUTPUT_SIZE:
+    reference = confidence.paper_output_size(spec, crops)
+    size = tuple(int(v) for v in input_size)
+    if size == reference:
         return settings
-    low, high = settings.tv_boost_band
-    band = tuple(confidence.scale_tv_threshold(t, to_size=tuple(input_size)) for t in (low, high))
+    band = tuple(confidence.scale_tv_threshold(t, from_size=reference, to_size=size)
+                 for t in settings.tv_boost_band)
     changes = {"tv_boost_band": band}
     if scale_sizes:
-        ratio = math.sqrt(input_size[0] * input_size[1] / (256 * 320))
-        odd = lambda k: max(1, int(round(k * ratio)) // 2 * 2 + 1)  # noqa: E731
-        changes.update(multi_blur_ksize=odd(settings.multi_blur_ksize),
+        ratio = math.sqrt(size[0] * size[1] / (reference[0] * reference[1]))
+        odd = lambda k: math.floor(k * ratio + 0.5) // 2 * 2 + 1  # noqa: E731
+        changes.update(single_blur_ksize=odd(settings.single_blur_ksize),
+                       multi_blur_ksize=odd(settings.multi_blur_ksize),
                        boost_blur_ksize=odd(settings.boost_blur_ksize),
-                       nms_window=max(2, int(round(settings.nms_window * ratio))))
-        if spec.max_instruments == 1:
-            changes["single_blur_ksize"] = odd(settings.single_blur_ksize)
+                       nms_window=max(2, math.floor(settings.nms_window * ratio + 0.5)))
     return dataclasses.replace(settings, **changes)
+
+
+def shared_joints(instruments: np.ndarray) -> int:
+    """Joints that two or more of a frame's ``(n, J, 2)`` instruments hold at one position:
+    per joint type, the found positions minus the distinct ones (0 when no joint is shared)."""
+    count = 0
+    for j in range(instruments.shape[1] if instruments.ndim == 3 else 0):
+        found = instruments[:, j][~np.isnan(instruments[:, j]).any(axis=1)]
+        count += len(found) - len(np.unique(found, axis=0))
+    return count
 
 
 def frame_error(prediction: np.ndarray, ground_truth: np.ndarray) -> tuple[float, int]:
@@ -127,13 +147,14 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
         as misses since no batch covers them).
       on_batch: called with the batch size after each batch (progress).
       windows: ``(len(records), 4)`` crop windows (x0, y0, x1, y1) in frame pixels when the
-        maps are of bounding-box crops (``pipeline.CropSettings``): predictions are mapped
-        through the crop's own scale and offset back to original-frame pixels.
+        maps are of bounding-box crops (``pipeline.CropSettings``, Table 2): predictions are
+        mapped through the crop's own scale and offset back to original-frame pixels, and the
+        post-processing is scaled from the crops' paper size.
     """
     if settings.rule not in metrics.RULES:
         raise ValueError(f"unknown metric rule {settings.rule!r}; expected one of {metrics.RULES}")
     post = scaled_postprocess(settings.postprocess, spec, input_size,
-                              settings.scale_postprocess_sizes)
+                              settings.scale_postprocess_sizes, crops=windows is not None)
     by_index: dict[int, FrameResult] = {}
     fallbacks: dict[int, list] = {}
     sq_sum, mse_frames = 0.0, 0
@@ -176,7 +197,8 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
               if any(s in metrics.sequence_groups(spec)[name] for s in seqs)}
     skipped += len(records) - len(covered)
     mse = sq_sum / mse_frames if mse_frames else float("nan")
-    return EvaluationResult(settings.rule, groups, mse, frames, skipped)
+    shared = sum(shared_joints(f.instruments) for f in frames)
+    return EvaluationResult(settings.rule, groups, mse, frames, skipped, post, shared)
 
 
 def tv_report(frames: list[FrameResult], bins: int = 4) -> list[dict]:

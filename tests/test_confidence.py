@@ -5,7 +5,10 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from ssl_pose.confidence import scale_tv_threshold, total_variation, total_variation_np
+from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC
+from ssl_pose.confidence import (
+    paper_output_size, scale_tv_threshold, total_variation, total_variation_np)
+from ssl_pose.training.pseudo_label import ConfidenceRule
 
 # One 3x3 image, two channels. Channel 0: vertical |3|+|4|+|5| + |-2|+|-4|+|-6| = 24,
 # horizontal (1+1) + (2+2) + (0+0) = 6, so 30; channel 1 is constant (0).
@@ -67,18 +70,40 @@ def test_blob_tv_is_linear_in_scale_and_threshold_scaling_follows():
     assert small * factor == pytest.approx(large, rel=0.01)
 
 
-def test_threshold_scaling_from_paper_size():
-    assert scale_tv_threshold(1000, to_size=(128, 160)) == 500.0
-    assert scale_tv_threshold(1000, to_size=(256, 320)) == 1000.0
+def test_paper_output_sizes_are_each_datasets_own():
+    assert paper_output_size(ENDOVIS_SPEC) == (256, 320)
+    assert paper_output_size(RMIT_SPEC) == (288, 384)
+    assert paper_output_size(RMIT_SPEC, crops=True) == (128, 128)
+
+
+def test_threshold_scaling_from_each_datasets_paper_size():
+    endovis, rmit = paper_output_size(ENDOVIS_SPEC), paper_output_size(RMIT_SPEC)
+    assert scale_tv_threshold(1000, from_size=endovis, to_size=(128, 160)) == 500.0
+    assert scale_tv_threshold(1000, from_size=endovis, to_size=(256, 320)) == 1000.0
+    # RMIT's 400 is stated for 288 x 384: unchanged there, halved at 144 x 192.
+    assert scale_tv_threshold(400, from_size=rmit, to_size=(288, 384)) == 400.0
+    assert scale_tv_threshold(400, from_size=rmit, to_size=(144, 192)) == 200.0
     # Non-proportional: sqrt of the area ratio, here sqrt(2) and 1.
-    assert scale_tv_threshold(700, to_size=(512, 320)) == pytest.approx(700 * math.sqrt(2))
-    assert scale_tv_threshold(400, to_size=(128, 640)) == pytest.approx(400.0)
+    assert scale_tv_threshold(700, endovis, (512, 320)) == pytest.approx(700 * math.sqrt(2))
+    assert scale_tv_threshold(400, endovis, (128, 640)) == pytest.approx(400.0)
+
+
+def test_pseudo_label_thresholds_of_each_dataset_at_its_paper_size():
+    # The paper: confident when TV > 1000 (multi-instrument EndoVis frames) or > 400 (single).
+    for spec in (ENDOVIS_SPEC, RMIT_SPEC):
+        size = paper_output_size(spec)
+        rule = ConfidenceRule(reference_size=size).scaled(size)
+        assert (rule.multi_threshold, rule.single_threshold) == (1000.0, 400.0)
+    rmit = ConfidenceRule(reference_size=paper_output_size(RMIT_SPEC)).scaled((96, 128))
+    assert rmit.single_threshold == pytest.approx(400 / 3)
 
 
 def test_threshold_scaling_bad_sizes():
-    with pytest.raises(ValueError, match="to_size"):
-        scale_tv_threshold(1000)
+    with pytest.raises(ValueError, match="needs from_size"):
+        scale_tv_threshold(1000, to_size=(256, 320))
+    with pytest.raises(ValueError, match="needs to_size"):
+        scale_tv_threshold(1000, from_size=(256, 320))
     with pytest.raises(ValueError, match=r"to_size must be \(height, width\).*\(256,\)"):
-        scale_tv_threshold(1000, to_size=(256,))
+        scale_tv_threshold(1000, from_size=(256, 320), to_size=(256,))
     with pytest.raises(ValueError, match="from_size"):
         scale_tv_threshold(1000, from_size=(0, 320), to_size=(256, 320))

@@ -7,6 +7,7 @@ import pytest
 from scipy import ndimage
 
 from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC
+from ssl_pose.evaluation import scaled_postprocess, shared_joints
 from ssl_pose.postprocess import PostprocessSettings, parse_multi, parse_single, postprocess
 from ssl_pose.postprocess import multi
 from ssl_pose.postprocess.common import flushed_copy
@@ -30,19 +31,51 @@ def _gaussian(shape, row, col, sigma=4.0):
     return np.exp(-((rr - row) ** 2 + (cc - col) ** 2) / sigma ** 2).astype(np.float32)
 
 
-def test_defaults_are_the_papers():
-    s = PostprocessSettings()
-    assert (s.single_blur_ksize, s.multi_blur_ksize, s.boost_blur_ksize, s.nms_window) == (5, 21, 21, 20)
-    assert s.nms_base_thresholds == (0.2, 0.1, 0.1, 0.1, 0.1)
-    assert (s.nms_mean_factor, s.nms_max_threshold) == (4.0, 0.3)
-    assert s.tv_boost_band == (700.0, 1000.0) and s.max_candidates == 5
-    # sigma 0 lets OpenCV derive 3.5 for a 21 kernel, as REFERENCE.md section 5 states.
-    np.testing.assert_allclose(cv2.getGaussianKernel(21, s.blur_sigma), cv2.getGaussianKernel(21, 3.5))
+def _sizes(settings):
+    return (settings.single_blur_ksize, settings.multi_blur_ksize, settings.boost_blur_ksize,
+            settings.nms_window, settings.tv_boost_band)
+
+
+# The paper's post-processing at each dataset's own paper input (section "Post-processing"):
+# EndoVis 256 x 320: 21 x 21 blurs, 20 x 20 NMS window, uncertain TV band 700-1000; RMIT
+# 288 x 384 and Table 2's 128 x 128 crops: the 5 x 5 blur. No pick window exists (candidates
+# are taken by confidence). The fields a dataset does not use keep the defaults.
+@pytest.mark.parametrize("spec, size, crops", [
+    (ENDOVIS_SPEC, (256, 320), False), (RMIT_SPEC, (288, 384), False),
+    (RMIT_SPEC, (128, 128), True)])
+def test_each_dataset_at_its_paper_size_gets_the_papers_post_processing(spec, size, crops):
+    resolved = scaled_postprocess(PostprocessSettings(), spec, size, True, crops)
+    assert _sizes(resolved) == (5, 21, 21, 20, (700.0, 1000.0))
+    # sigma 0 lets OpenCV derive 3.5 for a 21 kernel (1.1 for 5), as the paper's code.
+    np.testing.assert_allclose(cv2.getGaussianKernel(21, resolved.blur_sigma),
+                               cv2.getGaussianKernel(21, 3.5))
+
+
+# At another size, every length is multiplied by sqrt(area / paper area), rounded half up,
+# an even kernel size then made odd; the TV band is multiplied by the same factor.
+@pytest.mark.parametrize("spec, size, crops, expected", [
+    # EndoVis 128 x 160: factor 1/2. 5 -> 2.5 -> 3; 21 -> 10.5 -> 11; 20 -> 10; 350, 500.
+    (ENDOVIS_SPEC, (128, 160), False, (3, 11, 11, 10, (350.0, 500.0))),
+    # RMIT 96 x 128: factor 1/3. 5 -> 1.67 -> 2 -> 3; 21 -> 7; 20 -> 6.67 -> 7.
+    (RMIT_SPEC, (96, 128), False, (3, 7, 7, 7, (700 / 3, 1000 / 3))),
+    # Crops 32 x 32: factor 1/4. 5 -> 1.25 -> 1; 21 -> 5.25 -> 5; 20 -> 5; 175, 250.
+    (RMIT_SPEC, (32, 32), True, (1, 5, 5, 5, (175.0, 250.0))),
+    # RMIT 256 x 320 is not RMIT's paper size: factor f = sqrt(81920 / 110592) = 0.8607.
+    # 5 -> 4.30 -> 4 -> 5; 21 -> 18.07 -> 18 -> 19; 20 -> 17.2 -> 17.
+    (RMIT_SPEC, (256, 320), False,
+     (5, 19, 19, 17, (700 * (81920 / 110592) ** 0.5, 1000 * (81920 / 110592) ** 0.5)))])
+def test_other_sizes_scale_from_the_datasets_own_paper_size(spec, size, crops, expected):
+    resolved = scaled_postprocess(PostprocessSettings(), spec, size, True, crops)
+    assert _sizes(resolved)[:4] == expected[:4]
+    np.testing.assert_allclose(resolved.tv_boost_band, expected[4], rtol=1e-5)
+    kept = scaled_postprocess(PostprocessSettings(), spec, size, False, crops)
+    assert _sizes(kept)[:4] == (5, 21, 21, 20) and kept.tv_boost_band == resolved.tv_boost_band
 
 
 @pytest.mark.parametrize("field, value, message", [
     ("multi_blur_ksize", 20, "odd"), ("nms_window", 0, ">= 1"), ("min_limb_samples", 1, ">= 2"), ("blur_border", "wrap", "constant"),
-    ("tv_boost_band", (1000.0, 700.0), "low <= high"), ("max_instruments", 0, ">= 1")])
+    ("tv_boost_band", (1000.0, 700.0), "low <= high"), ("max_instruments", 0, ">= 1"),
+    ("parse", "greedy", r"parse='greedy': expected one of \('paper', 'extended'\)")])
 def test_bad_settings_are_refused(field, value, message):
     with pytest.raises(ValueError, match=message):
         PostprocessSettings(**{field: value})
@@ -163,7 +196,12 @@ def test_all_limb_scores_equal_one_limb_at_a_time():
     for i, m in enumerate(together):
         alone = multi.limb_scores(ends_a[i], ends_b[i], limb_maps[..., i], SETTINGS)
         np.testing.assert_array_equal(m, alone)
-    assert together[2][1, 0] == pytest.approx(limb_maps[..., 2][tuple(ends_a[2][1])], abs=1.0)
+    # An independent line integral: scipy's bilinear interpolation at evenly spaced points.
+    a, b = ends_a[2][1].astype(float), ends_b[2][0].astype(float)
+    count = max(2, int(np.ceil(np.linalg.norm(b - a))) + 1)
+    points = np.linspace(a, b, count).T
+    expected = ndimage.map_coordinates(limb_maps[..., 2].astype(np.float64), points, order=1).mean()
+    assert together[2][1, 0] == pytest.approx(expected, rel=1e-6)
 
 
 def test_limb_scores_sample_along_the_segment_in_row_col_order():
@@ -232,40 +270,83 @@ def test_parse_multi_recovers_two_instruments():
     assert found[0].score >= found[1].score > 0
 
 
-def test_parse_multi_shares_the_merged_claspers_of_touching_instruments():
-    a = np.array([[150, 100], [150, 110], [120, 105], [80, 105], [15, 105]], float)
-    b = np.array([[152, 101], [152, 111], [185, 106], [230, 106], [300, 106]], float)
-    found = parse_multi(_render([a, b]), None, ENDOVIS_SPEC)
+EXTENDED = PostprocessSettings(parse="extended")
+# Two instruments whose claspers touch: their clasper peaks merge into one per clasper joint.
+TOUCHING_A = np.array([[150, 100], [150, 110], [120, 105], [80, 105], [15, 105]], float)
+TOUCHING_B = np.array([[152, 101], [152, 111], [185, 106], [230, 106], [300, 106]], float)
+
+
+def test_the_papers_parse_gives_a_merged_joint_to_one_instrument_only():
+    found = parse_multi(_render([TOUCHING_A, TOUCHING_B]), None, ENDOVIS_SPEC)
+    assert len(found) == 2
+    got = sorted((_to_map_px(i.keypoints) for i in found), key=lambda k: k[4, 0])
+    for kp, truth in zip(got, (TOUCHING_A, TOUCHING_B)):  # head, shaft, end of each
+        np.testing.assert_allclose(kp[2:], truth[2:], atol=1e-6)
+    claspers = np.stack([kp[:2] for kp in got])  # (2 instruments, 2 claspers, 2)
+    assert np.isfinite(claspers).all(axis=-1).sum(axis=0).tolist() == [1, 1]
+    assert shared_joints(np.stack([i.keypoints for i in found])) == 0
+
+
+def test_the_extended_parse_shares_the_merged_claspers_of_touching_instruments():
+    found = parse_multi(_render([TOUCHING_A, TOUCHING_B]), None, ENDOVIS_SPEC, EXTENDED)
     assert len(found) == 2
     for instrument in found:  # both keep both claspers, at the one merged peak
         kp = _to_map_px(instrument.keypoints)
         assert np.isfinite(kp).all()
         np.testing.assert_allclose(kp[:2], [[151, 100], [151, 110]], atol=1.5)
+    assert shared_joints(np.stack([i.keypoints for i in found])) == 2
 
 
 def test_parse_multi_keeps_an_instrument_without_claspers_or_end():
     partial = RIGHT.copy()
     partial[[0, 1, 4]] = np.nan
-    found = parse_multi(_render([partial]), None, ENDOVIS_SPEC)
-    assert len(found) == 1
-    kp = _to_map_px(found[0].keypoints)
-    assert np.isnan(kp[[0, 1, 4]]).all()
-    np.testing.assert_allclose(kp[2:4], RIGHT[2:4], atol=1e-6)
+    for settings in (SETTINGS, EXTENDED):
+        found = parse_multi(_render([partial]), None, ENDOVIS_SPEC, settings)
+        assert len(found) == 1
+        kp = _to_map_px(found[0].keypoints)
+        assert np.isnan(kp[[0, 1, 4]]).all()
+        np.testing.assert_allclose(kp[2:4], RIGHT[2:4], atol=1e-6)
 
 
-def test_parse_multi_caps_the_instrument_count():
+def test_parse_multi_keeps_the_two_most_confident_instruments():
     third = LEFT + [0, 120]
-    maps = _render([LEFT, RIGHT, third])
-    assert len(parse_multi(maps, None, ENDOVIS_SPEC)) == 2
+    maps = _render([LEFT, RIGHT]) + 0.6 * _render([third])  # the third is weaker
+    found = parse_multi(maps, None, ENDOVIS_SPEC)
+    got = sorted((_to_map_px(i.keypoints) for i in found), key=lambda k: k[0, 0])
+    assert len(got) == 2
+    np.testing.assert_allclose(got[0], LEFT, atol=1e-6)
+    np.testing.assert_allclose(got[1], RIGHT, atol=1e-6)
     assert len(parse_multi(maps, None, ENDOVIS_SPEC, PostprocessSettings(max_instruments=3))) == 3
 
 
-def test_a_lone_joint_forms_a_one_joint_instrument():
+def _lone_end():
     lone = np.full((5, 2), np.nan)
     lone[4] = [300, 40]
-    (found,) = parse_multi(_render([lone]), None, ENDOVIS_SPEC)
+    return lone
+
+
+def test_a_lone_joint_is_no_instrument_in_the_papers_parse():
+    assert parse_multi(_render([_lone_end()]), None, ENDOVIS_SPEC) == []
+    (found,) = parse_multi(_render([_lone_end()]), None, ENDOVIS_SPEC, EXTENDED)
     assert np.isnan(found.keypoints[:4]).all()
     np.testing.assert_allclose(_to_map_px(found.keypoints[4]), [300, 40], atol=1e-6)
+
+
+def test_a_weak_spurious_blob_beside_an_instrument_counts_in_the_extended_parse_only():
+    maps = _render([LEFT]) + 0.5 * _render([_lone_end()])
+    (found,) = parse_multi(maps, None, ENDOVIS_SPEC)
+    np.testing.assert_allclose(_to_map_px(found.keypoints), LEFT, atol=1e-6)
+    assert len(parse_multi(maps, None, ENDOVIS_SPEC, EXTENDED)) == 2
+
+
+def test_shared_joints_counts_positions_held_twice_per_joint_type():
+    nan = np.nan
+    instruments = np.array([
+        [[1, 2], [3, 4], [nan, nan]],
+        [[1, 2], [3, 5], [nan, nan]],   # joint 0 shared with the first
+        [[1, 2], [3, 4], [nan, nan]]])  # joint 0 held a third time, joint 1 a second time
+    assert shared_joints(instruments) == 3
+    assert shared_joints(instruments[:1]) == 0 and shared_joints(np.zeros((0, 3, 2))) == 0
 
 
 @pytest.mark.parametrize("border, column", [("constant", 4), ("reflect101", 0)])
@@ -306,7 +387,9 @@ def test_parse_instruments_ranks_by_score():
     spec = dataclasses.replace(ENDOVIS_SPEC, joint_names=("A", "B"), limbs=((0, 1),))
     scores = [np.array([[0.05, 0.8]])]
     pairs = [multi.assign_limbs(scores[0], SETTINGS)]
+    # A0-B1 scores 0.9 + 0.4 + 0.8 = 2.1; the lone B0 (0.5) is an instrument in the
+    # extended parse only, ranked after it.
     ranked = multi.parse_instruments(cands, scores, pairs, spec, SETTINGS)
-    # A0-B1 (0.9 + 0.4 + 0.8 = 2.1) first, then the lone B0 (0.5).
-    assert [r[0].tolist() for r in ranked] == [[0, 1], [-1, 0]]
-    assert [round(r[1], 6) for r in ranked] == [2.1, 0.5]
+    assert [(r[0].tolist(), round(r[1], 6)) for r in ranked] == [([0, 1], 2.1)]
+    ranked = multi.parse_instruments(cands, scores, pairs, spec, EXTENDED)
+    assert [(r[0].tolist(), round(r[1], 6)) for r in ranked] == [([0, 1], 2.1), ([-1, 0], 0.5)]

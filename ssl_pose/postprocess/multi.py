@@ -283,31 +283,30 @@ def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
                       settings: PostprocessSettings) -> list[tuple[np.ndarray, float]]:
     """Chain the kept limb pairs into instruments through their shared candidates.
 
+    ``settings.parse == "paper"`` (default) is the paper's step 6 (section "Post-processing"):
+
     1. Every candidate is a node and every kept pair an edge; an instrument is a connected
-       component. Because the skeleton is a tree and each limb's assignment is one-to-one, a
-       component holds at most one candidate per joint (a second one would need a candidate
-       with two partners in one limb). For EndoVis this is the paper's chaining: (Shaft, End)
-       with (Head, Shaft) through the shaft, then the claspers through the head.
-    2. Extension through touching joints: when two instruments touch (closed claspers of
-       crossing instruments, shafts crossing), their two peaks merge into one, which the
-       one-to-one assignment gives to one instrument only, cutting the other in pieces. So an
-       instrument of at least two candidates that has joint a of a limb but lacks its joint b
-       takes the best-scoring candidate of b (line integral from its own a, ``>=
-       min_limb_score``), except one that already forms a kept pair with that a (it belongs to
-       the instrument that a came from). A lone candidate taken this way joins the instrument;
-       a candidate of another instrument is shared by both. This repeats until nothing
-       changes, so a shared shaft can still reach its own end. Lone candidates never start an
-       extension (a spurious peak cannot grow a phantom instrument).
-    3. Instruments are ranked by score = sum of their own candidates' confidences + sum of the
-       limb scores of their pairs (shared candidates add their limb score only), and the best
-       ``settings.max_instruments or spec.max_instruments`` are kept. A joint detected but in
-       no kept pair and taken by no extension forms a one-joint instrument (ranked low).
+       component holding at least one pair. Because the skeleton is a tree and each limb's
+       assignment is one-to-one, a component holds at most one candidate per joint, and each
+       candidate belongs to at most one instrument. For EndoVis this is the paper's chaining:
+       (Shaft, End) with (Head, Shaft) through the shaft, then the claspers through the head.
+       A candidate in no kept pair forms no instrument.
+    2. Instruments are ranked by score = sum of their candidates' confidences + sum of the
+       limb scores of their pairs, and the best ``settings.max_instruments or
+       spec.max_instruments`` are kept (two for EndoVis: the paper does not say which two; the
+       most confident are taken).
+
+    ``settings.parse == "extended"`` goes beyond the paper in two ways (``_extend``): an
+    instrument of at least two candidates that lacks joint b of a limb whose joint a it has
+    takes the best-scoring candidate of b, which another instrument may already hold (two
+    touching instruments then share it; on perfect maps of the real EndoVis test labels the
+    paper's parse loses about 70 claspers of touching instruments); and a lone candidate
+    forms a one-joint instrument (ranked low).
 
     Departures from the original: it only formed an instrument from a (Shaft, End) pair chained
     to a (Head, Shaft) pair, so an instrument whose end or shaft was missed vanished with all its
-    other joints; it never shared a joint between two instruments (on perfect maps of the real
-    test labels that loses about 70 claspers); it fell back to unparsed limb endpoints when it
-    found 0 or more than 2 instruments.
+    other joints (here any chain of limbs counts); it fell back to unparsed limb endpoints when
+    it found 0 or more than 2 instruments (here: what the parse found, at most two).
 
     Args:
       candidates: one Candidates per joint.
@@ -317,6 +316,38 @@ def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
     Returns:
       best first, (joint -> candidate index, int64 ``(J,)``, -1 for missing; score) tuples.
     """
+    parts = _components(candidates, limb_pairs, spec)
+    if settings.parse == "extended":
+        _extend(parts, scores, limb_pairs, spec, settings)
+        kept = [r for r in parts.index if r not in parts.absorbed]
+    else:
+        kept = [r for r in parts.index if parts.size[r] >= 2]
+    limit = settings.max_instruments or spec.max_instruments
+    ranked = sorted(kept, key=lambda r: -parts.total[r])[:limit]
+    return [(parts.index[r], parts.total[r]) for r in ranked]
+
+
+@dataclasses.dataclass
+class _Components:
+    """Connected components of the candidate graph (``parse_instruments``), keyed by root node.
+
+    Nodes are candidates numbered joint by joint (``offsets[j] + i`` is candidate i of joint
+    j). ``index[r]``: int64 ``(J,)`` candidate per joint, -1 missing; ``total[r]``: score;
+    ``size[r]``: number of own candidates; ``roots``: root of every node; ``node_score``:
+    confidence of every node; ``absorbed``: roots of lone candidates an extension took.
+    """
+
+    offsets: np.ndarray
+    roots: np.ndarray
+    node_score: np.ndarray
+    index: dict
+    total: dict
+    size: dict
+    absorbed: set
+
+
+def _components(candidates: list[Candidates], limb_pairs: list[LimbPairs], spec) -> _Components:
+    """The components of the graph of candidates joined by the kept limb pairs (union-find)."""
     sizes = [len(c.confidence) for c in candidates]
     offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
     parent = np.arange(offsets[-1])
@@ -333,19 +364,35 @@ def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
     roots = np.array([root(i) for i in range(offsets[-1])], dtype=np.int64)
     joint_of = np.repeat(np.arange(len(candidates)), sizes)
     node_score = np.concatenate([c.confidence for c in candidates]).astype(np.float64)
-    index, total, size = {}, {}, {}
+    parts = _Components(offsets, roots, node_score, {}, {}, {}, set())
     for r in np.unique(roots):
         members = np.nonzero(roots == r)[0]
-        index[r] = np.full(len(candidates), -1, dtype=np.int64)
-        index[r][joint_of[members]] = members - offsets[joint_of[members]]
-        total[r] = float(node_score[members].sum())
-        size[r] = len(members)
+        parts.index[r] = np.full(len(candidates), -1, dtype=np.int64)
+        parts.index[r][joint_of[members]] = members - offsets[joint_of[members]]
+        parts.total[r] = float(node_score[members].sum())
+        parts.size[r] = len(members)
     for (ja, _), pairs in zip(spec.limbs, limb_pairs):
         for ia, s in zip(pairs.index_a, pairs.score):
-            total[roots[offsets[ja] + ia]] += float(s)
+            parts.total[roots[offsets[ja] + ia]] += float(s)
+    return parts
 
-    absorbed = set()
-    grown = [r for r in index if size[r] >= 2]
+
+def _extend(parts: _Components, scores: list[np.ndarray], limb_pairs: list[LimbPairs], spec,
+            settings: PostprocessSettings) -> None:
+    """The "extended" parse's extension through touching joints, in place.
+
+    When two instruments touch (closed claspers of crossing instruments, shafts crossing),
+    their two peaks merge into one, which the one-to-one assignment gives to one instrument
+    only, cutting the other in pieces. So an instrument of at least two candidates that has
+    joint a of a limb but lacks its joint b takes the best-scoring candidate of b (line
+    integral from its own a, ``>= min_limb_score``), except one that already forms a kept pair
+    with that a (it belongs to the instrument that a came from). A lone candidate taken this
+    way joins the instrument (``parts.absorbed``) and adds its confidence; a candidate of
+    another instrument is shared by both (it adds its limb score only). This repeats until
+    nothing changes, so a shared shaft can still reach its own end. Lone candidates never
+    start an extension (a spurious peak cannot grow a phantom instrument).
+    """
+    grown = [r for r in parts.index if parts.size[r] >= 2]
     changed = True
     while changed:
         changed = False
@@ -356,24 +403,22 @@ def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
                 if m.shape[1] == 0:
                     continue
                 for r in grown:
-                    x = index[r][j_self]
-                    if x < 0 or index[r][j_other] >= 0:
+                    x = parts.index[r][j_self]
+                    if x < 0 or parts.index[r][j_other] >= 0:
                         continue
                     row = m[x].copy()
                     row[kept_other[kept_self == x]] = -np.inf
                     y = int(np.argmax(row))
                     if row[y] < settings.min_limb_score:
                         continue
-                    index[r][j_other] = y
-                    total[r] += float(row[y])
-                    owner = roots[offsets[j_other] + y]
-                    if size[owner] == 1 and owner not in absorbed:
-                        absorbed.add(owner)
-                        total[r] += float(node_score[offsets[j_other] + y])
+                    parts.index[r][j_other] = y
+                    parts.total[r] += float(row[y])
+                    node = parts.offsets[j_other] + y
+                    owner = parts.roots[node]
+                    if parts.size[owner] == 1 and owner not in parts.absorbed:
+                        parts.absorbed.add(owner)
+                        parts.total[r] += float(parts.node_score[node])
                     changed = True
-    limit = settings.max_instruments or spec.max_instruments
-    ranked = sorted((r for r in index if r not in absorbed), key=lambda r: -total[r])[:limit]
-    return [(index[r], total[r]) for r in ranked]
 
 
 def parse_multi_detailed(maps, tv: float | None, spec,
@@ -419,8 +464,8 @@ def parse_multi(maps, tv: float | None, spec, settings: PostprocessSettings = Po
     Returns:
       at most ``settings.max_instruments or spec.max_instruments`` Instruments, best first:
       keypoints float64 ``(num_joints, 2)`` (x, y) original-frame pixels, NaN for joints not
-      found; score as ``parse_instruments``. An empty list when no joint peak passes its
-      threshold.
+      found; score as ``parse_instruments``. An empty list when no instrument is found (with
+      the paper's parse: no limb pair is kept).
 
     Raises:
       ValueError: maps not ``(H, W, spec.num_maps)`` or not finite.

@@ -6,13 +6,17 @@ import dataclasses
 import cv2
 
 BLUR_BORDERS = {"constant": cv2.BORDER_CONSTANT, "reflect101": cv2.BORDER_REFLECT_101}
+PARSES = ("paper", "extended")  # how the multi-instrument parse forms instruments
 
 
 @dataclasses.dataclass(frozen=True)
 class PostprocessSettings:
     """Every threshold and size of the post-processing, with the paper's values as defaults.
 
-    All sizes are in pixels of the maps being parsed (network-input resolution).
+    All sizes are in pixels of the maps being parsed, and the defaults (sizes and TV band) are
+    the paper's for each dataset's own paper input (EndoVis 256 x 320, RMIT 288 x 384, Table 2's
+    128 x 128 crops); ``ssl_pose.evaluation.scaled_postprocess`` moves them to another input
+    size. The settings take every value as given.
 
     Attributes:
       single_blur_ksize: Gaussian kernel size of the single-instrument (RMIT) parse (5x5).
@@ -33,10 +37,8 @@ class PostprocessSettings:
         channel ``c`` is ``min(max(nms_mean_factor * mean(map_c), nms_base_thresholds[c]),
         nms_max_threshold)``, computed on the blurred map; one base value per joint channel.
       tv_boost_band: open interval ``(low, high)`` of total variation in which the connection
-        maps are high-boosted (the paper's uncertain band 700 < TV < 1000). The values are for
-        256 x 320 x 9 outputs: TV of a fixed-shape peak grows linearly with the image scale, so
-        callers parsing maps of another resolution must rescale the band themselves (e.g.
-        ``ssl_pose.confidence.scale_tv_threshold``); the settings take it as given.
+        maps are high-boosted (the paper's uncertain band 700 < TV < 1000, for EndoVis's
+        256 x 320 x 9 outputs; TV of a fixed-shape peak grows linearly with the image scale).
       max_candidates: at most this many peaks per joint channel, the most confident first (k=5).
       min_limb_samples: least number of samples of a line integral (>= 2: both endpoints); a
         segment of length ``L`` pixels is sampled at ``max(min_limb_samples, ceil(L) + 1)``
@@ -47,6 +49,12 @@ class PostprocessSettings:
         limb of a clean map scores about 1.
       max_instruments: most instruments returned per frame; ``None`` takes
         ``DatasetSpec.max_instruments`` (2 for EndoVis).
+      parse: how the multi-instrument parse forms instruments from the kept limb pairs
+        (``ssl_pose.postprocess.multi.parse_instruments``), one of PARSES: "paper" (default,
+        the paper, section "Post-processing", step 6: limbs chained through shared joints,
+        each candidate in at most one instrument, instruments of at least one limb) or
+        "extended" (also extends instruments through touching joints, which two instruments
+        may then share, and keeps a lone joint as a one-joint instrument).
     """
 
     single_blur_ksize: int = 5
@@ -63,12 +71,15 @@ class PostprocessSettings:
     min_limb_samples: int = 2
     min_limb_score: float = 0.1
     max_instruments: int | None = None
+    parse: str = "paper"
 
     def __post_init__(self):
         for name in ("single_blur_ksize", "multi_blur_ksize", "boost_blur_ksize"):
             k = getattr(self, name)
             if k < 1 or k % 2 == 0:
                 raise ValueError(f"PostprocessSettings.{name}={k}: expected an odd size >= 1")
+        if self.parse not in PARSES:
+            raise ValueError(f"PostprocessSettings.parse={self.parse!r}: expected one of {PARSES}")
         if self.blur_border not in BLUR_BORDERS:
             raise ValueError(f"PostprocessSettings.blur_border={self.blur_border!r}: expected one "
                              f"of {tuple(BLUR_BORDERS)}")
