@@ -2,7 +2,7 @@
 
     python -m experiments.evaluate --dataset=endovis --checkpoint=MODEL_DIR \
         [--data_root=DIR] [--metric_rule=paper|strict|original] [--output_dir=DIR] \
-        [--predictions=FILE] [--overlays=DIR]
+        [--predictions=FILE] [--overlays=DIR] [--parse=paper|extended]
     python -m experiments.evaluate --dataset=endovis --original_checkpoint=PREFIX ...
     python -m experiments.evaluate --dataset=endovis --oracle --endovis_labels=DIR \
         [--oracle_noise=0.05]
@@ -13,6 +13,12 @@ tables shaped like the paper's (EndoVis: Table 5, precision / recall / F1 / RMSE
 unseen instruments; RMIT: Table 3, precision / recall / RMSE). Writes ``metrics.json``,
 ``metrics.csv`` and ``tv_report.csv`` (per-frame TV with the frame's error) into
 --output_dir, and prints the mean error per TV quartile (low TV = low confidence).
+
+The post-processing is the paper's, with its kernel sizes, NMS window and TV band moved from
+the dataset's paper input size to the evaluated one (``evaluation.scaled_postprocess``);
+``--parse=extended`` forms EndoVis instruments with the extended parse instead of the paper's
+(``PostprocessSettings.parse``). ``metrics.json`` records the settings that ran under
+``postprocess`` and the joints two parsed instruments share under ``shared_joints``.
 
 ``--oracle`` replaces the network by the ground-truth maps rendered from the labels (it needs
 only the labels) to check the post-processing and metrics end to end; ``--oracle_noise=S`` adds
@@ -38,6 +44,8 @@ def define_flags() -> None:
     """Defines the command's flags; run() calls it, so importing the module defines none."""
     if "oracle" in FLAGS:  # already defined in this process
         return
+    from ssl_pose.postprocess.settings import PARSES, PostprocessSettings
+
     flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to evaluate on.")
     flags.DEFINE_string("checkpoint", None, "Our checkpoint: a model dir or a checkpoint prefix.")
     flags.DEFINE_string("original_checkpoint", None, "A TF1 checkpoint of the original repository.")
@@ -55,6 +63,10 @@ def define_flags() -> None:
                       "3-point annotation, Tables 2 and 10); default: all of the dataset's.")
     flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is in the "
                       "uncertain band (the paper's Table 6 post-processing); false: Table 5's.")
+    flags.DEFINE_enum("parse", PostprocessSettings.parse, list(PARSES),
+                      "How EndoVis instruments are formed: "
+                      "'paper' (each candidate joint in at most one instrument) or 'extended' "
+                      "(touching instruments may share a joint; a lone joint is an instrument).")
     flags.DEFINE_integer("input_height", None, "Network input height; default: the model's run "
                          "settings, else the paper's size for the dataset.")
     flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
@@ -171,6 +183,19 @@ def format_table(result, spec) -> str:
     return "\n".join(lines)
 
 
+def postprocess_record(result, spec) -> dict:
+    """The post-processing settings ``result`` was parsed with, for metrics.json: every field
+    of ``PostprocessSettings`` (sizes in pixels of the evaluated maps) and ``paper_size``, the
+    (height, width) the paper states them for (they were scaled from it to the input size)."""
+    import dataclasses
+
+    from ssl_pose import confidence
+
+    record = dataclasses.asdict(result.postprocess)
+    record["paper_size"] = list(confidence.paper_output_size(spec, FLAGS.rmit_crops))
+    return record
+
+
 def _write_outputs(result, spec, source, described, output_dir, report):
     os.makedirs(output_dir, exist_ok=True)
     summary = {"dataset": spec.name, "split": FLAGS.split, "source": source.description,
@@ -178,7 +203,9 @@ def _write_outputs(result, spec, source, described, output_dir, report):
                "tv_boost": FLAGS.tv_boost, "joints": list(spec.joint_names),
                "rmit_crops": FLAGS.rmit_crops,
                "frames": len(result.frames), "skipped_frames": result.skipped,
-               "map_mse": result.map_mse, "groups": result.groups, "tv_report": report}
+               "map_mse": result.map_mse, "postprocess": postprocess_record(result, spec),
+               "shared_joints": result.shared_joints, "groups": result.groups,
+               "tv_report": report}
     with open(os.path.join(output_dir, "metrics.json"), "w") as f:
         json.dump(summary, f, indent=1, allow_nan=True)
     with open(os.path.join(output_dir, "metrics.csv"), "w", newline="") as f:
@@ -284,7 +311,10 @@ def main(argv):
         done[0] += n
         progress.update(done[0], {})
 
-    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost)
+    from ssl_pose.postprocess import PostprocessSettings
+
+    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost,
+                                       postprocess=PostprocessSettings(parse=FLAGS.parse))
     result = evaluation.evaluate(_batches(spec, table, input_size, predict, channels),
                                  list(table.records), spec, input_size, settings,
                                  skipped=len(table.skipped), on_batch=on_batch,
@@ -293,7 +323,8 @@ def main(argv):
     print(f"\n{spec.name} {FLAGS.split}, {described}, rule '{result.rule}', "
           f"{'SYNTHETIC data' if source.synthetic else 'real labels'}:")
     print(format_table(result, spec))
-    print(f"map MSE {result.map_mse:.6f}; frames skipped {result.skipped}")
+    print(f"map MSE {result.map_mse:.6f}; frames skipped {result.skipped}; parse "
+          f"'{FLAGS.parse}', joints shared by two instruments {result.shared_joints}")
     report = evaluation.tv_report(result.frames)
     print("mean error by TV quartile (low TV = low confidence):")
     for row in report:

@@ -1,7 +1,7 @@
 r"""Make pseudo labels: predict every unlabelled training frame and keep the confident ones.
 
     python -m experiments.pseudo_label --checkpoint=runs/endovis-supervised \
-        --output=runs/pseudo [--rule=paper|original] [--data_root=DIR]
+        --output=runs/pseudo [--rule=paper|original] [--parse=paper|extended] [--data_root=DIR]
     python -m experiments.train --method=pseudo_label --pseudo_label_dir=runs/pseudo ...
 
 Runs the model (a training run directory, or a checkpoint prefix inside one) over every
@@ -9,14 +9,17 @@ unlabelled frame of the training split, computes each prediction's total variati
 keeps the frame when the confidence rule passes (README.md, "Pseudo-labelling"):
 
 - ``paper`` (default): TV > 1000 for frames the post-processing parses as multi-instrument
-  (two or more instruments), TV > 400 otherwise (and for every RMIT frame);
+  (two or more instruments), TV > 400 otherwise (and for every RMIT frame); the parse is the
+  paper's by default (``--parse``), in which a lone joint peak is no instrument;
 - ``original``: the original code's ``TV > 1000 or 400 < TV < 700``.
 
-Thresholds are given for the paper's 256 x 320 outputs and moved to the run's input size with
-``ssl_pose.confidence.scale_tv_threshold`` (linear in the image scale). Kept predictions (all raw
-output maps, float16, at input resolution) and ``pseudo_labels.json`` are written to --output in
-the format of ``ssl_pose.data.pseudo_labels`` (data/README.md, "Pseudo-label folders"). Prints
-how many frames were kept and the TV distribution of all and of the kept frames.
+Thresholds are given for the dataset's paper outputs (EndoVis 256 x 320, RMIT 288 x 384) and
+moved to the run's input size with ``ssl_pose.confidence.scale_tv_threshold`` (linear in the
+image scale), as are the post-processing sizes (``ssl_pose.evaluation.scaled_postprocess``).
+Kept predictions (all raw output maps, float16, at input resolution) and ``pseudo_labels.json``
+are written to --output in the format of ``ssl_pose.data.pseudo_labels`` (data/README.md,
+"Pseudo-label folders"). Prints how many frames were kept and the TV distribution of all and of
+the kept frames.
 """
 from __future__ import annotations
 
@@ -31,6 +34,8 @@ def define_flags() -> None:
     """Defines the command's flags; run() calls it, so importing the module defines none."""
     if "single_threshold" in FLAGS:  # already defined in this process
         return
+    from ssl_pose.postprocess.settings import PARSES, PostprocessSettings
+
     flags.DEFINE_string("checkpoint", None, "Supervised model: run directory or checkpoint prefix.")
     flags.DEFINE_string("output", None, "Pseudo-label folder to write.")
     flags.DEFINE_bool("overwrite", False, "Replace an existing pseudo-label folder at --output.")
@@ -43,12 +48,17 @@ def define_flags() -> None:
     flags.DEFINE_integer("input_width", None, "Network input width (default: the run's).")
     flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
     flags.DEFINE_enum("rule", "paper", ["paper", "original"], "Confidence rule.")
+    flags.DEFINE_enum("parse", PostprocessSettings.parse, list(PARSES), "Parse that counts the "
+                      "instruments of an EndoVis prediction (evaluate's --parse).")
+    # The TV thresholds are stated at the dataset's paper size (EndoVis 256 x 320, RMIT 288 x 384).
     flags.DEFINE_float("multi_threshold", 1000.0, "TV threshold of multi-instrument frames at "
-                       "256 x 320 (the 'original' rule: its TV > threshold branch).")
+                       "the paper size (the 'original' rule: its TV > threshold branch).")
     flags.DEFINE_float("single_threshold", 400.0, "TV threshold of single-instrument frames at "
-                       "256 x 320 (paper rule).")
-    flags.DEFINE_float("band_low", 400.0, "'original' rule: lower end of its TV band at 256 x 320.")
-    flags.DEFINE_float("band_high", 700.0, "'original' rule: upper end of its TV band at 256 x 320.")
+                       "the paper size (paper rule).")
+    flags.DEFINE_float("band_low", 400.0, "'original' rule: lower end of its TV band at the paper "
+                       "size.")
+    flags.DEFINE_float("band_high", 700.0, "'original' rule: upper end of its TV band at the "
+                       "paper size.")
 
 
 def model_depth(checkpoint: str) -> int:
@@ -99,7 +109,7 @@ def main(argv):
     spec = config.get_spec(FLAGS.dataset)
     try:
         rule = ConfidenceRule(FLAGS.rule, FLAGS.multi_threshold, FLAGS.single_threshold,
-                              (FLAGS.band_low, FLAGS.band_high))
+                              (FLAGS.band_low, FLAGS.band_high), confidence.paper_output_size(spec))
         model, prefix = load_model(FLAGS.checkpoint)
         size = ((FLAGS.input_height, FLAGS.input_width) if FLAGS.input_height is not None
                 else recorded_input_size(FLAGS.checkpoint) or spec.input_size)
@@ -120,10 +130,11 @@ def main(argv):
         raise app.UsageError(f"{FLAGS.checkpoint}: the model outputs {model.output_shape[-1]} "
                              f"maps, {spec.name} needs {spec.num_maps}")
     scaled = rule.scaled(size)
-    post = evaluation.scaled_postprocess(PostprocessSettings(), spec, size, True)
+    post = evaluation.scaled_postprocess(PostprocessSettings(parse=FLAGS.parse), spec, size, True)
     multi = spec.num_limbs > 0 and spec.max_instruments > 1
     print(f"pseudo-labelling {len(table)} unlabelled {spec.name} training frames from "
           f"{source.description} with {prefix} at {size[0]}x{size[1]}; rule '{rule.rule}', "
+          f"parse '{post.parse}', "
           f"thresholds at this size: multi {scaled.multi_threshold:.1f}, single "
           f"{scaled.single_threshold:.1f}, band {scaled.band[0]:.1f}..{scaled.band[1]:.1f}")
 
@@ -159,7 +170,8 @@ def main(argv):
                        "band": list(rule.band)},
         "scaled_thresholds": {"multi": scaled.multi_threshold,
                               "single": scaled.single_threshold, "band": list(scaled.band)},
-        "instrument_count": "post-processing parse" if multi else "single-instrument dataset",
+        "instrument_count": (f"post-processing parse '{post.parse}'" if multi
+                             else "single-instrument dataset"),
         "data": source.description, "synthetic": source.synthetic,
         "frames_predicted": len(all_tv), "frames_kept": len(kept),
     }

@@ -46,6 +46,13 @@ def test_oracle_predictions_file_recomputes_the_printed_metrics(synthetic_data_d
     assert "mean error by TV quartile" in proc.stdout
     summary = json.loads((out / "metrics.json").read_text())
     assert set(summary["groups"]) == {"seen", "unseen", "all"} and summary["synthetic"]
+    # 64 x 80 is a quarter of EndoVis's 256 x 320 per side: 21 -> 5.25 -> 5, 20 -> 5,
+    # 5 -> 1.25 -> 1, TV band 700..1000 -> 175..250; the paper's parse shares no joint.
+    post = summary["postprocess"]
+    assert (post["multi_blur_ksize"], post["boost_blur_ksize"], post["nms_window"],
+            post["single_blur_ksize"]) == (5, 5, 5, 1)
+    assert post["tv_boost_band"] == [175.0, 250.0] and post["paper_size"] == [256, 320]
+    assert post["parse"] == "paper" and summary["shared_joints"] == 0
     assert (out / "metrics.csv").read_text().startswith("group,joint,precision")
     # Recompute from the predictions file and the labels alone.
     spec = config.ENDOVIS_SPEC
@@ -74,9 +81,15 @@ def test_checkpoint_evaluation_writes_overlays_and_tv_report(synthetic_data_dir,
     out, overlays = tmp_path / "eval", tmp_path / "overlays"
     proc = _evaluate(["--dataset=endovis", f"--checkpoint={tiny_checkpoint}", "--profile=smoke",
                       "--input_height=32", "--input_width=40", f"--output_dir={out}",
-                      f"--overlays={overlays}", "--metric_rule=strict"], synthetic_data_dir)
-    assert "rule 'strict'" in proc.stdout
-    n_frames = json.loads((out / "metrics.json").read_text())["frames"]
+                      f"--overlays={overlays}", "--metric_rule=strict", "--parse=extended"],
+                     synthetic_data_dir)
+    assert "rule 'strict'" in proc.stdout and "parse 'extended'" in proc.stdout
+    summary = json.loads((out / "metrics.json").read_text())
+    # 32 x 40 is an eighth of 256 x 320 per side: 21 -> 2.6 -> 3, 20 -> 2.5 -> 3.
+    post = summary["postprocess"]
+    assert (post["multi_blur_ksize"], post["nms_window"], post["parse"]) == (3, 3, "extended")
+    assert post["tv_boost_band"] == [87.5, 125.0]
+    n_frames = summary["frames"]
     assert len(os.listdir(overlays)) == n_frames > 0
     rows = (out / "tv_report.csv").read_text().splitlines()
     assert rows[0].startswith("split,sequence,frame,tv,error_px") and len(rows) == n_frames + 1
@@ -119,5 +132,8 @@ def test_rmit_crop_oracle_on_three_points(synthetic_data_dir, tmp_path):
                       f"--output_dir={out}"], synthetic_data_dir)
     summary = json.loads((out / "metrics.json").read_text())
     assert summary["joints"] == ["Tip1", "Tip2", "Shaft"] and summary["rmit_crops"]
+    # Crops of 32 x 32 are a quarter of the paper's 128 x 128 per side: 5 -> 1.25 -> 1.
+    assert summary["postprocess"]["paper_size"] == [128, 128]
+    assert summary["postprocess"]["single_blur_ksize"] == 1
     assert set(summary["groups"]["all"]) == {"Tip1", "Tip2", "Shaft", "Avr"}
     assert "Tip1" in proc.stdout and "End" not in proc.stdout.split("Precision / Recall")[1]

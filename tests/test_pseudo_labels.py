@@ -1,7 +1,13 @@
+import json
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import tensorflow as tf
 
+from ssl_pose import config
 from ssl_pose.data import pseudo_labels
 
 
@@ -27,3 +33,103 @@ def test_index_round_trip_and_missing_folder_error(tmp_path):
     assert label.file == "maps/train2/000017.f16.zlib"
     with pytest.raises(FileNotFoundError, match="not a pseudo-label folder.*pseudo_labels.json"):
         pseudo_labels.read_index(str(tmp_path / "nowhere"))
+
+
+# --- the pseudo_label command with a stand-in network whose outputs are known ---------------
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SIZE = (64, 80)  # a quarter of EndoVis's 256 x 320 per side: TV thresholds scale by 1/4
+STAND_IN = r'''
+import sys
+import numpy as np
+import tensorflow as tf
+import ssl_pose.model
+
+maps = np.load(sys.argv[1])
+
+
+class StandIn:
+    """Returns the saved maps of frame i for the i-th frame it is given, whatever the image."""
+    output_shape = (None,) + maps.shape[1:]
+    seen = 0
+
+    def __call__(self, images, training=False):
+        n = int(images.shape[0])
+        out = maps[[(StandIn.seen + i) % len(maps) for i in range(n)]]
+        StandIn.seen += n
+        return tf.constant(out)
+
+
+ssl_pose.model.load_model = lambda path: (StandIn(), path)
+from experiments import pseudo_label
+sys.argv = ["pseudo_label"] + sys.argv[2:]
+pseudo_label.run()
+'''
+
+
+def _instrument_maps(instruments, weight=1.0):
+    """(64, 80, 9) maps: exp(-d^2 / 4) at each joint and along each limb of the (5, 2) (x, y)
+    map-pixel instruments (NaN: joint absent), times ``weight``."""
+    rr, cc = np.mgrid[:SIZE[0], :SIZE[1]].astype(np.float64)
+    maps = np.zeros(SIZE + (config.ENDOVIS_SPEC.num_maps,))
+    for xy in instruments:
+        for j, (x, y) in enumerate(xy):
+            if np.isfinite(x):
+                maps[..., j] += np.exp(-((cc - x) ** 2 + (rr - y) ** 2) / 4.0)
+        for k, (a, b) in enumerate(config.ENDOVIS_SPEC.limbs):
+            if np.isfinite(xy[[a, b]]).all():
+                p, q = xy[a], xy[b]
+                t = np.clip(((cc - p[0]) * (q[0] - p[0]) + (rr - p[1]) * (q[1] - p[1]))
+                            / ((q - p) ** 2).sum(), 0, 1)
+                d2 = (cc - p[0] - t * (q[0] - p[0])) ** 2 + (rr - p[1] - t * (q[1] - p[1])) ** 2
+                maps[..., config.ENDOVIS_SPEC.num_joints + k] += np.exp(-d2 / 4.0)
+    return (weight * maps).astype(np.float32)
+
+
+LEFT = np.array([[25, 15], [25, 20], [20, 17], [12, 17], [4, 17]], float)
+RIGHT = np.array([[55, 45], [55, 50], [60, 47], [67, 47], [75, 47]], float)
+BLOB = np.full((5, 2), np.nan)
+BLOB[4] = [70, 8]  # an End peak far from any instrument, joined by no limb
+
+
+def _tv(maps):  # anisotropic total variation, computed here independently
+    return float(np.abs(np.diff(maps, axis=0)).sum() + np.abs(np.diff(maps, axis=1)).sum())
+
+
+@pytest.mark.parametrize("parse", ["paper", "extended"])
+def test_pseudo_label_command_counts_instruments_with_the_parse(parse, synthetic_data_dir,
+                                                               smoke_endovis_root, tmp_path):
+    from ssl_pose.data import sources
+
+    two = _instrument_maps([LEFT, RIGHT])
+    one_and_blob = _instrument_maps([LEFT]) + _instrument_maps([BLOB], 0.5)
+    frames = np.stack([two, one_and_blob, np.zeros_like(two)])  # repeated over the frames
+    tv_two, tv_one = _tv(two), _tv(one_and_blob)
+    assert tv_one < tv_two
+    # At 64 x 80 the thresholds are a quarter of those given (at 256 x 320). Two instruments
+    # pass the multi threshold (between the two TVs); the one-instrument frame passes the
+    # single threshold (half its TV) but not the multi one; the flat frame passes neither.
+    multi, single = 4 * (tv_one + tv_two) / 2, 4 * tv_one / 2
+    np.save(tmp_path / "maps.npy", frames)
+    model_dir = tmp_path / "model"
+    model_dir.mkdir()
+    (model_dir / "model_config.json").write_text(json.dumps({"depth": 3}))
+    env = dict(os.environ, SSL_POSE_DATA_DIR=synthetic_data_dir, TF_CPP_MIN_LOG_LEVEL="2")
+    out = tmp_path / "pseudo"
+    proc = subprocess.run(
+        [sys.executable, "-c", STAND_IN, str(tmp_path / "maps.npy"), f"--checkpoint={model_dir}",
+         f"--output={out}", "--profile=smoke", f"--input_height={SIZE[0]}",
+         f"--input_width={SIZE[1]}", f"--multi_threshold={multi}",
+         f"--single_threshold={single}", f"--parse={parse}", "--batch_size=4"],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    source = sources.resolve_source("endovis", data_root=smoke_endovis_root)
+    unlabelled = [r for r in sources.load_split(source, "train")[0] if not r.labelled]
+    # The paper's parse sees one instrument beside the blob (kept at the single threshold);
+    # the extended parse makes the blob a second instrument (judged by the multi threshold).
+    kinds = (0, 1) if parse == "paper" else (0,)
+    expected = {(r.sequence, r.frame_index) for i, r in enumerate(unlabelled) if i % 3 in kinds}
+    labels, header = pseudo_labels.read_index(str(out))
+    assert {(label.sequence, label.frame_index) for label in labels} == expected
+    assert header["settings"]["instrument_count"] == f"post-processing parse '{parse}'"
+    assert header["settings"]["scaled_thresholds"]["multi"] == pytest.approx(multi / 4)
