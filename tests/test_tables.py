@@ -292,6 +292,21 @@ def test_table_layout_from_metrics(tmp_path, fake_python):
     table5 = builder.build(tables.get_table(5))
     assert table5.panels[1].ours[(0, 0)] == pytest.approx((25.0,))  # original rule: 0.25
     assert any("without the TV-gated" in n for n in table5.notes)
+    # Table 5 under both parses: the same trained model evaluated twice more.
+    assert [p.title for p in table5.panels] == [
+        f"{tables.RULE_TITLES[rule]}; parse: {parse}"
+        for parse in ("paper", "extended") for rule in ("paper", "original")]
+    assert any(n.startswith("EndoVis instruments are formed by the paper's parse")
+               for n in table5.notes)
+    assert any("'parse: extended' panels" in n for n in table5.notes)
+    table5_evals = [c[1] for c in calls() if c[0] == "experiments.evaluate"
+                    and c[1].get("tv_boost") == "false"]
+    assert {e["checkpoint"] for e in table5_evals} == {table5.runs[0]["directory"]}
+    assert sorted((e["metric_rule"], e["parse"]) for e in table5_evals) == [
+        ("original", "extended"), ("original", "paper"), ("paper", "extended"),
+        ("paper", "paper")]
+    assert [c[1]["parse"] for c in calls() if c[0] == "experiments.pseudo_label"] == ["paper"]
+    assert not any("parse" in n for n in builder.build(tables.get_table(3)).notes)  # RMIT
     assert tables.get_table(4).subset(rows=["Random Swap"]).runs() == [
         tables.SWEEP_SUPERVISED]
 
@@ -418,7 +433,7 @@ def _check_outputs(result, definition, directory):
     assert doc["table"] == number
     assert any("Profile smoke" in h for h in doc["header"])
     assert any("SYNTHETIC" in h for h in doc["header"])
-    assert len(doc["panels"]) == len(definition.rules)
+    assert len(doc["panels"]) == len(definition.evaluations())
     for panel in doc["panels"]:
         assert panel["rows"] == [r.title for r in definition.rows]
         assert [c["title"] for c in panel["columns"]] == [c.title for c in definition.columns]
@@ -443,7 +458,7 @@ def _check_outputs(result, definition, directory):
     assert r"\bottomrule" in open(paths["tex"]).read()
     n_values = sum(len(c.metrics or definition.rows[0].metrics) for c in definition.columns)
     lines = open(paths["csv"]).read().splitlines()
-    assert len(lines) == 1 + len(definition.rules) * len(definition.rows) * n_values
+    assert len(lines) == 1 + len(definition.evaluations()) * len(definition.rows) * n_values
     return doc
 
 
@@ -458,7 +473,8 @@ def test_table_end_to_end(number, e2e):
     doc = _check_outputs(result, definition, os.path.join(results, f"table{number}"))
     for record in doc["runs"]:
         folders = sorted(record["metrics"])
-        assert [f.split("-")[1] for f in folders] == sorted(definition.rules), folders
+        assert [f.split("-")[1] for f in folders] == sorted(
+            rule for rule, _ in definition.evaluations()), folders
     if number == 6:  # Table 5 trained the same run: its training is reused
         assert [s["reused"] for s in doc["runs"][0]["steps"] if s["step"] == "training"] == [True]
 

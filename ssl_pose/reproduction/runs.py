@@ -42,6 +42,7 @@ from typing import Any
 
 import ssl_pose
 from ssl_pose import config
+from ssl_pose.postprocess.settings import PostprocessSettings
 from ssl_pose.reproduction.profiles import MAIN, SCALES, Profile
 
 TRAIN_MODULE = "experiments.train"
@@ -54,6 +55,7 @@ METRICS_FILE = "metrics.json"
 PSEUDO_LABEL_DIR = "pseudo_labels"
 PSEUDO_LABEL_DIR_FLAG = "pseudo_label_dir"  # train flag naming the pseudo-label folder
 CROPS_FLAG = "rmit_crops"  # train / evaluate flag selecting Table 2's bounding-box crops
+PARSE_FLAG = "parse"  # evaluate / pseudo-label flag: PostprocessSettings.parse
 HASH_LENGTH = 12
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -113,15 +115,20 @@ def run(name: str, dataset: str, method: str = "supervised", model: str = "DAU-N
 
 @dataclasses.dataclass(frozen=True)
 class EvalSpec:
-    """How a run is evaluated: the metric rule and any extra evaluate flags."""
+    """How a run is evaluated: the metric rule, the instrument parse (``PostprocessSettings.
+    parse``; always passed to the evaluate command, so the cache follows it) and any extra
+    evaluate flags."""
 
     rule: str = "paper"
     flags: tuple[tuple[str, Any], ...] = ()
+    parse: str = PostprocessSettings.parse
 
     @property
     def folder(self) -> str:
-        """Name of the run's sub-folder holding this evaluation, e.g. "eval-paper"."""
-        extra = "".join(f"-{_slug(k)}={_slug(_flag_value(v))}" for k, v in self.flags)
+        """Name of the run's sub-folder holding this evaluation, e.g. "eval-paper" (the
+        default parse) or "eval-paper-parse=extended"."""
+        parse = () if self.parse == PostprocessSettings.parse else ((PARSE_FLAG, self.parse),)
+        extra = "".join(f"-{_slug(k)}={_slug(_flag_value(v))}" for k, v in parse + self.flags)
         return f"eval-{self.rule}{extra}"
 
 
@@ -258,9 +265,11 @@ def resolve(spec: RunSpec, data: DataConfig, results_dir: str) -> ResolvedRun:
                     "overwrite": True}  # a folder without its done-marker is incomplete
         pl_flags.update(data.flags(spec.dataset))
         pl_flags.update(input_height=teacher.input_size[0], input_width=teacher.input_size[1])
-        pl_flags.update(dict(spec.pseudo_label_flags))
+        # The parse counts the instruments of each prediction, so it enters the hash.
+        own = {PARSE_FLAG: PostprocessSettings.parse, **dict(spec.pseudo_label_flags)}
+        pl_flags.update(own)
         settings["teacher"] = teacher.digest
-        settings["pseudo_label_flags"] = dict(spec.pseudo_label_flags)
+        settings["pseudo_label_flags"] = own
     digest = settings_hash(settings)
     runs_dir = os.path.join(os.path.abspath(results_dir), "runs")
     same = sorted(glob.glob(os.path.join(glob.escape(runs_dir), f"*-{digest}")))
@@ -426,8 +435,8 @@ class Runner:
         resolved = self.train(spec)
         out = os.path.join(resolved.directory, evaluation.folder)
         flags = {"dataset": spec.dataset, "checkpoint": resolved.directory, "output_dir": out,
-                 "metric_rule": evaluation.rule, "input_height": resolved.input_size[0],
-                 "input_width": resolved.input_size[1]}
+                 "metric_rule": evaluation.rule, PARSE_FLAG: evaluation.parse,
+                 "input_height": resolved.input_size[0], "input_width": resolved.input_size[1]}
         flags.update(self.data.flags(spec.dataset))
         if spec.crops:
             flags[CROPS_FLAG] = True

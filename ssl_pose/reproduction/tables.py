@@ -3,8 +3,9 @@
 A table is a grid of :class:`Axis` rows x columns. Each cell takes its coordinates from its
 row and its column: the run (a ``RunSpec``), the test-sequence group ("seen" = EndoVis test
 sequences 1-4, "unseen" = 5-6, "all"), the joint, the metrics, and where the paper's number
-sits in ``paper_numbers``. Every run is evaluated with the table's metric rules (one panel per
-rule); Tables 4 and 7 read the test-set map MSE (metrics.json "map_mse"). Adding a variant to
+sits in ``paper_numbers``. Every run is evaluated with the table's metric rules and instrument
+parses (one panel per pair; every table uses the paper's parse, Table 5 also the extended
+one); Tables 4 and 7 read the test-set map MSE (metrics.json "map_mse"). Adding a variant to
 a sweep table is one line (a row with its run).
 
 Interpretations of the paper (its text is the source; where it is silent, the choice is named):
@@ -45,8 +46,8 @@ from ssl_pose.reproduction import paper_numbers as pn
 from ssl_pose.reproduction.profiles import MAIN, SWEEP
 from ssl_pose.reproduction.render import Column, Panel, TableResult
 from ssl_pose.reproduction.runs import (
-    CROPS_FLAG, EVALUATE_MODULE, PSEUDO_LABEL_MODULE, TRAIN_MODULE, CommandError, EvalSpec,
-    Runner, RunSpec, StepRecord, command_flags, git_commit, run)
+    CROPS_FLAG, EVALUATE_MODULE, PARSE_FLAG, PSEUDO_LABEL_MODULE, TRAIN_MODULE, CommandError,
+    EvalSpec, Runner, RunSpec, StepRecord, command_flags, git_commit, run)
 
 ENDOVIS, RMIT = config.ENDOVIS, config.RMIT
 D64, D32 = "DAU-Net-64-3", "DAU-Net-32-3"
@@ -64,6 +65,16 @@ TEST_LOSS_NOTE = ("The paper chose this table's checkpoints by test-set loss; ou
                   "checkpoints (REFERENCE.md section 6).")
 ORIGINAL_RULE_NOTE = ("The paper's metric rule does not reproduce the numbers the original code "
                       "computed (REFERENCE.md section 8); both are shown.")
+PARSE_TITLES = {"paper": "parse: paper", "extended": "parse: extended"}
+PARSE_NOTES = {
+    "paper": "EndoVis instruments are formed by the paper's parse: limbs chained through "
+             "shared joints, each candidate joint in at most one instrument, at most two "
+             "instruments per frame (the most confident).",
+    "extended": "The 'parse: extended' panels parse the same model's output with the extended "
+                "parse: touching instruments may share a joint, instruments are extended "
+                "through them, and a lone joint is kept as an instrument (evaluate "
+                "--parse=extended).",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,8 +106,8 @@ class Axis:
 
 @dataclasses.dataclass(frozen=True)
 class TableDef:
-    """A paper table: rows x columns of Axes, evaluated with each of ``rules`` (one panel
-    each).
+    """A paper table: rows x columns of Axes, evaluated with each of ``rules`` under each of
+    ``parses`` (``PostprocessSettings.parse``; one panel per pair, see ``evaluations``).
 
     ``eval_flags``: extra evaluate flags of every evaluation; ``optional_eval_flags``: flags
     used only when the evaluate command defines them, with ``optional_note`` printed when it
@@ -109,6 +120,7 @@ class TableDef:
     rows: tuple[Axis, ...]
     columns: tuple[Axis, ...]
     rules: tuple[str, ...] = ("paper",)
+    parses: tuple[str, ...] = ("paper",)
     eval_flags: tuple[tuple[str, object], ...] = ()
     optional_eval_flags: tuple[tuple[str, object], ...] = ()
     optional_notes: tuple[str, str] = ("", "")
@@ -117,6 +129,24 @@ class TableDef:
     @property
     def paper(self) -> pn.PaperTable:
         return pn.paper_table(self.number)
+
+    def evaluations(self) -> list[tuple[str, str]]:
+        """(metric rule, parse) of each panel, in order: every rule of the first parse, then of
+        the next."""
+        return [(rule, parse) for parse in self.parses for rule in self.rules]
+
+    def panel_title(self, rule: str, parse: str) -> str:
+        """The panel's title: its rule and parse, each named when the table has several."""
+        parts = ([RULE_TITLES[rule]] if len(self.rules) > 1 else []) + (
+            [PARSE_TITLES[parse]] if len(self.parses) > 1 else [])
+        return "; ".join(parts)
+
+    def parse_notes(self) -> list[str]:
+        """What each of the table's parses is, for tables of EndoVis runs (RMIT has one
+        instrument per frame and no parse)."""
+        if all(r.dataset != ENDOVIS for r in self.runs()):
+            return []
+        return [PARSE_NOTES[p] for p in self.parses]
 
     def runs(self) -> list[RunSpec]:
         """The table's runs, each once, in order of appearance."""
@@ -262,7 +292,8 @@ TABLES: dict[int, TableDef] = {t.number: t for t in (
     TableDef(
         5, "EndoVis supervised baseline, seen and unseen instruments", "Keypoint",
         _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("seen", "unseen")),
-        rules=("paper", "original"), optional_eval_flags=_TABLE5_TV_FLAG,
+        rules=("paper", "original"), parses=("paper", "extended"),
+        optional_eval_flags=_TABLE5_TV_FLAG,
         optional_notes=(
             "Post-processing without the TV-gated high-boost of the connection maps.",
             "The evaluate command has no switch to turn the TV-gated high-boost off, so this "
@@ -392,7 +423,8 @@ class TableBuilder:
 
     def check(self, table: TableDef) -> None:
         """TableUnavailable naming every flag the table's commands would need but lack."""
-        needed = {TRAIN_MODULE: set(), EVALUATE_MODULE: {"metric_rule", "output_dir"},
+        needed = {TRAIN_MODULE: set(),
+                  EVALUATE_MODULE: {"metric_rule", "output_dir", PARSE_FLAG},
                   PSEUDO_LABEL_MODULE: set()}
         for spec in table.runs():
             resolved = self.runner.resolve(spec)
@@ -425,8 +457,8 @@ class TableBuilder:
         joints = table.joints()
         metrics_by_run: dict[tuple, dict] = {}
         panels = []
-        for rule in table.rules:
-            evaluation = EvalSpec(rule, eval_flags)
+        for rule, parse in table.evaluations():
+            evaluation = EvalSpec(rule, eval_flags, parse)
             ours, published = {}, {}
             columns = []
             for j, col in enumerate(table.columns):
@@ -445,11 +477,11 @@ class TableBuilder:
                         metrics_by_run[key] = self.runner.evaluate(run_spec, evaluation)
                     ours[(i, j)] = tuple(metric_value(metrics_by_run[key], group, joint, m,
                                                       joints) for m in metrics)
-            title = RULE_TITLES[rule] if len(table.rules) > 1 else ""
-            panels.append(Panel(title, table.row_header, tuple(r.title for r in table.rows),
-                                tuple(columns), ours, published))
+            panels.append(Panel(table.panel_title(rule, parse), table.row_header,
+                                tuple(r.title for r in table.rows), tuple(columns), ours,
+                                published))
         return TableResult(table.number, table.title, self._header(table),
-                           panels, list(table.notes) + extra_notes,
+                           panels, list(table.notes) + table.parse_notes() + extra_notes,
                            self._run_records(table, metrics_by_run, since))
 
     def _header(self, table: TableDef) -> list[str]:
