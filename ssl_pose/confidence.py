@@ -21,16 +21,12 @@ import tensorflow as tf
 
 from ssl_pose import config
 
-PAPER_OUTPUT_SIZE = config.ENDOVIS_SPEC.input_size  # EndoVis's, for which 700 / 1000 are stated
-
 
 def paper_output_size(spec: config.DatasetSpec, crops: bool = False) -> tuple[int, int]:
     """(height, width) of the outputs for which the paper states ``spec``'s post-processing
     sizes and TV thresholds: the dataset's paper input (``spec.input_size``: EndoVis 256 x 320,
     RMIT 288 x 384), or Table 2's bounding-box crops (128 x 128) with ``crops``."""
-    from ssl_pose.training.settings import CROP_INPUT_SIZE  # here: ssl_pose.training imports us
-
-    return tuple(CROP_INPUT_SIZE) if crops else tuple(spec.input_size)
+    return tuple(config.CROP_INPUT_SIZE) if crops else tuple(spec.input_size)
 
 
 def _rank_error(shape) -> ValueError:

@@ -114,6 +114,8 @@ RMIT_SPEC = DatasetSpec(
 MAX_ANNOTATED_INSTRUMENTS = 3
 
 SPECS = {ENDOVIS: ENDOVIS_SPEC, RMIT: RMIT_SPEC}
+# Network input (height, width) of Table 2's RMIT bounding-box crops (the supplementary).
+CROP_INPUT_SIZE = (128, 128)
 
 
 def get_spec(name: str) -> DatasetSpec:

@@ -7,7 +7,8 @@ batches of ``int(0.8 * batch)`` labelled + the rest pseudo-labelled samples, eve
 supervised. ``experiments.pseudo_label`` does the prediction and writes the folder
 (``ssl_pose.data.pseudo_labels``); the input pipeline's "pseudo" stream reads it.
 
-Confidence rules (:class:`ConfidenceRule`), thresholds stated for the paper's 256 x 320 outputs:
+Confidence rules (:class:`ConfidenceRule`), thresholds stated for the dataset's own paper output
+size (``confidence.paper_output_size``: EndoVis 256 x 320, RMIT 288 x 384):
 
 - ``paper`` (default): TV > 1000 for multi-instrument frames, TV > 400 for single-instrument
   ones. An unlabelled frame's instrument count is unknown, so it is taken from the
@@ -16,7 +17,8 @@ Confidence rules (:class:`ConfidenceRule`), thresholds stated for the paper's 25
 - ``original``: the original code's ``TV > 1000 or 400 < TV < 700``, without a count.
 
 At another output size every threshold is moved with ``confidence.scale_tv_threshold`` (TV of a
-fixed-shape peak is linear in the image scale): e.g. 1000 at 256 x 320 is 125 at 32 x 40.
+fixed-shape peak is linear in the image scale): e.g. EndoVis's 1000 at 256 x 320 is 125 at
+32 x 40.
 
 The loss side: the pipeline marks labelled and pseudo-labelled samples ``label_mask = 1``, so
 the loss is the supervised masked MSE over every sample of the batch. With
@@ -30,7 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from ssl_pose import confidence
+from ssl_pose import config, confidence
 from ssl_pose.training.supervised import SupervisedTask
 
 RULES = ("paper", "original")
@@ -39,13 +41,14 @@ RULES = ("paper", "original")
 @dataclasses.dataclass(frozen=True)
 class ConfidenceRule:
     """Which predictions become pseudo labels (module docstring); thresholds at
-    ``reference_size`` (height, width) outputs."""
+    ``reference_size`` (height, width) outputs: the dataset's paper output size
+    (``confidence.paper_output_size``), EndoVis's 256 x 320 unless given."""
 
     rule: str = "paper"
     multi_threshold: float = 1000.0
     single_threshold: float = 400.0
     band: tuple[float, float] = (400.0, 700.0)
-    reference_size: tuple[int, int] = confidence.PAPER_OUTPUT_SIZE
+    reference_size: tuple[int, int] = config.ENDOVIS_SPEC.input_size
 
     def __post_init__(self):
         if self.rule not in RULES:

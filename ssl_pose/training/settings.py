@@ -31,7 +31,7 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 BEST_MODES = ("max", "min")
 VALIDATION, TEST = "validation", "test"
 BEST_SPLITS = (VALIDATION, TEST)
-CROP_INPUT_SIZE = (128, 128)  # Table 2's bounding-box crops
+CROP_INPUT_SIZE = config.CROP_INPUT_SIZE
 
 
 @dataclasses.dataclass(frozen=True)
