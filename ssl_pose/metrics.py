@@ -1,7 +1,7 @@
 """Detection metrics of the paper (REFERENCE.md section 8) and the map MSE of Tables 4 and 7.
 
-Per joint type: precision, recall, F1, RMSE and MAE over true positives, with a distance
-threshold T = ``spec.threshold_px`` in ORIGINAL-frame pixels. Every coordinate here is (x, y)
+Per joint type: precision, recall, F1, RMSE over true positives, and two MAEs, with a
+distance threshold T = ``spec.threshold_px`` in ORIGINAL-frame pixels. Every coordinate here is (x, y)
 original-frame pixels; NaN marks a missing joint (a NaN ground-truth joint is not a ground-truth
 joint, a NaN predicted joint is not a prediction).
 
@@ -27,12 +27,18 @@ whenever a joint is predicted, however far off, because a far match is only an F
 datasets a match at distance >= T is an FP and also an FN (the joint was not found), under
 every rule; with one prediction per frame and joint, precision = recall = fraction within T.
 
-RMSE = sqrt(sum of squared TP distances / TP); MAE = sum of TP distances / TP (pixels). A
-ratio with a zero denominator is NaN; F1 is 0 when precision + recall is 0.
+RMSE = sqrt(sum of squared TP distances / TP) (pixels). MAE ("mae") is the mean distance of
+every matched pair, TP or not: the paper reports MAE for the RMIT crops of Table 2, where the
+ground-truth box rules out false detections, so its MAE covers every annotated joint (one
+without a prediction has no distance and is left out; the single-instrument post-processing
+predicts every joint). "mae_tp" is the mean distance of the TPs only, beside it. A ratio with a
+zero denominator is NaN; F1 is 0 when precision + recall is 0.
 """
 from __future__ import annotations
 
 import dataclasses
+import fractions
+import math
 
 import numpy as np
 from scipy import optimize
@@ -40,9 +46,9 @@ from scipy import optimize
 from ssl_pose import coords
 
 RULES = ("paper", "strict", "original")
-METRIC_NAMES = ("precision", "recall", "f1", "rmse", "mae")
+METRIC_NAMES = ("precision", "recall", "f1", "rmse", "mae", "mae_tp")
 AVERAGE_ROW = "Avr"
-# Cost the original gave a padded (missing) joint of a parsed instrument: 100 px, never a TP.
+# Cost the original gave a padded (missing) joint of two parsed instruments (``_original_frame``).
 _ORIGINAL_MISSING_COST = 10000.0
 
 
@@ -54,6 +60,8 @@ class JointCounts:
       tp, fp, fn: int64 counts.
       sq_error: float64 sum of squared TP distances, frame px^2.
       abs_error: float64 sum of TP distances, frame px.
+      matched: int64 count of matched (ground truth, prediction) pairs, TP or not.
+      matched_abs_error: float64 sum of the distances of those pairs, frame px.
     """
 
     tp: np.ndarray
@@ -61,11 +69,13 @@ class JointCounts:
     fn: np.ndarray
     sq_error: np.ndarray
     abs_error: np.ndarray
+    matched: np.ndarray
+    matched_abs_error: np.ndarray
 
     @classmethod
     def zeros(cls, num_joints: int) -> "JointCounts":
         i, f = np.zeros(num_joints, np.int64), np.zeros(num_joints, np.float64)
-        return cls(i, i.copy(), i.copy(), f, f.copy())
+        return cls(i, i.copy(), i.copy(), f, f.copy(), i.copy(), f.copy())
 
     def __add__(self, other: "JointCounts") -> "JointCounts":
         return JointCounts(*(getattr(self, f.name) + getattr(other, f.name)
@@ -91,6 +101,12 @@ class JointCounts:
 
     @property
     def mae(self) -> np.ndarray:
+        """Mean distance of every matched pair (the paper's MAE of Table 2)."""
+        return _ratio(self.matched_abs_error, self.matched)
+
+    @property
+    def mae_tp(self) -> np.ndarray:
+        """Mean distance of the TPs only."""
         return _ratio(self.abs_error, self.tp)
 
 
@@ -127,6 +143,8 @@ def _count(counts: JointCounts, j: int, matched_sq: np.ndarray, threshold: float
         counts.fn[j] += (~tp).sum()
     counts.sq_error[j] += matched_sq[tp].sum()
     counts.abs_error[j] += dist[tp].sum()
+    counts.matched[j] += len(dist)
+    counts.matched_abs_error[j] += dist.sum()
 
 
 def _paper_frame(pred, gt, spec, strict: bool) -> JointCounts:
@@ -143,47 +161,86 @@ def _paper_frame(pred, gt, spec, strict: bool) -> JointCounts:
     return counts
 
 
+def _label_map_peak(value: float, frame_len: int, input_len: int) -> float:
+    """Input pixel of the first maximum, along one axis, of a Gaussian label map rendered at
+    frame resolution around ``value`` (frame px) and resized bilinearly to ``input_len``.
+
+    The maximum is the input pixel whose centre maps nearest to ``value``
+    (``coords.frame_to_input``). Exactly halfway between two pixels both hold the same value
+    and OpenCV's minMaxLoc, scanning in raster order, returns the first, lower one: the
+    halfway coordinate is rounded down, decided on the exact rational coordinate (for the
+    whole-pixel EndoVis labels, x or y congruent to 4 modulo 9 land halfway). Exact for
+    whole-pixel joints, every released EndoVis label; for a fractional joint very near halfway
+    the resized map's maximum can be the other pixel, which is not modelled.
+    """
+    half = fractions.Fraction(1, 2)
+    u = (fractions.Fraction(value) + half) * fractions.Fraction(input_len, frame_len) - half
+    return float(math.ceil(u - half))
+
+
 def _original_gt(gt, spec) -> tuple[list[np.ndarray], int]:
     """Ground truth as the original saw it: per joint the (x, y) frame px of the present ones,
     and the instrument count."""
     count = int(np.isfinite(gt).all(-1).sum()) // spec.num_joints
     h, w = spec.input_size
-    q = np.rint(coords.frame_to_input(gt[:2], spec.frame_size, spec.input_size))
+    (fh, fw), first_two = spec.frame_size, gt[:2]
+    q = np.full(first_two.shape, np.nan)
+    for idx in zip(*np.nonzero(np.isfinite(first_two))):
+        frame_len, input_len = (fw, w) if idx[-1] == 0 else (fh, h)
+        q[idx] = _label_map_peak(first_two[idx], frame_len, input_len)
     q = np.clip(q, 0, [w - 1, h - 1])
     present = np.isfinite(gt[:2]).all(-1) & (q != 0).all(-1)
     xy = coords.input_to_frame(q, spec.frame_size, spec.input_size)
     return [xy[present[:, j], j] for j in range(spec.num_joints)], count
 
 
+def _two_pose_missing_cost(poses: list[np.ndarray], j: int) -> float:
+    """Squared cost (frame px^2) of a missing slot ``j`` when two instruments are parsed: 0 if
+    pose ``j``'s slot 0 is missing too, else ``_ORIGINAL_MISSING_COST`` (``_original_frame``).
+    Slots ``j >= 2`` are never missing, so their cost is never used."""
+    if j < len(poses) and np.isnan(poses[j][0]).any():
+        return 0.0
+    return _ORIGINAL_MISSING_COST
+
+
 def _original_frame(pred, gt, spec, fallback) -> JointCounts:
     """One frame under the original evaluate.py's rule.
 
     Reproduced behaviours (REFERENCE.md section 8):
-      * ground truth: the arg-max of each instrument's resized label map, present only if
-        neither coordinate of that arg-max is 0. Approximated from the keypoints: each joint of
-        the first two instruments (the original's label maps had 10 channels, 2 x 5 joints) is
-        rounded to the nearest input pixel (``frame_to_input``, clipped to the map), dropped if
-        its rounded x or y is 0, and mapped back with ``input_to_frame``;
+      * ground truth: the first arg-max (raster order) of each instrument's label map, rendered
+        at frame resolution and resized bilinearly, present only if neither coordinate of that
+        arg-max is 0. Computed from the keypoints: each joint of the first two instruments (the
+        original's label maps had 10 channels, 2 x 5 joints) goes to the input pixel of that
+        arg-max (``_label_map_peak``: the nearest one, halfway rounded down), clipped to the
+        map, dropped if its x or y is 0, and mapped back with ``input_to_frame``;
       * instrument count = (number of annotated joints in the frame) // num_joints;
       * parsed instruments: the original only formed one from a chain of the last two limbs
         (Head, Shaft, End for EndoVis), so predictions lacking any of those joints are dropped;
         each remaining pose lists its present joints in order, padded at the FRONT with missing
-        entries (a lone right clasper moves into the left clasper's slot...);
+        entries (a lone left clasper moves into the right clasper's slot; with both claspers
+        missing, slots 0 and 1 are empty);
       * one parsed instrument: joint 0 is matched against all num_joints slots of the pose
         (a missing slot costs 0 px); each joint k >= 1 against a cost matrix whose second
         column stayed 0, so whenever it is present it can match at 0 px (a TP however far off);
         FN += count - 1 for k >= 1;
-      * two parsed instruments: joint k is matched against the two poses' slot k; a missing
-        slot costs 100 px (the original's 10000 px^2);
+      * two parsed instruments: joint k is matched against the two poses' slot k. A missing
+        slot raised an exception whose handler looked at the pair of the poses' slot-0 joints
+        and took its element k, i.e. pose k's slot 0: the missing slot kept the cost matrix's
+        initial 0 (a TP at 0 px) when that joint was missing too, else cost 100 px (10000
+        px^2). So the first pose's missing joint 0 and the second pose's missing joint 1 (its
+        joint 0 is then missing as well) always cost 0 px; the second pose's missing joint 0
+        costs 0 px only if the first pose lacks joint 0 too, and the first pose's missing
+        joint 1 only if the second pose lacks joint 0. Only slots 0 and 1 can be missing;
       * 0 or more than 2 parsed instruments: joint k < num_limbs is predicted by the endpoints
         of the first kept pair of limb k (``fallback[k][0]``; only the first endpoint when the
         limb has a single pair), the last joint (End) never; ``fallback=None`` predicts nothing.
       * FN += max(0, count - number of predictions of the joint); matched pairs are TP if
-        distance < T, else FP; unmatched predictions are not counted.
-    Not reproduced: the original's exception-dependent costs for a two-instrument pose with
-    missing slots in some orders (here always 100 px), its raster-order candidate pick (see
+        distance < T, else FP; unmatched predictions are not counted; the MAE ("mae") is over
+        every matched pair, as the original's.
+    Not reproduced: the original's raster-order candidate pick (see
     ``ssl_pose.postprocess.multi.top_k_candidates``; "first pair" is the pair of the most
-    confident joint_a candidate here), and its MAE over all matched pairs (here over TPs).
+    confident joint_a candidate here), and the label maps' sums where an instrument has a joint
+    twice or a frame has more than two instruments.
     """
     counts = JointCounts.zeros(spec.num_joints)
     gt_joints, count = _original_gt(gt, spec)
@@ -206,7 +263,8 @@ def _original_frame(pred, gt, spec, fallback) -> JointCounts:
                 missing_cost = None
             n_pred = spec.num_joints if j == 0 else 1
         elif len(poses) == 2:
-            cols, missing_cost, n_pred = np.stack([poses[0][j], poses[1][j]]), _ORIGINAL_MISSING_COST, 2
+            cols, n_pred = np.stack([poses[0][j], poses[1][j]]), 2
+            missing_cost = _two_pose_missing_cost(poses, j)
         else:
             pairs = (fallback[j] if fallback is not None and j < len(fallback)
                      else np.zeros((0, 2, 2)))
