@@ -172,6 +172,8 @@ def format_table(result, spec) -> str:
 
 
 def _write_outputs(result, spec, source, described, output_dir, report):
+    from ssl_pose import metrics
+
     os.makedirs(output_dir, exist_ok=True)
     summary = {"dataset": spec.name, "split": FLAGS.split, "source": source.description,
                "synthetic": source.synthetic, "evaluated": described, "rule": result.rule,
@@ -183,11 +185,10 @@ def _write_outputs(result, spec, source, described, output_dir, report):
         json.dump(summary, f, indent=1, allow_nan=True)
     with open(os.path.join(output_dir, "metrics.csv"), "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["group", "joint", "precision", "recall", "f1", "rmse", "mae"])
+        w.writerow(["group", "joint", *metrics.METRIC_NAMES])
         for group, table in result.groups.items():
             for joint, r in table.items():
-                w.writerow([group, joint] + [r[m] for m in ("precision", "recall", "f1", "rmse",
-                                                            "mae")])
+                w.writerow([group, joint] + [r[m] for m in metrics.METRIC_NAMES])
     with open(os.path.join(output_dir, "tv_report.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["split", "sequence", "frame", "tv", "error_px", "missed_joints",

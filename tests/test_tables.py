@@ -87,7 +87,7 @@ def test_table1_numbers_agree_with_experiments_table1():
 def test_every_layout_cell_has_a_published_number():
     for table in tables.TABLES.values():
         for row in table.rows:
-            for col in table.columns:
+            for col in (c for c in table.columns if not c.ours_only):
                 for metric in col.metrics or row.metrics:
                     key = col.paper_column + row.paper_column + (metric,)
                     assert table.paper.value(row.paper_row or row.title, key) is not None
@@ -210,7 +210,7 @@ if module == "experiments.evaluate":
               "rmit": ["Tip1", "Tip2", "Shaft", "End"]}[flags["dataset"]]
     scale = 0.5 if flags["metric_rule"] == "paper" else 0.25
     row = lambda i: {"precision": scale, "recall": 1.0, "f1": 0.1 * (i + 1), "rmse": 2.0 + i,
-                     "mae": 1.0 + i}
+                     "mae": 1.0 + i, "mae_tp": 10.0 + i}
     groups = {g: {j: row(i) for i, j in enumerate(joints)} for g in ("seen", "unseen", "all")}
     os.makedirs(flags["output_dir"], exist_ok=True)
     with open(os.path.join(flags["output_dir"], "metrics.json"), "w") as f:
@@ -301,9 +301,16 @@ def test_sweep_and_rmit_layouts_from_metrics(tmp_path, fake_python):
     builder = tables.TableBuilder(runs.Runner(str(tmp_path / "res"), _smoke_data(),
                                               python=python), ALL_FLAGS)
     table2 = builder.build(tables.get_table(2)).panels[0]
-    assert table2.columns[3].title == "Avr"
-    # Shaft, Tip1, Tip2 are joints 2, 0, 1: MAE 3, 1, 2 px; Avr their mean (End left out)
-    assert [table2.ours[(0, j)][0] for j in range(4)] == pytest.approx([3.0, 1.0, 2.0, 2.0])
+    assert [c.title for c in table2.columns] == [
+        "Shaft", "Tip 1", "Tip 2", "Avr", "Shaft, TPs only", "Tip 1, TPs only",
+        "Tip 2, TPs only", "Avr, TPs only"]
+    assert [c.metrics for c in table2.columns] == [("mae",)] * 4 + [("mae_tp",)] * 4
+    # Shaft, Tip1, Tip2 are joints 2, 0, 1: MAE 3, 1, 2 px; Avr their mean (End left out);
+    # the TP-only MAE beside it: 12, 10, 11, Avr 11; the paper has only the first four.
+    assert [table2.ours[(0, j)][0] for j in range(8)] == pytest.approx(
+        [3.0, 1.0, 2.0, 2.0, 12.0, 10.0, 11.0, 11.0])
+    assert [table2.paper[(0, j)] for j in range(8)] == [(5.9,), (7.12,), (5.57,), (6.2,)] + \
+        [(None,)] * 4
     train = [c[1] for c in calls() if c[0] == "experiments.train"]
     assert len(train) == 8 and all(t["rmit_crops"] == "true" for t in train)
     assert {(t["input_height"], t["input_width"]) for t in train} == {("32", "32")}

@@ -19,7 +19,7 @@ import math
 import os
 from typing import Any
 
-DECIMALS = {"precision": 1, "recall": 1, "f1": 1, "rmse": 2, "mae": 2, "map_mse": 6,
+DECIMALS = {"precision": 1, "recall": 1, "f1": 1, "rmse": 2, "mae": 2, "mae_tp": 2, "map_mse": 6,
             "labelled": 0, "total": 0}
 MISSING = "-"
 

@@ -10,7 +10,10 @@ a sweep table is one line (a row with its run).
 Interpretations of the paper (its text is the source; where it is silent, the choice is named):
 
 - Table 2: eight cumulative variants on RMIT bounding-box crops (128 x 128 at the paper
-  profile), DAU-Net-32-3, 3 points (tips and shaft), MAE over the detected joints. "U-Net +
+  profile), DAU-Net-32-3, 3 points (tips and shaft). Its number is the MAE over every
+  annotated joint (metrics.json "mae"): the paper says the ground-truth box rules out false
+  detections, so no joint is left out; the MAE over the TPs (within 15 px, "mae_tp") is shown
+  beside it in columns of its own, which the paper does not have. "U-Net +
   augmentation" is the geometric policy without attention, with ReLU, no dropout and no label
   noise; "+ dropout" is 30% (the paper's RMIT rate) and replaces L2; the L2 weight is not in
   the paper (``T2_L2``); activations are ReLU until the "lrelu" / "rlrelu" rows.
@@ -81,6 +84,7 @@ class Axis:
       paper_row: the paper table's row name (rows; default: title).
       paper_column: the paper table's column key prefix (columns; the metric completes it).
       published_only: a column of published numbers only (Du et al.).
+      ours_only: a column of our numbers only, which the paper's table does not have.
     """
 
     title: str
@@ -91,6 +95,7 @@ class Axis:
     paper_row: str | None = None
     paper_column: tuple[str, ...] = ()
     published_only: bool = False
+    ours_only: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -142,7 +147,8 @@ class TableDef:
                                    columns=pick(self.columns, columns))
 
     def joints(self) -> list[str]:
-        return [a.joint for a in self.rows + self.columns if a.joint not in (None, MEAN)]
+        joints = [a.joint for a in self.rows + self.columns if a.joint not in (None, MEAN)]
+        return list(dict.fromkeys(joints))
 
 
 def _joint_rows(dataset: str, names: tuple[str, ...] | None = None) -> tuple[Axis, ...]:
@@ -237,16 +243,20 @@ def _mse_table(number, title, variants, notes) -> TableDef:
 
 
 _TABLE5_TV_FLAG = (("tv_boost", False),)
+_T2_JOINTS = (("Shaft", "Shaft"), ("Tip 1", "Tip1"), ("Tip 2", "Tip2"), ("Avr", MEAN))
 
 TABLES: dict[int, TableDef] = {t.number: t for t in (
     TableDef(
         2, "RMIT bounding-box crops, DAU-Net-32-3, 3 points: pixel error (MAE)", "Variant",
         tuple(Axis(name, run=spec) for name, spec in T2_VARIANTS),
         tuple(Axis(title, group="all", joint=joint, metrics=("mae",), paper_column=(title,))
-              for title, joint in (("Shaft", "Shaft"), ("Tip 1", "Tip1"), ("Tip 2", "Tip2"),
-                                   ("Avr", MEAN))),
-        notes=("Mean absolute error in original-frame pixels over the detected joints of the "
-               "crops (the ground-truth box excludes false detections).",
+              for title, joint in _T2_JOINTS)
+        + tuple(Axis(f"{title}, TPs only", group="all", joint=joint, metrics=("mae_tp",),
+                     ours_only=True) for title, joint in _T2_JOINTS),
+        notes=("Mean absolute error in original-frame pixels over every annotated joint of the "
+               "crops (the ground-truth box excludes false detections), as the paper's.",
+               "The 'TPs only' columns: the same over the joints within T = 15 px; the paper "
+               "has no such columns.",
                f"The L2 weight is not in the paper; {T2_L2:g} is used.")),
     TableDef(
         3, "RMIT end to end, DAU-Net-64-3 vs Du et al., T = 15 px", "Joint",
@@ -436,6 +446,7 @@ class TableBuilder:
                     run_spec, group, joint, metrics = _cell_coordinates(row, col)
                     paper_row = row.paper_row or row.title
                     published[(i, j)] = tuple(
+                        None if col.ours_only else
                         paper.value(paper_row, col.paper_column + row.paper_column + (m,))
                         for m in metrics)
                     if col.published_only:
