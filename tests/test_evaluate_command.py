@@ -112,12 +112,50 @@ def test_tv_gating_switch_hands_the_parser_the_tv_or_none(monkeypatch):
     assert seen == [pytest.approx(20.0), None]
 
 
+def _crop_oracle_distances(records, joints):
+    """(frames, joints) distance, frame px, of each joint to the oracle's prediction on 32 x 32
+    bounding-box crops, derived from the labels alone: the supplementary's box (D = the larger
+    side of the joints' extent, alpha = 1) widened to the pixels it overlaps and clipped to the
+    640 x 480 frame; the oracle map peaks at the crop pixel nearest to the joint, which maps
+    back through the window's own per-axis scale (pixel-centre alignment)."""
+    rows = []
+    for r in records:
+        xy = r.keypoints[0, [config.RMIT_SPEC.joint_index(n) for n in joints]].astype(np.float64)
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+        d = (hi - lo).max()
+        x0, y0 = np.maximum(0, np.floor(lo - d + 0.5))
+        x1, y1 = np.minimum([640, 480], np.ceil(hi + d + 0.5))
+        size, origin = np.array([x1 - x0, y1 - y0]), np.array([x0, y0])
+        u = (xy - origin + 0.5) * 32 / size - 0.5
+        assert (np.abs(u % 1 - 0.5) > 1e-6).all()  # no halfway joint: the nearest is unique
+        predicted = (np.round(u) + 0.5) * size / 32 - 0.5 + origin
+        rows.append(np.linalg.norm(predicted - xy, axis=1))
+    return np.array(rows)
+
+
 def test_rmit_crop_oracle_on_three_points(synthetic_data_dir, tmp_path):
     out = tmp_path / "eval"
     proc = _evaluate(["--dataset=rmit", "--oracle", "--profile=smoke", "--rmit_crops",
                       "--joints=Tip1,Tip2,Shaft", "--input_height=32", "--input_width=32",
                       f"--output_dir={out}"], synthetic_data_dir)
     summary = json.loads((out / "metrics.json").read_text())
-    assert summary["joints"] == ["Tip1", "Tip2", "Shaft"] and summary["rmit_crops"]
+    joints = ["Tip1", "Tip2", "Shaft"]
+    assert summary["joints"] == joints and summary["rmit_crops"]
     assert set(summary["groups"]["all"]) == {"Tip1", "Tip2", "Shaft", "Avr"}
     assert "Tip1" in proc.stdout and "End" not in proc.stdout.split("Precision / Recall")[1]
+    source = sources.resolve_source("rmit", data_root=os.path.join(
+        synthetic_data_dir, "synthetic", "rmit-smoke"))
+    records = [r for r in sources.load_split(source, "test")[0] if r.labelled]
+    dist = _crop_oracle_distances(records, joints)
+    assert summary["frames"] == len(records) == len(dist)
+    table = summary["groups"]["all"]
+    for j, name in enumerate(joints):
+        d = dist[:, j]
+        tp = d < 15.0
+        assert table[name]["tp"] == tp.sum() and table[name]["fn"] == (~tp).sum()
+        assert table[name]["precision"] == pytest.approx(tp.mean())
+        assert table[name]["recall"] == pytest.approx(tp.mean())
+        assert table[name]["rmse"] == pytest.approx(np.sqrt((d[tp] ** 2).mean()))
+        assert table[name]["mae"] == pytest.approx(d.mean())  # every joint (Table 2)
+        assert table[name]["mae_tp"] == pytest.approx(d[tp].mean())
+    assert table["Avr"]["mae"] == pytest.approx(dist.mean(axis=0).mean())
