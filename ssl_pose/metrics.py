@@ -1,7 +1,7 @@
 """Detection metrics of the paper (REFERENCE.md section 8) and the map MSE of Tables 4 and 7.
 
-Per joint type: precision, recall, F1, RMSE over true positives, and two MAEs, with a
-distance threshold T = ``spec.threshold_px`` in ORIGINAL-frame pixels. Every coordinate here is (x, y)
+Per joint type: precision, recall, F1, RMSE over true positives, and two MAEs, with a distance
+threshold T = ``spec.threshold_px`` in ORIGINAL-frame pixels. Every coordinate here is (x, y)
 original-frame pixels; NaN marks a missing joint (a NaN ground-truth joint is not a ground-truth
 joint, a NaN predicted joint is not a prediction).
 
