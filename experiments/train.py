@@ -74,8 +74,12 @@ def define_flags() -> None:
     flags.DEFINE_float("consistency", 1.0, "Mean teacher: maximum consistency weight xi.")
     flags.DEFINE_integer("rampup_steps", 20_000, "Mean teacher: sigmoid ramp-up length T.")
     flags.DEFINE_float("vat_epsilon", 1.0, "VAT: perturbation norm epsilon.")
-    flags.DEFINE_float("vat_xi", 1e-6, "VAT: power-iteration step xi.")
+    flags.DEFINE_float("vat_xi", 1e-6, "VAT: finite-difference step xi of "
+                       "--vat_power_method=original.")
     flags.DEFINE_integer("vat_power_iterations", 1, "VAT: power iterations.")
+    flags.DEFINE_enum("vat_power_method", S.VATSettings.power_method, list(S.VAT_POWER_METHODS),
+                      "VAT: 'exact' (J^T J u by a jvp and a vjp, shared dropout masks) or "
+                      "'original' (finite difference with --vat_xi, own masks per pass).")
     flags.DEFINE_string("pseudo_label_dir", None, "Pseudo-labelling: folder written by "
                         "experiments.pseudo_label.")
     flags.DEFINE_bool("zero_unlabelled_targets", False, "Pseudo-labelling as the original code "
@@ -152,7 +156,8 @@ def settings_from_flags() -> S.TrainSettings:
                                            consistency=FLAGS.consistency,
                                            rampup_steps=FLAGS.rampup_steps),
         vat=S.VATSettings(epsilon=FLAGS.vat_epsilon, xi=FLAGS.vat_xi,
-                          power_iterations=FLAGS.vat_power_iterations),
+                          power_iterations=FLAGS.vat_power_iterations,
+                          power_method=FLAGS.vat_power_method),
         pseudo_label=S.PseudoLabelSettings(
             folder=os.path.abspath(FLAGS.pseudo_label_dir) if FLAGS.pseudo_label_dir else None,
             zero_unlabelled_targets=FLAGS.zero_unlabelled_targets),

@@ -9,7 +9,14 @@ from ssl_pose.model.dau_net import (
     restore_weights,
     save_model_config,
 )
-from ssl_pose.model.layers import RLReLU, check_input_size, sample_rlrelu_slope, set_rlrelu_slope
+from ssl_pose.model.layers import (
+    RLReLU,
+    check_input_size,
+    dropout_seed_variables,
+    sample_rlrelu_slope,
+    set_dropout_seed,
+    set_rlrelu_slope,
+)
 from ssl_pose.model.original_checkpoint import LoadReport, load_original_checkpoint
 
 __all__ = [
@@ -19,6 +26,7 @@ __all__ = [
     "build_dau_net",
     "build_from_model_dir",
     "check_input_size",
+    "dropout_seed_variables",
     "load_model",
     "load_model_config",
     "load_original_checkpoint",
@@ -26,5 +34,6 @@ __all__ = [
     "restore_weights",
     "sample_rlrelu_slope",
     "save_model_config",
+    "set_dropout_seed",
     "set_rlrelu_slope",
 ]

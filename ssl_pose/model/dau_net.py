@@ -46,8 +46,10 @@ import tensorflow as tf
 from ssl_pose.model.layers import (
     ACTIVATIONS,
     RLRELU_MODES,
+    DropoutSeed,
     InputSizeCheck,
     RLReLUSlope,
+    SeededDropout,
     check_int as _check_int,
     make_activation,
 )
@@ -100,12 +102,19 @@ class _Builder:
         self.regularizer = keras.regularizers.L2(l2) if l2 > 0 else None
         self.slope = (RLReLUSlope() if activation == "rlrelu" and rlrelu_mode == "shared"
                       else None)
+        self.dropout_seed = DropoutSeed()
+        self.dropout_layers = 0
 
     def act(self, name):
         return make_activation(self.activation, name, self.slope, self.rlrelu_mode)
 
     def drop(self, x, name):
-        return keras.layers.Dropout(self.dropout, name=name)(x) if self.dropout else x
+        """``SeededDropout`` (shared ``DropoutSeed``, next layer index) on ``x``; x if rate 0."""
+        if not self.dropout:
+            return x
+        self.dropout_layers += 1
+        return SeededDropout(self.dropout, self.dropout_seed, self.dropout_layers - 1,
+                             name=name)(x)
 
     def main_conv(self, x, channels, init_features, name):
         return keras.layers.Conv2D(
@@ -166,6 +175,7 @@ def build_dau_net(base_features: int = 64, depth: int = 3, num_outputs: int = 9,
       depth: resolution levels (>= 2); ``depth - 1`` max-pools.
       num_outputs: output maps (9 EndoVis: joints then limbs; 4 RMIT).
       dropout: dropout rate after every conv (paper: 0.1 EndoVis, 0.3 RMIT); 0 drops the layers.
+        The layers share one dropout seed (``ssl_pose.model.set_dropout_seed``).
       attention: False gives the plain U-Net concatenation (Table 2's first row).
       activation: "rlrelu" (paper), "lrelu" (slope 0.2) or "relu" (Table 2).
       dilation: dilation rate of the main 3x3 convs (Table 4 tries 2).

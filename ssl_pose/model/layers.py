@@ -1,4 +1,5 @@
-"""Building blocks of DAU-Net: activations (RLReLU and friends) and the slope shared by RLReLUs.
+"""Building blocks of DAU-Net: activations (RLReLU and friends), the slope shared by RLReLUs, and
+dropout whose masks can be fixed for a training step.
 
 RLReLU (randomized leaky ReLU, Xu et al. 2015) is ``f(x) = relu(x) - a * relu(-x)``. During
 training ``a = 1 / U(3, 8)``; at inference ``a = 1 / 5.5`` (REFERENCE.md section 3).
@@ -17,6 +18,18 @@ Two ways of drawing ``a`` in training are offered:
   first draw it holds the inference slope 1/5.5.
 - ``"per_element"`` (Xu et al.'s definition): each element of each activation gets its own
   ``1 / U(3, 8)`` in every training call; nothing to do in the training loop.
+
+Dropout (``SeededDropout``): a Keras ``Dropout`` whose masks can be tied to a seed. One
+``DropoutSeed`` per network, created by ``build_dau_net`` and referenced by all its dropout layers,
+holds an int32 (2,) seed and whether it is in use. Until ``set_dropout_seed`` is first called,
+every training call draws fresh masks from the layer's own Keras ``SeedGenerator`` (Keras'
+behaviour). After it, every training call uses the masks of that seed (stateless, the seed folded
+with the layer's index and, under ``tf.distribute``, with the replica id, so replicas draw
+different masks), until it is called again: all forward passes of one step (VAT's clean, power
+iteration and adversarial passes) then share their masks. Unlike the RLReLU slope, the holder is
+not a dependency of the model, so model checkpoints and saved model directories keep the
+variables they had (``load_model`` and ``restore_weights`` read older ones); the training loop
+checkpoints it beside the model (``dropout_seed_variables``).
 
 Leaky ReLU (Table 2's "+ lrelu") uses the fixed slope 0.2, the default of TF1's
 ``tf.nn.leaky_relu`` that the original code would have used (the paper gives no value).
@@ -153,6 +166,71 @@ class RLReLU(keras.layers.Layer):
         return {**super().get_config(), "mode": self.mode}
 
 
+class DropoutSeed:
+    """The dropout seed shared by the ``SeededDropout`` layers of one network (module docstring).
+
+    Holds ``seed``, an int32 (2,) ``tf.Variable``, and ``active``, a bool scalar ``tf.Variable``
+    (False until ``assign`` is first called). A plain object rather than a ``tf.Module`` so that
+    a model referencing it does not track (and checkpoint) its variables. Create it inside the
+    ``tf.distribute`` strategy's scope of its model; an assignment in replica context keeps the
+    first replica's value (the layers fold in the replica id).
+    """
+
+    def __init__(self, name: str = "dropout_seed"):
+        sync = dict(trainable=False, synchronization=tf.VariableSynchronization.ON_WRITE,
+                    aggregation=tf.VariableAggregation.ONLY_FIRST_REPLICA)
+        self.seed = tf.Variable(tf.zeros([2], tf.int32), name=f"{name}_value", **sync)
+        self.active = tf.Variable(False, name=f"{name}_active", **sync)
+
+    @property
+    def variables(self) -> list:
+        """The holder's two variables (for a training checkpoint)."""
+        return [self.seed, self.active]
+
+    def assign(self, seed) -> None:
+        """Uses int32 (2,) ``seed`` for every following training call of the network."""
+        self.seed.assign(tf.cast(seed, tf.int32))
+        self.active.assign(True)
+
+    def layer_seed(self, index: int) -> tf.Tensor:
+        """The int32 (2,) stateless seed of the dropout layer ``index`` on this replica."""
+        seed = tf.random.experimental.stateless_fold_in(self.seed, index)
+        context = tf.distribute.get_replica_context()
+        replica = 0 if context is None else context.replica_id_in_sync_group
+        return tf.random.experimental.stateless_fold_in(seed, replica)
+
+
+class SeededDropout(keras.layers.Dropout):
+    """Keras ``Dropout`` (rate, scaling by 1 / (1 - rate)) whose masks follow ``dropout_seed``
+    when it is active (module docstring), otherwise the next seed of the layer's own Keras
+    ``SeedGenerator`` (which advances on every training call, seeded or not).
+
+    Args:
+      rate: fraction of the input units dropped, in (0, 1).
+      dropout_seed: the network's ``DropoutSeed`` (a layer built without one gets its own).
+      index: this layer's index among the network's dropout layers (distinct masks per layer).
+    The weights and the checkpointed state are those of ``keras.layers.Dropout``.
+    """
+
+    def __init__(self, rate: float, dropout_seed: DropoutSeed | None = None, index: int = 0,
+                 **kwargs):
+        super().__init__(rate, **kwargs)
+        self.dropout_seed = dropout_seed if dropout_seed is not None else DropoutSeed()
+        self.index = index
+
+    def call(self, inputs, training=False):
+        if not training or not self.rate:
+            return inputs
+        # A select, not tf.cond: forward-mode autodiff (VAT) cannot go through a cond. `own` is
+        # the seed Keras' Dropout would use.
+        own = tf.cast(tf.math.floormod(self.seed_generator.next(), tf.int32.max - 1), tf.int32)
+        seed = tf.where(self.dropout_seed.active, self.dropout_seed.layer_seed(self.index), own)
+        return tf.nn.experimental.stateless_dropout(inputs, self.rate, seed=seed)
+
+    def get_config(self):
+        return {**super().get_config(), "index": self.index}
+
+
 def make_activation(kind: str, name: str, slope: RLReLUSlope | None = None,
                     rlrelu_mode: str = "shared") -> keras.layers.Layer:
     """A Keras activation layer named ``name``: "relu", "lrelu" (slope 0.2) or "rlrelu"."""
@@ -165,16 +243,24 @@ def make_activation(kind: str, name: str, slope: RLReLUSlope | None = None,
     raise ValueError(f"unknown activation {kind!r}; expected one of {ACTIVATIONS}")
 
 
-def rlrelu_slopes(model: keras.Model) -> list[RLReLUSlope]:
-    """The distinct ``RLReLUSlope`` objects of the RLReLU layers of ``model`` (nested too)."""
-    found: dict[int, RLReLUSlope] = {}
+def _all_layers(model: keras.Model):
+    """Every layer of ``model``, nested models' layers included."""
     stack = list(model.layers)
     while stack:
         layer = stack.pop()
-        if isinstance(layer, RLReLU) and layer.slope is not None:
-            found.setdefault(id(layer.slope), layer.slope)
+        yield layer
         stack.extend(getattr(layer, "layers", ()))
-    return list(found.values())
+
+
+def _distinct(objects) -> list:
+    """``objects`` without repeats (by identity), in first-seen order."""
+    return list({id(o): o for o in objects}.values())
+
+
+def rlrelu_slopes(model: keras.Model) -> list[RLReLUSlope]:
+    """The distinct ``RLReLUSlope`` objects of the RLReLU layers of ``model`` (nested too)."""
+    return _distinct(layer.slope for layer in _all_layers(model)
+                     if isinstance(layer, RLReLU) and layer.slope is not None)
 
 
 def set_rlrelu_slope(model: keras.Model, value) -> None:
@@ -201,3 +287,26 @@ def sample_rlrelu_slope(model: keras.Model, rng: tf.random.Generator | None = No
     for slope in slopes[1:]:
         slope.assign(value)
     return value
+
+
+def dropout_seeds(model: keras.Model) -> list[DropoutSeed]:
+    """The distinct ``DropoutSeed`` objects of the ``SeededDropout`` layers of ``model``."""
+    return _distinct(layer.dropout_seed for layer in _all_layers(model)
+                     if isinstance(layer, SeededDropout))
+
+
+def set_dropout_seed(model: keras.Model, seed) -> None:
+    """From now on, every training-mode call of ``model`` uses the dropout masks of ``seed``.
+
+    ``seed``: int32 (2,) tensor (a stateless seed). Works eagerly and inside ``tf.function``
+    (also in a ``tf.distribute`` replica context, where the first replica's seed is kept and
+    each replica folds in its id). Call it again for new masks. A no-op for a model without
+    ``SeededDropout`` layers (dropout 0, other architectures).
+    """
+    for holder in dropout_seeds(model):
+        holder.assign(seed)
+
+
+def dropout_seed_variables(model: keras.Model) -> list[tf.Variable]:
+    """The variables of ``model``'s dropout seeds, to checkpoint beside the model."""
+    return [v for holder in dropout_seeds(model) for v in holder.variables]

@@ -4,8 +4,10 @@ One optimizer step (``train_step``, a ``tf.function``):
 
 1. draw the step's RLReLU slope ``a = 1 / U(3, 8)`` from the loop's ``tf.random.Generator`` and
    set it in every network of the method (one draw per step, shared by all forward passes and
-   all replicas; inference always uses 1/5.5), and draw the step's seed for stateless noise
-   (VAT's d), folded with the replica id;
+   all replicas; inference always uses 1/5.5); draw the student's dropout seed
+   (``set_dropout_seed``: all its forward passes of the step share their masks, each replica
+   its own; mean teacher's teacher keeps independent masks); and draw the step's seed for
+   stateless noise (VAT's d), folded with the replica id;
 2. on every replica (``strategy.run``): the method's loss terms under a gradient tape (plus
    Keras regularisation losses as ``l2``), the loss scaled for mixed_float16, gradients, and
    ``optimizer.apply_gradients`` (which all-reduces them by summation);
@@ -31,7 +33,13 @@ from typing import Callable
 import keras
 import tensorflow as tf
 
-from ssl_pose.model import build_dau_net, save_model_config, set_rlrelu_slope
+from ssl_pose.model import (
+    build_dau_net,
+    dropout_seed_variables,
+    save_model_config,
+    set_dropout_seed,
+    set_rlrelu_slope,
+)
 from ssl_pose.model.layers import RLRELU_LOWER, RLRELU_UPPER
 from ssl_pose.training import checkpointing
 from ssl_pose.training.ema import WeightEMA
@@ -245,7 +253,8 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
     generator = tf.random.Generator.from_seed(loop.seed)
     slope_models = task.slope_models(model)
     items = dict(model=model, optimizer=optimizer, step=step_var, rng=generator,
-                 seed_states=_seed_states(slope_models), **task.checkpoint_items())
+                 seed_states=_seed_states(slope_models),
+                 dropout_seed=dropout_seed_variables(model), **task.checkpoint_items())
     if average is not None:
         items["weight_average"] = average.shadow
     saver = checkpointing.CheckpointSaver(model_dir, tf.train.Checkpoint(**items),
@@ -263,6 +272,7 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
         slope = 1.0 / generator.uniform([], RLRELU_LOWER, RLRELU_UPPER)
         for m in slope_models:
             set_rlrelu_slope(m, slope)
+        set_dropout_seed(model, generator.make_seeds(1)[:, 0])
         seeds = generator.make_seeds(1)[:, 0]
         terms = strategy.run(_replica_step, args=(batch, step, seeds))
         totals = {k: strategy.reduce(tf.distribute.ReduceOp.SUM, v, axis=None)

@@ -25,6 +25,10 @@ METHODS = (SUPERVISED, MEAN_TEACHER, VAT, PSEUDO_LABEL)
 # unlabelled (mean teacher, VAT) or pseudo-labelled (pseudo-labelling).
 SEMI_SUPERVISED_METHODS = (MEAN_TEACHER, VAT, PSEUDO_LABEL)
 
+VAT_EXACT = "exact"
+VAT_ORIGINAL = "original"
+VAT_POWER_METHODS = (VAT_EXACT, VAT_ORIGINAL)  # ssl_pose.training.vat's module docstring
+
 PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 LR_SCHEDULES = ("constant", "cosine", "step")
 BEST_MODES = ("max", "min")
@@ -89,11 +93,15 @@ class MeanTeacherSettings:
 @dataclasses.dataclass(frozen=True)
 class VATSettings:
     """Virtual adversarial training (Miyato et al. 2018): ``epsilon`` in {0.1, 1, 10} (paper),
-    power-iteration step ``xi = 1e-6``, one power iteration."""
+    one power iteration. ``power_method``: "exact" (J^T J u by a jvp and a vjp, all passes of
+    a step sharing their dropout masks) or "original" (the finite difference with step ``xi``,
+    1e-6 as in the original code, each pass with its own dropout masks); ``xi`` is used by
+    "original" only. See ``ssl_pose.training.vat``."""
 
     epsilon: float = 1.0
     xi: float = 1e-6
     power_iterations: int = 1
+    power_method: str = VAT_EXACT
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,6 +298,9 @@ def validate(settings: TrainSettings) -> None:
         )
     if settings.vat.power_iterations < 1:
         raise ValueError(f"VAT power_iterations must be >= 1, got {settings.vat.power_iterations}")
+    if settings.vat.power_method not in VAT_POWER_METHODS:
+        raise ValueError(f"unknown VAT power_method {settings.vat.power_method!r}; expected one "
+                         f"of {VAT_POWER_METHODS}")
 
 
 def from_dict(values: dict[str, Any]) -> TrainSettings:
