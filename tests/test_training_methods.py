@@ -1,6 +1,7 @@
 """The four training methods: their losses on hand-computed inputs, VAT's perturbation, the
-mean teacher's EMA recurrence, the pseudo-label confidence rules, and a few dozen training steps
-of each on a tiny network fed by the real input pipeline on the smoke stand-in."""
+mean teacher's and VAT's loss terms on one batch with dropout, the mean teacher's EMA
+recurrence, the pseudo-label confidence rules, and a few dozen training steps of each on a tiny
+network fed by the real input pipeline on the smoke stand-in."""
 import dataclasses
 import math
 
@@ -10,22 +11,23 @@ import pytest
 import tensorflow as tf
 
 from ssl_pose.data import sources
-from ssl_pose.model import build_dau_net, restore_weights
+from ssl_pose.model import build_dau_net, restore_weights, set_dropout_seed
 from ssl_pose.training import model_config, train
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn
 from ssl_pose.training.pseudo_label import ConfidenceRule
 from ssl_pose.training.schedules import sigmoid_rampup
+from ssl_pose.training.mean_teacher import MeanTeacherTask
 from ssl_pose.training.supervised import SupervisedTask
-from ssl_pose.training.vat import adversarial_perturbation, normalize, vat_loss
+from ssl_pose.training.vat import VATTask, adversarial_perturbation, normalize, vat_loss
 
 H, W, BATCH = 32, 40, 5
 
 
-def tiny_settings(method, iterations=24, **loop):
+def tiny_settings(method, iterations=24, dropout=0.1, **loop):
     return S.TrainSettings(
         method=method,
-        model=S.ModelSettings(base_features=4, depth=2, dropout=0.0),
+        model=S.ModelSettings(base_features=4, depth=2, dropout=dropout),
         data=S.DataSettings(input_size=(H, W), augment="none", label_noise=0.0),
         optimizer=S.OptimizerSettings(learning_rate=3e-3),
         loop=S.LoopSettings(iterations=iterations, batch_size=BATCH, log_every=1000,
@@ -96,13 +98,46 @@ def test_vat_normalize_hand_example_and_unit_norm():
     np.testing.assert_allclose(normalize(d * 1e-20).numpy(), n, rtol=1e-4, atol=1e-7)
 
 
-def test_vat_perturbation_has_norm_epsilon_per_sample_and_channel():
+def jtj_product(model, x, u):
+    """J^T J u by reverse-over-reverse autodiff (J u = d/dv <J^T v, u>), independent of the
+    forward-mode product VAT uses."""
+    x = tf.convert_to_tensor(x)
+    with tf.GradientTape() as outer:
+        with tf.GradientTape() as inner:
+            inner.watch(x)
+            y = model(x, training=True)
+        v = tf.zeros_like(y)
+        outer.watch(v)
+        with tf.GradientTape() as vjp:
+            vjp.watch(x)
+            y = model(x, training=True)
+        jt_v = vjp.gradient(y, x, output_gradients=v)
+        ju = outer.gradient(tf.reduce_sum(jt_v * u), v)
+    with tf.GradientTape() as back:
+        back.watch(x)
+        y = model(x, training=True)
+    return back.gradient(y, x, output_gradients=ju)
+
+
+def expected_perturbation(model, x, seed, epsilon):
+    """eps * normalize(J^T J normalize(d)), d ~ N(0, I) from ``seed``."""
+    u = normalize(tf.random.stateless_normal(tf.shape(x), seed=seed))
+    return epsilon * normalize(jtj_product(model, x, u)).numpy()
+
+
+def cosine(a, b):
+    a, b = np.ravel(a), np.ravel(b)
+    return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
+
+
+def test_vat_perturbation_has_norm_epsilon_and_the_jtj_direction():
     model = build_dau_net(base_features=4, depth=2, num_outputs=9, dropout=0.0)
     images = tf.random.stateless_uniform([2, H, W, 3], [1, 2], -1.0, 1.0)
     clean = model(images, training=True)
-    r = adversarial_perturbation(model, images, clean, tf.constant([3, 4]), xi=1e-6,
-                                 epsilon=10.0).numpy()
+    seed = tf.constant([3, 4])
+    r = adversarial_perturbation(model, images, clean, seed, xi=1e-6, epsilon=10.0).numpy()
     np.testing.assert_allclose(np.sqrt((r**2).sum(axis=(1, 2))), 10.0, rtol=1e-4)
+    assert cosine(r, expected_perturbation(model, images, seed, 10.0)) >= 0.99
 
 
 def test_vat_loss_is_zero_for_a_network_that_ignores_its_input():
@@ -115,6 +150,74 @@ def test_vat_loss_is_zero_for_a_network_that_ignores_its_input():
     r = adversarial_perturbation(model, images, clean, tf.constant([1, 1]), 1e-6, 1.0)
     assert np.all(np.isfinite(r.numpy())) and float(tf.reduce_max(tf.abs(r))) == 0.0
     assert float(vat_loss(model, images, clean, tf.constant([1, 1]), 1e-6, 1.0)) == 0.0
+
+
+def one_batch(labelled=4, unlabelled=1):
+    n = labelled + unlabelled
+    return {"image": tf.random.stateless_uniform([n, H, W, 3], [7, 1], -1.0, 1.0),
+            "targets": tf.random.stateless_uniform([n, H, W, 9], [7, 2], 0.0, 1.0),
+            "label_mask": tf.constant([1.0] * labelled + [0.0] * unlabelled)}
+
+
+def by_hand_supervised(predictions, batch):
+    """Mean over labelled samples of each sample's MSE (numpy)."""
+    mse = ((predictions - batch["targets"].numpy()) ** 2).mean(axis=(1, 2, 3))
+    mask = batch["label_mask"].numpy()
+    return float((mse * mask).sum() / mask.sum())
+
+
+def test_mean_teacher_total_for_one_batch_with_dropout():
+    """total = supervised + w(t) * xi * MSE(teacher, student); the teacher (a copy of the
+    student at the start) keeps its own dropout masks."""
+    settings = S.resolve(dataclasses.replace(
+        tiny_settings("mean_teacher"),
+        mean_teacher=S.MeanTeacherSettings(consistency=0.1, rampup_steps=100)))
+    config = model_config(settings)
+    model = build_dau_net(**config)
+    task = MeanTeacherTask(settings)
+    task.build(model, lambda: build_dau_net(**config))
+    batch = one_batch()
+    set_dropout_seed(model, tf.constant([2, 5]))
+    teacher_states = [v for v in task.teacher.variables if "seed_generator" in v.path]
+    saved = [v.numpy() for v in teacher_states]
+    terms, _ = task.compute_losses(model, batch, tf.constant(50, tf.int64), tf.constant([1, 1]))
+    for v, value in zip(teacher_states, saved):  # replay the teacher's masks
+        v.assign(value)
+    teacher = task.teacher(batch["image"], training=True).numpy()
+    student = model(batch["image"], training=True).numpy()
+    assert np.abs(teacher - student).max() > 1e-3  # same weights, other masks
+    consistency = float(((teacher - student) ** 2).mean())
+    supervised = by_hand_supervised(student, batch)
+    weight = math.exp(-5 * (1 - 50 / 100) ** 2) * 0.1
+    assert float(terms["supervised"]) == pytest.approx(supervised, rel=1e-5)
+    assert float(terms["consistency"]) == pytest.approx(consistency, rel=1e-5)
+    assert float(terms["total"]) == pytest.approx(supervised + weight * consistency, rel=1e-5)
+
+
+def test_vat_total_for_one_batch_with_dropout():
+    """total = supervised + MSE(f(x), f(x + r_adv)), all passes with the step's masks."""
+    settings = S.resolve(dataclasses.replace(tiny_settings("vat"),
+                                             vat=S.VATSettings(epsilon=0.5)))
+    model = build_dau_net(**model_config(settings))
+    batch, seed = one_batch(), tf.constant([3, 3])
+    set_dropout_seed(model, tf.constant([4, 9]))
+    terms, _ = VATTask(settings).compute_losses(model, batch, tf.constant(0, tf.int64), seed)
+    clean = model(batch["image"], training=True).numpy()
+    r_adv = expected_perturbation(model, batch["image"], seed, 0.5)
+    adversarial = model(batch["image"] + r_adv, training=True).numpy()
+    vat = float(((clean - adversarial) ** 2).mean())
+    supervised = by_hand_supervised(clean, batch)
+    assert float(terms["vat"]) == pytest.approx(vat, rel=1e-4) and vat > 0
+    assert float(terms["total"]) == pytest.approx(supervised + vat, rel=1e-4)
+
+
+def test_the_loop_seeds_the_students_dropout_and_checkpoints_it(smoke_source, tmp_path):
+    settings = tiny_settings("mean_teacher", iterations=1)
+    train(settings, dataset_fn(settings, smoke_source), str(tmp_path), progress_stream=_Null())
+    reader = tf.train.load_checkpoint(str(tmp_path))
+    names = [k for k in reader.get_variable_to_shape_map() if k.startswith("dropout_seed/")]
+    assert len(names) == 2
+    assert [bool(reader.get_tensor(k)) for k in names if reader.get_tensor(k).ndim == 0] == [True]
 
 
 @pytest.mark.parametrize("method", S.METHODS)
@@ -132,6 +235,14 @@ def test_each_method_trains_and_writes_a_checkpoint(method, smoke_source, tmp_pa
                       "mean_teacher": {"supervised", "consistency", "total"},
                       "vat": {"supervised", "vat", "total"}}[method]
     assert set(result.history[0]) == expected_terms
+    for step, h in enumerate(result.history):
+        if method == "mean_teacher":  # xi = 1, T = 20,000 steps
+            weight = math.exp(-5 * (1 - step / 20_000) ** 2)
+            assert h["total"] == pytest.approx(h["supervised"] + weight * h["consistency"],
+                                               rel=1e-5)
+        elif method == "vat":
+            assert h["total"] == pytest.approx(h["supervised"] + h["vat"], rel=1e-5)
+            assert h["vat"] > 0
     model = build_dau_net(**model_config(S.resolve(settings)))
     restore_weights(model, str(tmp_path))
     assert (tmp_path / "settings.json").is_file() and (tmp_path / "model_config.json").is_file()

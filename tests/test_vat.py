@@ -22,7 +22,7 @@ SIDE = 8  # Jacobians are built explicitly: (8 * 8 * 9) x (8 * 8 * 3) for one sa
 
 
 def tiny_net(dropout=0.0):
-    return build_dau_net(base_features=4, depth=3, num_outputs=9, dropout=dropout)
+    return build_dau_net(base_features=4, depth=2, num_outputs=9, dropout=dropout)
 
 
 def images(batch=1, side=SIDE, seed=(1, 2)):
