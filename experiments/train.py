@@ -108,8 +108,10 @@ def define_flags() -> None:
     flags.DEFINE_integer("warmup_steps", 0, "Linear learning-rate warm-up steps.")
     flags.DEFINE_float("weight_average_decay", None, "EMA decay of an averaged copy of the weights "
                        "used for evaluation and written to model_dir/averaged (off by default).")
-    flags.DEFINE_enum("precision", "float32", list(S.PRECISIONS), "Keras dtype policy; "
-                      "mixed_float16 adds loss scaling.")
+    flags.DEFINE_enum("precision", "float32", [*S.PRECISIONS, S.AUTO], "Keras dtype policy; "
+                      "mixed_float16 adds loss scaling; auto: mixed_float16 on a GPU, "
+                      "mixed_bfloat16 on a CPU with native bfloat16 (AMX / AVX512-BF16), "
+                      "else float32.")
     flags.DEFINE_integer("seed", 0, "Seed of initialisation, input pipeline and training noise.")
     flags.DEFINE_bool("deterministic", False, "Deterministic TF ops (reproducible, slower).")
     # Run.

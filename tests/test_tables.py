@@ -17,6 +17,7 @@ import sys
 
 import pytest
 
+from ssl_pose import hardware
 from ssl_pose.reproduction import paper_numbers as pn
 from ssl_pose.reproduction import profiles, render, runs, tables
 
@@ -638,7 +639,7 @@ def test_header_names_the_sweep_scale_and_its_sizes(tmp_path):
     table7 = header("quick", 7)
     assert (f"Profile quick, endovis: DAU-Net-64-3 trained as DAU-Net-16-4; {h}x{w} inputs; "
             f"{quick.dataset('endovis', 'sweep').iterations} iterations of batch 5; "
-            "mixed_bfloat16.") in table7
+            f"{hardware.resolve_precision('auto')}.") in table7
     sweep = [line for line in table7 if line.startswith("Sweep scale:")]
     assert len(sweep) == 1 and "6 models" in sweep[0]
     assert f"({mh}x{mw} inputs, {quick.dataset('endovis').iterations} iterations)" in sweep[0]

@@ -8,9 +8,11 @@
 ``quick`` (the default)
     The synthetic stand-in at reduced scale, sized for a 2-core CPU: EndoVis 128 x 160 and
     RMIT 96 x 128 inputs, DAU-Net-16-4 in place of DAU-Net-64-3 (DAU-Net-8-4 for DAU-Net-32-3),
-    a few thousand iterations with a cosine learning-rate decay and weight averaging, bfloat16
-    mixed precision (RMIT: 10% dropout for such short runs). Its numbers show the pipeline
-    learns; they are not the paper's experiment.
+    a few thousand iterations with a cosine learning-rate decay and weight averaging, and the
+    precision this machine runs fastest ("auto": bfloat16 mixed precision on a CPU with native
+    bfloat16, float32 on one without, where bfloat16 is emulated and slower; RMIT: 10% dropout
+    for such short runs). Its numbers show the pipeline learns; they are not the paper's
+    experiment.
 
     The quick profile has a second, smaller **sweep scale** for the EndoVis tables that train
     many models (Tables 4, 7, 8: five, six and four models, three of them VAT, whose step
@@ -35,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 
 from ssl_pose import config
+from ssl_pose.hardware import AUTO, resolve_precision
 
 PAPER, QUICK, SMOKE = "paper", "quick", "smoke"
 MAIN, SWEEP = "main", "sweep"
@@ -54,7 +57,9 @@ class DatasetProfile:
       base_features: paper model name -> base feature count trained at this profile.
       depth: DAU-Net depth (resolution levels).
       iterations, batch_size: optimizer steps and samples per step.
-      precision: Keras dtype policy ("float32", "mixed_bfloat16", "mixed_float16").
+      precision: Keras dtype policy ("float32", "mixed_bfloat16", "mixed_float16"), or "auto"
+        for the one this machine runs fastest (``ssl_pose.hardware``), resolved by
+        ``train_flags`` so that a run's flags and cache key name the policy it trained with.
       checkpoint_every: checkpoint interval; None leaves the train command's default.
       extra_flags: further train flags of every run at this profile, e.g. the learning-rate
         schedule and weight averaging that short CPU runs need (the paper uses neither).
@@ -81,12 +86,17 @@ class DatasetProfile:
                 f"unknown model {model!r}; expected one of {tuple(self.base_features)}")
         return self.base_features[model]
 
+    @property
+    def resolved_precision(self) -> str:
+        """``precision`` with "auto" resolved for this machine."""
+        return resolve_precision(self.precision)
+
     def train_flags(self, model: str, crops: bool = False) -> dict[str, object]:
         """Train-command flags of a run of ``model`` at this profile (``crops``: Table 2)."""
         height, width = (self.crop_size, self.crop_size) if crops else self.input_size
         flags = {"base_features": self.features(model), "depth": self.depth,
                  "input_height": height, "input_width": width, "iterations": self.iterations,
-                 "batch_size": self.batch_size, "precision": self.precision}
+                 "batch_size": self.batch_size, "precision": self.resolved_precision}
         if self.checkpoint_every is not None:
             flags["checkpoint_every"] = self.checkpoint_every
         flags.update(self.extra_flags)
@@ -144,9 +154,9 @@ _TABLE = {
         # 3 it never found it: README, "Quick-profile results"); short runs decay the learning
         # rate and evaluate an average of the weights.
         config.ENDOVIS: DatasetProfile((128, 160), None, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
-                                       4, 3000, 5, "mixed_bfloat16", 500, _QUICK_SCHEDULE),
+                                       4, 3000, 5, AUTO, 500, _QUICK_SCHEDULE),
         config.RMIT: DatasetProfile((96, 128), 64, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
-                                    4, 2500, 5, "mixed_bfloat16", 500,
+                                    4, 2500, 5, AUTO, 500,
                                     _QUICK_SCHEDULE + (("dropout", 0.1),)),
     },
     SMOKE: {

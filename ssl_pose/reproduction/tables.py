@@ -204,8 +204,10 @@ PSEUDO_LABELLING = run("tv-confident", ENDOVIS, "pseudo_label", teacher=ENDOVIS_
 SWEEP_SUPERVISED = run("baseline", ENDOVIS, scale=SWEEP)
 SWEEP_PSEUDO_LABELLING = run("tv-confident", ENDOVIS, "pseudo_label", teacher=SWEEP_SUPERVISED,
                              scale=SWEEP)
-# VAT always trains in float32: its power-iteration step xi = 1e-6 is below the resolution of
-# bfloat16 / float16 inputs, which would make every adversarial direction zero.
+# VAT trains in float32. The original finite-difference power method (--vat_power_method=
+# original) needs it: its step xi = 1e-6 is below the resolution of bfloat16 / float16 inputs.
+# The default exact method also holds under mixed_bfloat16 (tests/test_vat.py); whether it
+# trains faster there has not been measured since (README, "Quick-profile results").
 VAT_EPS = {eps: run(f"eps{eps:g}", ENDOVIS, "vat", vat_epsilon=eps, precision="float32",
                     scale=SWEEP)
            for eps in (1.0, 0.1, 10.0)}
@@ -532,7 +534,7 @@ class TableBuilder:
             size = (f"{dp.crop_size}x{dp.crop_size} crops" if crops
                     else f"{dp.input_size[0]}x{dp.input_size[1]} inputs")
             lines.append(f"Profile {profile.name}, {dataset}: {sizes}; {size}; "
-                         f"{dp.iterations} iterations of batch {dp.batch_size}; {dp.precision}.")
+                         f"{dp.iterations} iterations of batch {dp.batch_size}; {dp.resolved_precision}.")
             main = profile.dataset(dataset, MAIN)
             if dp != main:
                 lines.append(

@@ -15,6 +15,7 @@ import json
 from typing import Any
 
 from ssl_pose import config
+from ssl_pose.hardware import AUTO, resolve_precision
 from ssl_pose.data.records import check_validation_fraction
 
 SUPERVISED = "supervised"
@@ -164,6 +165,8 @@ class LoopSettings:
     loss; results selected that way must be labelled as such).
     ``loss_scale_factor`` multiplies the supervised loss: 1.0 follows the paper; the original
     code's extra ``batch / n_labelled`` factor (1.25 for batch 5) is reached with 1.25.
+    ``precision``: a Keras dtype policy of ``PRECISIONS``, or "auto", which :func:`resolve`
+    replaces by the one this machine runs fastest (``ssl_pose.hardware.resolve_precision``).
     """
 
     iterations: int = 50_000
@@ -251,7 +254,7 @@ def resolve(settings: TrainSettings) -> TrainSettings:
         augment=data.augment or spec.augment_policy,
         joints=tuple(data.joints) if data.joints else None,
     )
-    loop = settings.loop
+    loop = dataclasses.replace(settings.loop, precision=resolve_precision(settings.loop.precision))
     if loop.checkpoint_every is None:
         loop = dataclasses.replace(
             loop, checkpoint_every=250 if settings.method == VAT else 200

@@ -1,0 +1,53 @@
+"""What the machine computes fast: the ``precision="auto"`` choice of a Keras dtype policy.
+
+``auto`` resolves to ``mixed_float16`` (with loss scaling in the training loop) when TensorFlow
+sees a GPU, to ``mixed_bfloat16`` when the CPU computes bfloat16 natively (AMX-BF16 or
+AVX512-BF16 in ``/proc/cpuinfo``), and to ``float32`` otherwise: on a CPU without native
+bfloat16, TensorFlow emulates it and a mixed_bfloat16 training step is several times slower
+than a float32 one (README.md, "Speed").
+"""
+from __future__ import annotations
+
+AUTO = "auto"
+CONCRETE_PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
+BFLOAT16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
+CPUINFO = "/proc/cpuinfo"
+
+
+def cpu_flags(path: str = CPUINFO) -> set[str]:
+    """The feature flags of the first CPU listed in ``path`` (empty where it is unreadable,
+    e.g. off Linux)."""
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def has_native_bfloat16(flags: set[str] | None = None) -> bool:
+    """Whether the CPU (``flags``, default ``cpu_flags()``) computes bfloat16 natively."""
+    flags = cpu_flags() if flags is None else flags
+    return any(f in flags for f in BFLOAT16_CPU_FLAGS)
+
+
+def has_gpu() -> bool:
+    """Whether TensorFlow sees at least one GPU."""
+    import tensorflow as tf
+
+    return bool(tf.config.list_physical_devices("GPU"))
+
+
+def resolve_precision(precision: str, gpu: bool | None = None,
+                      native_bfloat16: bool | None = None) -> str:
+    """``precision`` itself when concrete; for ``"auto"`` the policy this machine runs fastest
+    (module docstring). ``gpu`` / ``native_bfloat16`` override the detection (tests)."""
+    if precision != AUTO:
+        return precision
+    if has_gpu() if gpu is None else gpu:
+        return "mixed_float16"
+    if has_native_bfloat16() if native_bfloat16 is None else native_bfloat16:
+        return "mixed_bfloat16"
+    return "float32"

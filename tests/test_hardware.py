@@ -1,0 +1,53 @@
+"""precision="auto": the dtype policy chosen from the machine's GPU and CPU features."""
+import dataclasses
+
+import pytest
+
+from ssl_pose import hardware
+from ssl_pose.reproduction.profiles import get_profile
+from ssl_pose.training import settings as S
+
+CPUINFO = """processor\t: 0
+model name\t: Some CPU
+flags\t\t: fpu sse2 avx2 avx512f {extra}
+processor\t: 1
+flags\t\t: fpu
+"""
+
+
+@pytest.mark.parametrize("extra, native", [("amx_bf16 amx_tile", True), ("avx512_bf16", True),
+                                           ("avx512_vnni", False), ("", False)])
+def test_native_bfloat16_is_read_from_the_first_cpus_flags(tmp_path, extra, native):
+    path = tmp_path / "cpuinfo"
+    path.write_text(CPUINFO.format(extra=extra))
+    assert hardware.has_native_bfloat16(hardware.cpu_flags(str(path))) is native
+
+
+def test_unreadable_cpuinfo_means_no_flags(tmp_path):
+    assert hardware.cpu_flags(str(tmp_path / "missing")) == set()
+
+
+@pytest.mark.parametrize("gpu, native, expected", [(True, True, "mixed_float16"),
+                                                   (True, False, "mixed_float16"),
+                                                   (False, True, "mixed_bfloat16"),
+                                                   (False, False, "float32")])
+def test_auto_prefers_a_gpu_then_native_bfloat16_then_float32(gpu, native, expected):
+    assert hardware.resolve_precision("auto", gpu=gpu, native_bfloat16=native) == expected
+
+
+@pytest.mark.parametrize("precision", ["float32", "mixed_bfloat16", "mixed_float16"])
+def test_a_concrete_precision_is_kept(precision):
+    assert hardware.resolve_precision(precision, gpu=True, native_bfloat16=False) == precision
+
+
+def test_settings_and_profiles_record_the_resolved_policy(monkeypatch):
+    monkeypatch.setattr(hardware, "has_gpu", lambda: False)
+    monkeypatch.setattr(hardware, "has_native_bfloat16", lambda flags=None: False)
+    resolved = S.resolve(dataclasses.replace(S.TrainSettings(), loop=S.LoopSettings(
+        precision="auto")))
+    assert resolved.loop.precision == "float32"
+    quick = get_profile("quick").dataset("endovis")
+    assert quick.precision == "auto"
+    assert quick.train_flags("DAU-Net-64-3")["precision"] == "float32"
+    monkeypatch.setattr(hardware, "has_native_bfloat16", lambda flags=None: True)
+    assert quick.train_flags("DAU-Net-64-3")["precision"] == "mixed_bfloat16"
