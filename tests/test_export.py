@@ -14,7 +14,8 @@ from experiments.convert_checkpoint import convert
 from experiments.export import EXPORT_CONFIG, export
 from ssl_pose.confidence import total_variation_np
 from ssl_pose.model import build_dau_net, load_model, save_model_config
-from test_original_checkpoint import _images, _original_arrays, _save_tf1
+from original_tf1 import original_arrays, save_tf1
+from test_original_checkpoint import BASE, DEPTH, OUTPUTS, _images
 
 CONFIG = dict(base_features=4, depth=2, num_outputs=9, dropout=0.1)
 
@@ -87,7 +88,7 @@ def test_export_rejects_bad_arguments_before_work(tmp_path):
 
 def test_convert_checkpoint_command_writes_a_model_directory(tmp_path):
     original = str(tmp_path / "original" / "model.ckpt-50000")
-    expected = _save_tf1(original, _original_arrays(), _images())
+    expected = save_tf1(original, original_arrays(BASE, DEPTH, OUTPUTS), _images())
     out = tmp_path / "converted"
     convert_checkpoint.run(_parse(convert_checkpoint, f"--original={original}", f"--output={out}"))
     with open(out / "model_config.json") as f:
@@ -108,7 +109,7 @@ def test_convert_checkpoint_errors(tmp_path):
     with pytest.raises(flags.IllegalFlagValueError, match="depth"):
         _parse(convert_checkpoint, "--original=x", "--output=y", "--depth=1")
     original = str(tmp_path / "model.ckpt")
-    _save_tf1(original, _original_arrays())
+    save_tf1(original, original_arrays(BASE, DEPTH, OUTPUTS))
     with pytest.raises(ValueError, match=r"tensors with a different shape"):
         convert(original, str(tmp_path / "out"), base_features=16)
     assert not os.path.exists(tmp_path / "out" / "model_config.json")
