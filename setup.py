@@ -4,11 +4,18 @@ TensorFlow and Keras are pinned to one tested release: the model's variable layo
 original-checkpoint import and the SavedModel export are checked against it, and a silent
 upgrade of either changes numbers users compare against.
 """
+import os
+import re
+
 from setuptools import find_packages, setup
+
+# The one place the version is written (it is part of every table run's cache key).
+with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "ssl_pose", "__init__.py")) as f:
+    VERSION = re.search(r'^__version__ = "([^"]+)"', f.read(), re.M).group(1)
 
 setup(
     name="ssl-pose",
-    version="0.1.0",
+    version=VERSION,
     description="DAU-Net and semi-supervised 2D pose estimation of surgical instruments",
     python_requires=">=3.11,<3.12",
     packages=find_packages(include=["ssl_pose", "ssl_pose.*", "experiments", "experiments.*"]),

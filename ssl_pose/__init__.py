@@ -4,4 +4,4 @@ A TensorFlow 2 reproduction of Kayhan et al., "Deep Attention Based Semi-Supervi
 Estimation for Surgical Instruments" (arXiv:1912.04618).
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
