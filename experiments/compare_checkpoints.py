@@ -56,7 +56,7 @@ CHECKPOINT_FLAGS = (("checkpoint", False, None), ("original_checkpoint", True, "
                     ("checkpoint_b", False, None),
                     ("original_checkpoint_b", True, "original_ema_b"))
 # experiments.evaluate flags that have no meaning when two networks are compared
-_UNUSED_FLAGS = ("oracle", "oracle_noise", "predictions")
+_UNUSED_FLAGS = ("oracle", "oracle_noise", "predictions", "seed")
 B_LIMB_COLOUR = (255, 0, 255)  # RGB magenta: no joint has it
 
 
