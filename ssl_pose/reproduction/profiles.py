@@ -141,6 +141,9 @@ class Profile:
 _PAPER_FEATURES = {"DAU-Net-64-3": 64, "DAU-Net-32-3": 32}
 _QUICK_SCHEDULE = (("lr_schedule", "cosine"), ("lr_final_fraction", 0.05),
                    ("weight_average_decay", 0.99))
+# Deterministic TF ops, so that `make tableN` gives the README's numbers again on the same kind
+# of machine; measured at no cost on a float32 quick run (README, "Quick-profile results").
+_REPRODUCIBLE = (("deterministic", True),)
 
 # The values the lead tunes live here, one row per dataset and profile.
 _TABLE = {
@@ -154,10 +157,10 @@ _TABLE = {
         # 3 it never found it: README, "Quick-profile results"); short runs decay the learning
         # rate and evaluate an average of the weights.
         config.ENDOVIS: DatasetProfile((128, 160), None, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
-                                       4, 3000, 5, AUTO, 500, _QUICK_SCHEDULE),
+                                       4, 3000, 5, AUTO, 500, _QUICK_SCHEDULE + _REPRODUCIBLE),
         config.RMIT: DatasetProfile((96, 128), 64, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
                                     4, 2500, 5, AUTO, 500,
-                                    _QUICK_SCHEDULE + (("dropout", 0.1),)),
+                                    _QUICK_SCHEDULE + _REPRODUCIBLE + (("dropout", 0.1),)),
     },
     SMOKE: {
         config.ENDOVIS: DatasetProfile((32, 40), None, {"DAU-Net-64-3": 4, "DAU-Net-32-3": 4},
