@@ -5,6 +5,7 @@ import os
 
 import numpy as np
 import pytest
+from absl import logging as absl_logging
 
 from ssl_pose.data import endovis, layout
 
@@ -235,8 +236,14 @@ def test_summary_block_and_log_lines(tmp_path, caplog):
     assert text.splitlines()[0].endswith(": 1 labelled / 2 frames")
     assert "  duplicate_joint_dropped: 1  (" in text and "train1/000001" in text
     assert len(text.splitlines()) == 1 + len(endovis.ENDOVIS_QUIRKS)
-    with caplog.at_level(logging.INFO):
-        summary.log()
+    # absl's own level follows its --verbosity flag once any test has parsed flags in-process
+    was = absl_logging.get_verbosity()
+    absl_logging.set_verbosity(absl_logging.INFO)
+    try:
+        with caplog.at_level(logging.INFO):
+            summary.log()
+    finally:
+        absl_logging.set_verbosity(was)
     messages = [r.getMessage() for r in caplog.records]
     assert len(messages) == 1 + len(endovis.ENDOVIS_QUIRKS)
     assert any("idless_dropped: 0" in m for m in messages)
