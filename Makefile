@@ -19,7 +19,7 @@ $(STAMP): setup.py
 	@touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest tests
+	$(PY) -m pytest tests --durations=15
 
 bench: $(STAMP)
 	$(PY) -m experiments.benchmark
