@@ -380,7 +380,9 @@ def _report(pair, sides, spec, source, input_size, size_from, output_dir):
     stats.update(map_mse_a=pair.a.map_mse, map_mse_b=pair.b.map_mse)
     header = {"dataset": spec.name, "split": FLAGS.split, "data": source.description,
               "synthetic": source.synthetic, "a": sides[0].described, "b": sides[1].described,
-              "rule": pair.a.rule, "tv_boost": FLAGS.tv_boost, "joints": list(spec.joint_names),
+              "rule": pair.a.rule, "tv_boost": FLAGS.tv_boost,
+              "postprocess": evaluate.postprocess_record(pair.a, spec),
+              "joints": list(spec.joint_names),
               "rmit_crops": FLAGS.rmit_crops, "input_size": list(input_size),
               "input_size_from": size_from, "frames": len(frames),
               "skipped_frames": pair.a.skipped}
@@ -402,6 +404,7 @@ def main(argv):
     if FLAGS.overlays:
         _check_output(FLAGS.overlays, None)
     from ssl_pose import comparison, config, evaluation
+    from ssl_pose.postprocess import PostprocessSettings
 
     full_spec = config.get_spec(FLAGS.dataset)
     spec = config.with_joints(full_spec, FLAGS.joints) if FLAGS.joints else full_spec
@@ -412,7 +415,10 @@ def main(argv):
         print(f"{side.name}: {side.described}")
     print(f"input {input_size[0]} x {input_size[1]} ({size_from})")
     source, table = _frame_table(full_spec, spec, input_size)
-    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost)
+    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost,
+                                       postprocess=PostprocessSettings(parse=FLAGS.parse))
+    print(f"post-processing: parse '{FLAGS.parse}', TV-gated high-boost "
+          f"{'on' if FLAGS.tv_boost else 'off'}, metric rule '{FLAGS.metric_rule}'")
     pair = comparison.evaluate_pair(_batches(spec, table, input_size, predictors, channels),
                                     list(table.records), spec, input_size, settings,
                                     skipped=len(table.skipped), windows=table.windows)

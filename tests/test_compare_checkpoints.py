@@ -182,9 +182,11 @@ def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path):
     out, overlays = tmp_path / "compare", tmp_path / "overlays"
     _compare_in_process([f"--original_checkpoint={models['original']}",
                          f"--original_checkpoint_b={models['constant']}", f"--output_dir={out}",
-                         f"--overlays={overlays}", "--disagreements=2", *SIZE_FLAGS],
+                         f"--overlays={overlays}", "--disagreements=2", "--parse=extended",
+                         *SIZE_FLAGS],
                         smoke_endovis_root)
     spec, records = config.ENDOVIS_SPEC, models["records"]
+    assert json.loads((out / "comparison.json").read_text())["postprocess"]["parse"] == "extended"
     cells = _metric_cells(out)
     groups = metrics.sequence_groups(spec)
     for group in ("seen", "unseen", "all"):
