@@ -3,7 +3,7 @@
 A training checkpoint (``tf.train.Checkpoint``) holds the model (attribute ``model``, so
 ``ssl_pose.model.restore_weights`` reads it), the optimizer (Adam moments, iteration count, loss
 scale), the step, the ``tf.random.Generator`` of the loop, the models' random-seed states
-(dropout), and the method's state (mean teacher's ``teacher``) and, when enabled, the weight
+(dropout), the student's per-step dropout seed (``dropout_seed``), and the method's state (mean teacher's ``teacher``) and, when enabled, the weight
 average. It does **not** hold a tf.data iterator: the input pipeline is rebuilt with
 ``dataset_fn(start_step)``, whose element k is the batch of global step ``start_step + k``, so the
 step alone restores the input position.
