@@ -313,6 +313,9 @@ def main(argv):
     except loop.NonFiniteLossError as e:
         print(f"error: {e}")
         return 3
+    except checkpointing.IncompatibleCheckpointError as e:
+        print(f"error: {e}")
+        return 1
     print(f"{result.status} at step {result.step}; latest checkpoint {result.checkpoint}"
           + (f"; best {result.best}" if result.best else ""))
     return 0 if result.status == loop.COMPLETED else 2

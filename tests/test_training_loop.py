@@ -268,3 +268,17 @@ def test_weight_average_is_evaluated_and_exported(source, tmp_path):
                                    atol=1e-7)
         np.testing.assert_array_equal(seen, avg.numpy())
     assert not all(np.array_equal(a, b.numpy()) for a, b in zip(initial, trained.weights))
+
+
+def test_a_checkpoint_lacking_part_of_the_training_state_is_refused_by_name(tmp_path):
+    """A checkpoint of an older layout (here: without the dropout seed) does not resume: one
+    error that names the checkpoint and the state it lacks, instead of TensorFlow's assertion."""
+    from ssl_pose.training.checkpointing import CheckpointSaver, IncompatibleCheckpointError
+
+    weight = tf.Variable(1.0, name="weight")
+    CheckpointSaver(str(tmp_path), tf.train.Checkpoint(weight=weight), 1).save(5)
+    seed = tf.Variable([0, 0], name="dropout_seed_value")
+    saver = CheckpointSaver(str(tmp_path), tf.train.Checkpoint(weight=weight, seed=seed), 1)
+    with pytest.raises(IncompatibleCheckpointError,
+                       match=r"cannot resume from .*ckpt-5: .*\(dropout_seed_value:0\)"):
+        saver.restore_latest()

@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 
@@ -30,6 +31,10 @@ from ssl_pose.model import load_model_config, save_model_config
 CHECKPOINT_PREFIX = "ckpt"
 BEST_DIR = "best"
 BEST_STATE = "best.json"
+
+
+class IncompatibleCheckpointError(ValueError):
+    """A model directory's latest checkpoint cannot restore this run's training state."""
 
 
 def check_model_dir(model_dir: str, model_config: dict) -> None:
@@ -82,10 +87,22 @@ class CheckpointSaver:
         return tf.train.latest_checkpoint(self.directory)
 
     def restore_latest(self) -> str | None:
-        """Restore the latest checkpoint if there is one; returns its prefix or None."""
+        """Restore the latest checkpoint if there is one; returns its prefix or None.
+
+        Raises IncompatibleCheckpointError when the checkpoint lacks part of this run's
+        training state (e.g. one written by another version of ssl-pose)."""
         prefix = self.latest
         if prefix is not None:
-            self.checkpoint.restore(prefix).assert_existing_objects_matched()
+            try:
+                self.checkpoint.restore(prefix).assert_existing_objects_matched()
+            except AssertionError as e:
+                missing = re.findall(r"<tf\.Variable '([^']+)'", str(e))
+                raise IncompatibleCheckpointError(
+                    f"cannot resume from {prefix}: it lacks part of this run's training state "
+                    f"({', '.join(missing) or 'see TensorFlow: ' + str(e)[:200]}); it was "
+                    "written by another version of ssl-pose or for other settings. Its weights "
+                    "still load (evaluate, export); to train, give a new --model_dir "
+                    "(README.md, 'Training')") from None
         return prefix
 
     def save(self, step: int) -> str:
