@@ -16,8 +16,9 @@ The data, post-processing and metric flags are those of experiments.evaluate (``
 ``--data_root``, ``--endovis_labels``, ``--profile``, ``--split``, ``--metric_rule``,
 ``--tv_boost``, ``--joints``, ``--rmit_crops``, ``--input_height``/``--input_width``,
 ``--batch_size``); both networks run over the same frames, batch by batch, and are evaluated
-with the same post-processing and rule. The input size is the flags', else the one both runs
-recorded (an error if they recorded different ones), else the dataset's.
+with the same post-processing and rule. The dataset is --dataset, else the one the runs recorded
+(an error if a run trained on another), else endovis. The input size is the flags', else the
+one both runs recorded (an error if they recorded different ones), else the dataset's.
 
 Prints and writes to --output_dir (default results/compare): ``comparison.md`` (the tables
 printed), ``comparison.json`` (everything), ``comparison_metrics.csv`` (group, joint, metric, a,
@@ -35,7 +36,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import glob
-import json
 import math
 import os
 import sys
@@ -44,6 +44,7 @@ import tempfile
 from absl import app, flags, logging
 
 from experiments import evaluate
+from ssl_pose.jsonfile import write_json
 
 FLAGS = flags.FLAGS
 OUTPUT_FILES = ("comparison.md", "comparison.json", "comparison_metrics.csv",
@@ -151,17 +152,16 @@ def _check_output(folder: str, names: tuple[str, ...] | None) -> None:
 
 def _load(side: Side):
     """(Keras model, depth, recorded input size or None); UsageError naming the side."""
-    from ssl_pose.model import (build_dau_net, load_model, load_model_config,
-                                load_original_checkpoint)
-    from ssl_pose.model.dau_net import model_dir_of
+    from ssl_pose.model import build_dau_net, load_original_checkpoint
     from ssl_pose.model.original_checkpoint import infer_original_config
-    from ssl_pose.training.settings import recorded_input_size
+    from ssl_pose.run_dir import load_model, load_model_config, model_dir_of, recorded_run
 
     try:
         if not side.original:
             model, _ = load_model(side.path)
             depth = load_model_config(model_dir_of(side.path))["depth"]
-            return model, depth, recorded_input_size(side.path)
+            run = recorded_run(side.path)
+            return model, depth, run.input_size if run is not None else None
         cfg = infer_original_config(side.path)
         model = build_dau_net(**cfg)
         logging.info("%s", load_original_checkpoint(model, side.path, side.ema).summary())
@@ -169,6 +169,31 @@ def _load(side: Side):
     except (ValueError, AssertionError) as e:
         raise app.UsageError(f"--{side.flag}={side.path} (side {side.name}) does not load: "
                              f"{e}") from None
+
+
+def _dataset(sides) -> str:
+    """The dataset of the comparison: --dataset, else the one the sides' runs recorded, else
+    endovis; UsageError when a side's run trained on another one."""
+    from ssl_pose import config
+    from ssl_pose.run_dir import recorded_run
+
+    recorded = {}
+    for side in sides:
+        if side.original:
+            continue
+        try:
+            run = recorded_run(side.path)
+        except ValueError as e:
+            raise app.UsageError(f"--{side.flag} (side {side.name}): {e}") from None
+        if run is not None:
+            recorded[side.name] = run.dataset
+    chosen = FLAGS.dataset or next(iter(recorded.values()), config.ENDOVIS)
+    other = {name: dataset for name, dataset in recorded.items() if dataset != chosen}
+    if other:
+        trained = ", ".join(f"side {n} on {d}" for n, d in sorted(recorded.items()))
+        raise app.UsageError(f"the runs do not match the dataset {chosen} ({trained}): compare "
+                             "models of one dataset (omit --dataset to use the runs')")
+    return chosen
 
 
 def _input_size(sides, recorded, spec) -> tuple[tuple[int, int], str]:
@@ -273,8 +298,7 @@ def _frame_values(f) -> list:
 def _write(folder, text, summary, rows, frames) -> None:
     with open(os.path.join(folder, "comparison.md"), "w") as f:
         f.write(text)
-    with open(os.path.join(folder, "comparison.json"), "w") as f:
-        json.dump(summary, f, indent=1, allow_nan=True)
+    write_json(os.path.join(folder, "comparison.json"), summary, indent=1)
     with open(os.path.join(folder, "comparison_metrics.csv"), "w", newline="") as f:
         w = csv.DictWriter(f, ["group", "joint", "metric", "a", "b", "difference"])
         w.writeheader()
@@ -355,7 +379,7 @@ def _frame_table(full_spec, spec, input_size):
     from ssl_pose.data import pipeline, sources
     from ssl_pose.data.records import select_joints
 
-    source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
+    source = sources.resolve_source(full_spec.name, FLAGS.data_root, FLAGS.endovis_labels,
                                     FLAGS.profile)
     if source.root is None:
         raise app.UsageError("comparing networks needs the frames: give --data_root "
@@ -406,7 +430,7 @@ def main(argv):
     from ssl_pose import comparison, config, evaluation
     from ssl_pose.postprocess import PostprocessSettings
 
-    full_spec = config.get_spec(FLAGS.dataset)
+    full_spec = config.get_spec(_dataset(sides))
     spec = config.with_joints(full_spec, FLAGS.joints) if FLAGS.joints else full_spec
     if FLAGS.rmit_crops and spec.name != config.RMIT:
         raise app.UsageError("--rmit_crops exists for --dataset=rmit only")

@@ -19,18 +19,17 @@ See README.md.
 """
 from __future__ import annotations
 
-import json
 import os
 
 import tensorflow as tf
 from absl import app, flags, logging
 
 from ssl_pose import config as ssl_config
-from ssl_pose.model import build_dau_net, load_original_checkpoint, save_model_config
-from ssl_pose.model.dau_net import MODEL_CONFIG_FILE
+from ssl_pose.jsonfile import write_json
+from ssl_pose.model import build_dau_net, load_original_checkpoint
+from ssl_pose.run_dir import CONVERSION_FILE, MODEL_CONFIG_FILE, save_model_config
 from ssl_pose.model.original_checkpoint import infer_original_config, open_original_checkpoint
 
-CONVERSION_FILE = "conversion.json"
 
 
 def convert(original: str, output_dir: str, dataset: str = ssl_config.ENDOVIS,
@@ -64,13 +63,10 @@ def convert(original: str, output_dir: str, dataset: str = ssl_config.ENDOVIS,
 
     save_model_config(output_dir, model_config)
     prefix = tf.train.Checkpoint(model=model).save(os.path.join(output_dir, "ckpt"))
-    with open(os.path.join(output_dir, CONVERSION_FILE), "w") as f:
-        json.dump({"original": os.path.abspath(original), "use_ema": use_ema,
-                   "dataset": dataset, "checkpoint": os.path.basename(prefix),
-                   "loaded": report.loaded,
-                   "ignored": {k: list(v) for k, v in report.ignored.items()}},
-                  f, indent=2, sort_keys=True)
-        f.write("\n")
+    write_json(os.path.join(output_dir, CONVERSION_FILE),
+               {"original": os.path.abspath(original), "use_ema": use_ema, "dataset": dataset,
+                "checkpoint": os.path.basename(prefix), "loaded": report.loaded,
+                "ignored": {k: list(v) for k, v in report.ignored.items()}}, sort_keys=True)
     return prefix
 
 

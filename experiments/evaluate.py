@@ -35,11 +35,12 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import os
 import sys
 
 from absl import app, flags, logging
+
+from ssl_pose.jsonfile import write_json
 
 FLAGS = flags.FLAGS
 
@@ -50,7 +51,10 @@ def define_flags() -> None:
         return
     from ssl_pose.postprocess.settings import PARSES, PostprocessSettings
 
-    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to evaluate on.")
+    from ssl_pose import config
+
+    flags.DEFINE_enum("dataset", None, list(config.DATASETS), "Dataset to evaluate on "
+                      "(default: the --checkpoint run's, from its settings.json; else endovis).")
     flags.DEFINE_string("checkpoint", None, "Our checkpoint: a model dir or a checkpoint prefix.")
     flags.DEFINE_string("original_checkpoint", None, "A TF1 checkpoint of the original repository.")
     flags.DEFINE_bool("original_ema", False, "With --original_checkpoint: load the EMA weights.")
@@ -68,7 +72,8 @@ def define_flags() -> None:
     flags.DEFINE_bool("rmit_crops", False, "RMIT: evaluate on the supplementary's ground-truth "
                       "bounding-box crops (Table 2); errors still in original-frame pixels.")
     flags.DEFINE_list("joints", None, "Evaluate only these joints, e.g. Tip1,Tip2,Shaft (RMIT's "
-                      "3-point annotation, Tables 2 and 10); default: all of the dataset's.")
+                      "3-point annotation, Tables 2 and 10); default: the --checkpoint run's, "
+                      "else all of the dataset's.")
     flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is in the "
                       "uncertain band (the paper's Table 6 post-processing); false: Table 5's.")
     flags.DEFINE_enum("parse", PostprocessSettings.parse, list(PARSES),
@@ -103,17 +108,32 @@ def _check_flags():
             raise app.UsageError(f"--{name}={path}: no such checkpoint directory or prefix")
 
 
-def _validation_fraction() -> float:
-    """The held-out share of --split=validation (see the flag); notes when the --checkpoint run
-    trained on those frames (it held none out)."""
-    from ssl_pose.training.settings import DataSettings, recorded_data_settings
+def _recorded_run():
+    """(the --checkpoint run's ``RecordedRun`` or None, the dataset to evaluate on);
+    UsageError when its settings.json is unreadable or --dataset names another dataset than
+    the run trained on."""
+    from ssl_pose import config
+    from ssl_pose.run_dir import recorded_run, run_dataset
+
+    if not FLAGS.checkpoint:
+        return None, FLAGS.dataset or config.ENDOVIS
+    try:
+        return (recorded_run(FLAGS.checkpoint),
+                run_dataset(FLAGS.checkpoint, FLAGS.dataset, config.ENDOVIS))
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+
+
+def _validation_fraction(run) -> float:
+    """The held-out share of --split=validation (see the flag); notes when ``run`` (the
+    --checkpoint run's ``RecordedRun``, or None) trained on those frames (it held none out)."""
+    from ssl_pose.training.settings import DataSettings
 
     if FLAGS.validation_fraction is not None:
         return FLAGS.validation_fraction
-    recorded = recorded_data_settings(FLAGS.checkpoint) if FLAGS.checkpoint else None
-    if recorded and recorded.get("validation_frames"):
-        return recorded["validation_fraction"]
-    if recorded is not None:
+    if run is not None and run.data.get("validation_frames"):
+        return run.data["validation_fraction"]
+    if run is not None:
         print(f"note: the run of {FLAGS.checkpoint} held out no validation frames: it trained "
               "on the frames of this validation split")
     return DataSettings.validation_fraction
@@ -123,8 +143,8 @@ def _build_model(spec):
     """(predict function on (B, H, W, 3) float arrays, description, depth, output maps)."""
     import tensorflow as tf
 
-    from ssl_pose.model import build_dau_net, load_model, load_model_config, load_original_checkpoint
-    from ssl_pose.model.dau_net import model_dir_of
+    from ssl_pose.model import build_dau_net, load_original_checkpoint
+    from ssl_pose.run_dir import load_model, load_model_config, model_dir_of
     from ssl_pose.model.original_checkpoint import infer_original_config
 
     if FLAGS.checkpoint:
@@ -232,8 +252,7 @@ def _write_outputs(result, spec, source, described, output_dir, report):
                "map_mse": result.map_mse, "postprocess": postprocess_record(result, spec),
                "shared_joints": result.shared_joints, "groups": result.groups,
                "tv_report": report}
-    with open(os.path.join(output_dir, "metrics.json"), "w") as f:
-        json.dump(summary, f, indent=1, allow_nan=True)
+    write_json(os.path.join(output_dir, "metrics.json"), summary, indent=1)
     with open(os.path.join(output_dir, "metrics.csv"), "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["group", "joint", *metrics.METRIC_NAMES])
@@ -263,9 +282,8 @@ def _write_predictions(result, spec, path):
                        "frame": fr.record.frame_index, "image_path": fr.record.image_path,
                        "tv": fr.tv, "instruments": instruments})
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump({"dataset": spec.name, "coordinates": "(x, y) original-frame pixels",
-                   "frames": frames}, f, indent=1)
+    write_json(path, {"dataset": spec.name, "coordinates": "(x, y) original-frame pixels",
+                      "frames": frames}, indent=1)
 
 
 def _write_overlays(result, spec, folder):
@@ -298,18 +316,20 @@ def main(argv):
 
     from ssl_pose.data.records import select_joints
 
-    full_spec = config.get_spec(FLAGS.dataset)
-    spec = config.with_joints(full_spec, FLAGS.joints) if FLAGS.joints else full_spec
+    run, dataset = _recorded_run()
+    joints = FLAGS.joints or (run.joints if run is not None else None)
+    full_spec = config.get_spec(dataset)
+    spec = config.with_joints(full_spec, joints) if joints else full_spec
     if FLAGS.rmit_crops and spec.name != config.RMIT:
         raise app.UsageError("--rmit_crops exists for --dataset=rmit only")
-    source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
+    source = sources.resolve_source(dataset, FLAGS.data_root, FLAGS.endovis_labels,
                                     FLAGS.profile)
     if source.root is None and not FLAGS.oracle:
         raise app.UsageError("evaluating a network needs the frames: give --data_root "
                              "(see data/README.md), or use --oracle for labels only")
     if FLAGS.split == "validation":
         try:
-            source = dataclasses.replace(source, validation_fraction=_validation_fraction())
+            source = dataclasses.replace(source, validation_fraction=_validation_fraction(run))
         except ValueError as e:
             raise app.UsageError(str(e)) from None
     records, summary = sources.load_split(source, FLAGS.split)
@@ -323,10 +343,7 @@ def main(argv):
         channels = output_channels(full_spec, spec, num_outputs)
     input_size = (FLAGS.input_height, FLAGS.input_width)
     if None in input_size:
-        from ssl_pose.training.settings import recorded_input_size
-
-        recorded = recorded_input_size(FLAGS.checkpoint) if FLAGS.checkpoint else None
-        input_size = recorded or spec.input_size
+        input_size = run.input_size if run is not None else spec.input_size
     if depth is not None:
         from ssl_pose.model import check_input_size
 
@@ -364,7 +381,7 @@ def main(argv):
     output_dir = FLAGS.output_dir
     if output_dir is None:
         if FLAGS.checkpoint:
-            from ssl_pose.model.dau_net import model_dir_of
+            from ssl_pose.run_dir import model_dir_of
 
             output_dir = os.path.join(model_dir_of(FLAGS.checkpoint), f"eval_{FLAGS.split}")
         else:

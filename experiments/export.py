@@ -1,12 +1,16 @@
 """Exports a trained DAU-Net as a SavedModel that takes raw uint8 frames.
 
   python -m experiments.export --checkpoint=DIR_OR_PREFIX --output=DIR
-      [--input_height=H --input_width=W] [--dataset=endovis]
+      [--input_height=H --input_width=W] [--dataset=endovis|rmit]
 
 --checkpoint is a model directory (its latest checkpoint; model_config.json beside it, as
 written by training or experiments.convert_checkpoint) or one checkpoint prefix in such a
-directory. The network input size defaults to the paper's for --dataset (EndoVis 256 x 320,
-RMIT 288 x 384); both sides must be multiples of 2**(depth-1).
+directory (ssl_pose.run_dir). The dataset and the network input size are the run's own, from
+its settings.json (for best/ and averaged/, the run's above them): a model trained at 128 x 160
+is exported at 128 x 160. --dataset, if given, must agree. A converted original checkpoint has
+no settings.json: then --dataset (default endovis) gives the paper's input size (EndoVis
+256 x 320, RMIT 288 x 384). --input_height / --input_width override the size; both sides must
+be multiples of 2**(depth-1).
 
 The "serving_default" signature takes `frames`: uint8 RGB, [H, W, 3] or [B, H, W, 3], any H, W.
 It resizes them bilinearly (tf.image.resize, half-pixel centres) to the input size, scales to
@@ -15,11 +19,10 @@ It resizes them bilinearly (tf.image.resize, half-pixel centres) to the input si
   total_variation: float32 [B]                                TV confidence of each frame
 Map coordinates are input-resolution pixels (ssl_pose.coords.input_to_frame maps them back).
 DIR/assets.extra/export_config.json records the input size, model config, dataset channel
-names and source checkpoint. See README.md.
+names, source checkpoint and where the input size came from. See README.md.
 """
 from __future__ import annotations
 
-import json
 import os
 
 import tensorflow as tf
@@ -27,8 +30,10 @@ from absl import app, flags
 
 from ssl_pose import config as ssl_config
 from ssl_pose.confidence import total_variation
-from ssl_pose.model import check_input_size, load_model, load_model_config, resolve_checkpoint
-from ssl_pose.model.dau_net import model_dir_of
+from ssl_pose.jsonfile import write_json
+from ssl_pose.model import check_input_size
+from ssl_pose.run_dir import (load_model, load_model_config, model_dir_of, recorded_run,
+                              resolve_checkpoint, run_dataset)
 
 EXPORT_CONFIG = os.path.join("assets.extra", "export_config.json")
 
@@ -59,20 +64,30 @@ class FrameServer(tf.Module):
 
 
 def export(checkpoint: str, output_dir: str, input_size: tuple[int, int] | None = None,
-           dataset: str = ssl_config.ENDOVIS) -> str:
+           dataset: str | None = None) -> str:
     """Writes the SavedModel of ``checkpoint`` (directory or prefix) to ``output_dir``.
 
-    ``input_size`` is (height, width) of the network input, default the paper's for
-    ``dataset``. Raises ValueError (unknown dataset, missing / unsuitable checkpoint or config,
-    input size not divisible by 2**(depth-1), non-empty ``output_dir``) before building the
-    model. Returns ``output_dir``.
+    ``input_size`` is (height, width) of the network input; default the size the run trained
+    at, or, without a settings.json, the paper's for ``dataset``. ``dataset`` defaults to the
+    run's (module doc). Raises ValueError (unknown dataset or one the run was not trained on,
+    missing / unsuitable checkpoint or config, input size not divisible by 2**(depth-1),
+    non-empty ``output_dir``) before building the model. Returns what it wrote to
+    ``export_config.json``.
     """
-    spec = ssl_config.get_spec(dataset)
-    height, width = input_size if input_size is not None else spec.input_size
     if os.path.isdir(output_dir) and os.listdir(output_dir):
         raise ValueError(f"--output {output_dir!r} exists and is not empty; choose a new "
                          "directory (see README.md)")
     prefix = resolve_checkpoint(checkpoint)
+    run = recorded_run(checkpoint)
+    spec = ssl_config.get_spec(run_dataset(checkpoint, dataset, ssl_config.ENDOVIS))
+    if run is not None and run.joints:
+        spec = ssl_config.with_joints(spec, run.joints)
+    if input_size is not None:
+        (height, width), size_source = input_size, "--input_height / --input_width"
+    elif run is not None:
+        (height, width), size_source = run.input_size, f"trained size ({run.directory})"
+    else:
+        (height, width), size_source = spec.input_size, f"paper size of {spec.name}"
     model_config = load_model_config(model_dir_of(checkpoint))
     check_input_size(height, width, model_config.get("depth", 3))
 
@@ -86,16 +101,15 @@ def export(checkpoint: str, output_dir: str, input_size: tuple[int, int] | None 
         "input_size": [height, width],
         "model_config": model_config,
         "checkpoint": os.path.abspath(prefix),
-        "dataset": dataset,
+        "dataset": spec.name,
+        "input_size_source": size_source,
         "channels": channels if len(channels) == model.output_shape[-1] else None,
         "normalisation": "(v - 127.5) / 127.5 after bilinear resize",
     }
     path = os.path.join(output_dir, EXPORT_CONFIG)
     os.makedirs(os.path.dirname(path), exist_ok=True)
-    with open(path, "w") as f:
-        json.dump(metadata, f, indent=2, sort_keys=True)
-        f.write("\n")
-    return output_dir
+    write_json(path, metadata, sort_keys=True)
+    return metadata
 
 
 def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
@@ -103,12 +117,14 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     fv = {"flag_values": flag_values}
     flags.DEFINE_string("checkpoint", None, "Model directory or checkpoint prefix.", **fv)
     flags.DEFINE_string("output", None, "SavedModel directory to write (new or empty).", **fv)
-    flags.DEFINE_integer("input_height", None, "Network input height (default: --dataset's).",
+    flags.DEFINE_integer("input_height", None, "Network input height (default: the run's "
+                         "trained size; without settings.json, --dataset's paper size).",
                          lower_bound=1, **fv)
-    flags.DEFINE_integer("input_width", None, "Network input width (default: --dataset's).",
-                         lower_bound=1, **fv)
-    flags.DEFINE_enum("dataset", ssl_config.ENDOVIS, list(ssl_config.DATASETS),
-                      "Dataset giving the default input size and the channel names.", **fv)
+    flags.DEFINE_integer("input_width", None, "Network input width (default: as "
+                         "--input_height).", lower_bound=1, **fv)
+    flags.DEFINE_enum("dataset", None, list(ssl_config.DATASETS),
+                      "Dataset of the model, for the channel names (default: the run's, from "
+                      "its settings.json; endovis for a converted original checkpoint).", **fv)
     flags.mark_flags_as_required(["checkpoint", "output"], **fv)
 
 
@@ -120,10 +136,12 @@ def run(flag_values: flags.FlagValues) -> str:
                              "(see README.md)")
     size = None if fv.input_height is None else (fv.input_height, fv.input_width)
     try:
-        export(fv.checkpoint, fv.output, size, fv.dataset)
+        written = export(fv.checkpoint, fv.output, size, fv.dataset)
     except ValueError as e:
         raise app.UsageError(str(e)) from None
-    print(f"wrote SavedModel to {fv.output}")
+    height, width = written["input_size"]
+    print(f"wrote SavedModel to {fv.output}: {written['dataset']}, input {height} x {width} "
+          f"({written['input_size_source']})")
     return fv.output
 
 

@@ -38,6 +38,7 @@ import sys
 from absl import app, flags
 
 from experiments import tables as table_command
+from ssl_pose import config
 
 FLAGS = flags.FLAGS
 
@@ -74,7 +75,7 @@ def _check_flags():
     data = table_command.data_config(FLAGS.profile, FLAGS.data_root, FLAGS.endovis_root,
                                      FLAGS.rmit_root, FLAGS.endovis_labels)
     try:
-        data.check(("endovis", "rmit"))
+        data.check(config.DATASETS)
     except ValueError as e:
         raise app.UsageError(str(e)) from None
     return data
@@ -253,7 +254,7 @@ def swap_figure(records, spec, seed, title):
 
 def labels_figure(rmit_records, endovis_records, title):
     """Fig. 7: a labelled training frame of each dataset in the paper's joint colours."""
-    from ssl_pose import config, figures, viz
+    from ssl_pose import figures, viz
 
     tiles = []
     for records, dataset in ((rmit_records, config.RMIT), (endovis_records, config.ENDOVIS)):
@@ -313,9 +314,9 @@ def main(argv):
     data = _check_flags()
     output_dir = FLAGS.output_dir or os.path.join(FLAGS.results_dir, "figures")
 
-    from ssl_pose import config, figures
+    from ssl_pose import figures
     from ssl_pose.data import sources
-    from ssl_pose.model import load_model
+    from ssl_pose.run_dir import load_model
     from ssl_pose.reproduction.runs import CommandError, Runner
     from ssl_pose.reproduction.tables import ENDOVIS_SUPERVISED, RMIT_64
 

@@ -20,7 +20,9 @@ FLAGS = flags.FLAGS
 
 
 def define_flags():
-    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset.")
+    from ssl_pose import config
+
+    flags.DEFINE_enum("dataset", config.ENDOVIS, list(config.DATASETS), "Dataset.")
     flags.DEFINE_string("data_root", None, "Dataset root; default: the synthetic stand-in.")
     flags.DEFINE_string("profile", "quick", "Synthetic profile used without --data_root.")
     flags.DEFINE_string("output", os.path.join("results", "augment_preview.png"), "PNG to write.")

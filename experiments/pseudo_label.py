@@ -39,7 +39,11 @@ def define_flags() -> None:
     flags.DEFINE_string("checkpoint", None, "Supervised model: run directory or checkpoint prefix.")
     flags.DEFINE_string("output", None, "Pseudo-label folder to write.")
     flags.DEFINE_bool("overwrite", False, "Replace an existing pseudo-label folder at --output.")
-    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset of the unlabelled frames.")
+    from ssl_pose import config
+
+    flags.DEFINE_enum("dataset", None, list(config.DATASETS), "Dataset of the unlabelled "
+                      "frames (default: the --checkpoint run's, from its settings.json; else "
+                      "endovis).")
     flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
                         "stand-in of --profile.")
     flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
@@ -63,8 +67,7 @@ def define_flags() -> None:
 
 def model_depth(checkpoint: str) -> int:
     """The network depth recorded in the run's model_config.json."""
-    from ssl_pose.model import load_model_config
-    from ssl_pose.model.dau_net import model_dir_of
+    from ssl_pose.run_dir import load_model_config, model_dir_of
 
     return int(load_model_config(model_dir_of(checkpoint)).get("depth", 3))
 
@@ -100,21 +103,22 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
     from ssl_pose import config, confidence, evaluation
     from ssl_pose.data import pipeline, pseudo_labels, sources
-    from ssl_pose.model import check_input_size, load_model
+    from ssl_pose.model import check_input_size
     from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed
     from ssl_pose.training.progress import Progress
     from ssl_pose.training.pseudo_label import ConfidenceRule
-    from ssl_pose.training.settings import recorded_input_size
+    from ssl_pose.run_dir import load_model, recorded_run, run_dataset
 
-    spec = config.get_spec(FLAGS.dataset)
     try:
+        run = recorded_run(FLAGS.checkpoint)
+        spec = config.get_spec(run_dataset(FLAGS.checkpoint, FLAGS.dataset, config.ENDOVIS))
         rule = ConfidenceRule(FLAGS.rule, FLAGS.multi_threshold, FLAGS.single_threshold,
                               (FLAGS.band_low, FLAGS.band_high), confidence.paper_output_size(spec))
         model, prefix = load_model(FLAGS.checkpoint)
         size = ((FLAGS.input_height, FLAGS.input_width) if FLAGS.input_height is not None
-                else recorded_input_size(FLAGS.checkpoint) or spec.input_size)
+                else run.input_size if run is not None else spec.input_size)
         check_input_size(size[0], size[1], model_depth(FLAGS.checkpoint))
-        source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, FLAGS.endovis_labels,
+        source = sources.resolve_source(spec.name, FLAGS.data_root, FLAGS.endovis_labels,
                                         FLAGS.profile)
         if source.root is None:
             raise ValueError("pseudo-labelling needs the frames: give --data_root "

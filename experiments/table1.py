@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import os
 import sys
 
@@ -30,6 +29,7 @@ from absl import app, flags
 from ssl_pose import config
 from ssl_pose.data import endovis, layout, rmit
 from ssl_pose.data.summary import sequence_counts
+from ssl_pose.jsonfile import write_json
 
 FLAGS = flags.FLAGS
 
@@ -159,8 +159,7 @@ def write_outputs(rows, sources, summaries, output_dir: str) -> str:
         "rows": [dict(dataclasses.asdict(r), matches_paper=r.matches_paper) for r in rows],
         "quirks": {s.title: dict(s.counts) for s in summaries},
     }
-    with open(os.path.join(output_dir, "table1.json"), "w", encoding="utf-8") as f:
-        json.dump(doc, f, indent=2)
+    write_json(os.path.join(output_dir, "table1.json"), doc)
     return markdown
 
 

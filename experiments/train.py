@@ -46,6 +46,7 @@ import os
 
 from absl import app, flags, logging
 
+from ssl_pose import config
 from ssl_pose.training import settings as S
 
 FLAGS = flags.FLAGS
@@ -55,7 +56,7 @@ def define_flags() -> None:
     if "zero_unlabelled_targets" in FLAGS:  # already defined in this process
         return
     # Data.
-    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to train on.")
+    flags.DEFINE_enum("dataset", config.ENDOVIS, list(config.DATASETS), "Dataset to train on.")
     flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
                         "stand-in of --profile.")
     flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
@@ -216,7 +217,7 @@ class PeriodicEvaluation:
     """
 
     def __init__(self, settings: S.TrainSettings, source, batch_size: int):
-        from ssl_pose import config, metrics
+        from ssl_pose import metrics
         from ssl_pose.data import pipeline, sources
         from ssl_pose.data.records import select_joints
 

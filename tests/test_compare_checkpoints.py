@@ -17,7 +17,8 @@ from absl import app, flags
 
 from ssl_pose import config, metrics
 from ssl_pose.data import pipeline, sources
-from ssl_pose.model import build_dau_net, load_original_checkpoint, save_model_config
+from ssl_pose.model import build_dau_net, load_original_checkpoint
+from ssl_pose.run_dir import save_model_config
 
 from original_tf1 import original_arrays, save_tf1
 
@@ -45,9 +46,9 @@ def _ours_from(original_prefix, folder, input_size=None):
     load_original_checkpoint(model, original_prefix)
     os.makedirs(folder, exist_ok=True)
     save_model_config(folder, cfg)
-    if input_size:
+    if input_size:  # the two entries of a training run's settings.json that commands read
         with open(os.path.join(folder, "settings.json"), "w") as f:
-            json.dump({"data": {"input_size": list(input_size)}}, f)
+            json.dump({"dataset": "endovis", "data": {"input_size": list(input_size)}}, f)
     tf.train.Checkpoint(model=model).save(os.path.join(folder, "ckpt"))
     return folder
 
@@ -247,6 +248,10 @@ def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root,
                  f"--checkpoint_b={models['ours_large']}") == (
         "the runs were trained at different input sizes (A 32 x 40, B 64 x 80): give "
         "--input_height/--input_width to compare them at one size")
+    assert error(f"--checkpoint={models['ours_small']}", f"--checkpoint_b={models['ours_large']}",
+                 "--dataset=rmit") == (
+        "the runs do not match the dataset rmit (side A on endovis, side B on endovis): compare "
+        "models of one dataset (omit --dataset to use the runs')")
     assert error(ours, original, "--input_height=30", "--input_width=40").startswith(
         "--checkpoint (side A): input size 30x40 (height x width) is not divisible by 4")
     assert error(ours, original, "--oracle") == (

@@ -27,7 +27,8 @@ def _evaluate(args, data_dir, expect_ok=True):
 def tiny_checkpoint(tmp_path_factory):
     import tensorflow as tf
 
-    from ssl_pose.model import build_dau_net, save_model_config
+    from ssl_pose.model import build_dau_net
+    from ssl_pose.run_dir import save_model_config
 
     folder = tmp_path_factory.mktemp("model")
     cfg = dict(base_features=4, depth=2, num_outputs=9)

@@ -13,7 +13,8 @@ from experiments import export as export_command
 from experiments.convert_checkpoint import convert
 from experiments.export import EXPORT_CONFIG, export
 from ssl_pose.confidence import total_variation_np
-from ssl_pose.model import build_dau_net, load_model, save_model_config
+from ssl_pose.model import build_dau_net
+from ssl_pose.run_dir import load_model, save_model_config
 from original_tf1 import original_arrays, save_tf1
 from test_original_checkpoint import BASE, DEPTH, OUTPUTS, _images
 

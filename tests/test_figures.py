@@ -213,7 +213,8 @@ def _smoke_runner(results, python):
 def _save_tiny_model(directory, spec):
     import tensorflow as tf
 
-    from ssl_pose.model import build_dau_net, save_model_config
+    from ssl_pose.model import build_dau_net
+    from ssl_pose.run_dir import save_model_config
 
     cfg = {"base_features": 4, "depth": 3, "num_outputs": spec.num_maps}
     save_model_config(directory, cfg)

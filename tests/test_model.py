@@ -6,18 +6,9 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from ssl_pose.model import (
-    RLReLU,
-    attention_model,
-    build_dau_net,
-    build_from_model_dir,
-    check_input_size,
-    load_model,
-    restore_weights,
-    sample_rlrelu_slope,
-    save_model_config,
-    set_rlrelu_slope,
-)
+from ssl_pose.model import (RLReLU, attention_model, build_dau_net, check_input_size,
+                            sample_rlrelu_slope, set_rlrelu_slope)
+from ssl_pose.run_dir import build_from_model_dir, load_model, restore_weights, save_model_config
 from ssl_pose.model.layers import RLRELU_INFERENCE_SLOPE
 
 TINY = dict(base_features=8, depth=3, num_outputs=9, dropout=0.0)

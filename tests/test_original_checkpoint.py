@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from ssl_pose.model import build_dau_net, load_original_checkpoint, restore_weights
+from ssl_pose.model import build_dau_net, load_original_checkpoint
+from ssl_pose.run_dir import restore_weights
 from ssl_pose.model.original_checkpoint import CheckpointMismatchError, infer_original_config
 
 from original_tf1 import original_arrays, save_tf1

@@ -43,7 +43,7 @@ STAND_IN = r'''
 import sys
 import numpy as np
 import tensorflow as tf
-import ssl_pose.model
+import ssl_pose.run_dir
 
 maps = np.load(sys.argv[1])
 
@@ -60,7 +60,7 @@ class StandIn:
         return tf.constant(out)
 
 
-ssl_pose.model.load_model = lambda path: (StandIn(), path)
+ssl_pose.run_dir.load_model = lambda path: (StandIn(), path)
 from experiments import pseudo_label
 sys.argv = ["pseudo_label"] + sys.argv[2:]
 pseudo_label.run()

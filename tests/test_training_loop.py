@@ -16,7 +16,8 @@ import pytest
 import tensorflow as tf
 
 from ssl_pose.data import sources
-from ssl_pose.model import build_dau_net, load_model, restore_weights
+from ssl_pose.model import build_dau_net
+from ssl_pose.run_dir import load_model, restore_weights
 from ssl_pose.training import NonFiniteLossError, model_config, train
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn

@@ -11,7 +11,8 @@ import pytest
 import tensorflow as tf
 
 from ssl_pose.data import sources
-from ssl_pose.model import build_dau_net, restore_weights, set_dropout_seed
+from ssl_pose.model import build_dau_net, set_dropout_seed
+from ssl_pose.run_dir import restore_weights
 from ssl_pose.training import model_config, train
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn

@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from ssl_pose.model import build_dau_net, dau_net, restore_weights, set_dropout_seed
+from ssl_pose.model import build_dau_net, dau_net, set_dropout_seed
+from ssl_pose.run_dir import restore_weights
 from ssl_pose.model.layers import SeededDropout
 from ssl_pose.training import settings as S
 from ssl_pose.training.vat import adversarial_perturbation, normalize, vat_loss

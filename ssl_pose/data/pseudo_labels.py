@@ -24,6 +24,8 @@ import zlib
 
 import numpy as np
 
+from ssl_pose.jsonfile import write_json
+
 INDEX_NAME = "pseudo_labels.json"
 FORMAT_VERSION = 1
 
@@ -68,12 +70,7 @@ def write_index(folder: str, labels, map_shape, input_size, settings: dict) -> s
         "settings": settings,
         "frames": [dataclasses.asdict(label) for label in labels],
     }
-    path = os.path.join(folder, INDEX_NAME)
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(index, f, indent=1)
-    os.replace(tmp, path)
-    return path
+    return write_json(os.path.join(folder, INDEX_NAME), index, indent=1)
 
 
 def read_index(folder: str) -> tuple[list[PseudoLabel], dict]:

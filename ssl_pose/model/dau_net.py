@@ -27,21 +27,15 @@ input shape is (None, None, None, 3). Its first layer (``input_check``) raises t
 dynamic H, W (e.g. a SavedModel signature) nothing is checked at run time, so call
 ``check_input_size`` wherever the input size is known (data pipeline, export).
 
-Model directories: ``save_model_config`` writes ``model_config.json`` (the ``build_dau_net``
-keyword arguments) into a directory; ``build_from_model_dir`` rebuilds the network from it;
-``restore_weights`` restores the ``model`` attribute of a ``tf.train.Checkpoint`` (as written
-by training or ``experiments.convert_checkpoint``); ``load_model`` does both.
+Saving and loading a model directory (``model_config.json`` and checkpoints) is
+``ssl_pose.run_dir``'s.
 """
 from __future__ import annotations
 
-import inspect
-import json
 import math
 import numbers
-import os
 
 import keras
-import tensorflow as tf
 
 from ssl_pose.model.layers import (
     ACTIVATIONS,
@@ -54,7 +48,6 @@ from ssl_pose.model.layers import (
     make_activation,
 )
 
-MODEL_CONFIG_FILE = "model_config.json"
 GROUP_NORM_MAX_GROUPS = 32
 GROUP_NORM_EPSILON = 1e-6
 BIAS_INIT = 0.1
@@ -225,97 +218,3 @@ def attention_model(model: keras.Model) -> keras.Model:
         raise ValueError(
             f"model {model.name!r} has no attention gates (built with attention=False?)")
     return keras.Model(model.input, gates, name=f"{model.name}_attention")
-
-
-_BUILD_ARGS = tuple(inspect.signature(build_dau_net).parameters)
-
-
-def save_model_config(directory: str, config: dict) -> str:
-    """Writes ``config`` (``build_dau_net`` keyword arguments) to ``directory/model_config.json``.
-
-    Creates ``directory`` if needed; returns the file path. Raises ValueError for unknown keys.
-    """
-    unknown = sorted(set(config) - set(_BUILD_ARGS))
-    if unknown:
-        raise ValueError(f"unknown model config keys {unknown}; expected a subset of {_BUILD_ARGS}")
-    os.makedirs(directory, exist_ok=True)
-    path = os.path.join(directory, MODEL_CONFIG_FILE)
-    with open(path, "w") as f:
-        json.dump(config, f, indent=2, sort_keys=True)
-        f.write("\n")
-    return path
-
-
-def load_model_config(directory: str) -> dict:
-    """Reads ``directory/model_config.json``; ValueError naming the file if absent or invalid."""
-    path = os.path.join(directory, MODEL_CONFIG_FILE)
-    if not os.path.isfile(path):
-        raise ValueError(f"no {MODEL_CONFIG_FILE} in {directory!r}: expected a model directory "
-                         f"written by training or experiments.convert_checkpoint ({_DOC})")
-    with open(path) as f:
-        try:
-            config = json.load(f)
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path} is not valid JSON ({e}); {_DOC}") from None
-    if not isinstance(config, dict) or set(config) - set(_BUILD_ARGS):
-        raise ValueError(f"{path} must hold a JSON object with keys among {_BUILD_ARGS}, "
-                         f"got {config!r} ({_DOC})")
-    return config
-
-
-def build_from_model_dir(directory: str) -> keras.Model:
-    """Builds a fresh (untrained) DAU-Net from ``directory/model_config.json``."""
-    return build_dau_net(**load_model_config(directory))
-
-
-def resolve_checkpoint(path: str) -> str:
-    """The TF2 checkpoint prefix that ``path`` (a prefix, or a directory: its latest) names.
-
-    Raises ValueError naming ``path`` when it holds no checkpoint or a TF1 name-based one.
-    """
-    if os.path.isdir(path):
-        prefix = tf.train.latest_checkpoint(path)
-        if prefix is None:
-            raise ValueError(f"no checkpoint in directory {path!r}: expected a 'checkpoint' "
-                             f"state file written by tf.train.Checkpoint.save ({_DOC})")
-    elif os.path.isfile(path + ".index"):
-        prefix = path
-    else:
-        raise ValueError(f"checkpoint {path!r} does not exist: expected a directory or a "
-                         f"checkpoint prefix with a {path}.index file ({_DOC})")
-    reader = tf.train.load_checkpoint(prefix)
-    if "_CHECKPOINTABLE_OBJECT_GRAPH" not in reader.get_variable_to_shape_map():
-        raise ValueError(f"{prefix!r} is a TF1 name-based checkpoint; convert it first with "
-                         f"python -m experiments.convert_checkpoint ({_DOC})")
-    return prefix
-
-
-def restore_weights(model: keras.Model, checkpoint: str) -> str:
-    """Restores ``model`` from the ``model`` attribute of a ``tf.train.Checkpoint``.
-
-    ``checkpoint`` is a prefix or a directory (latest checkpoint). Other saved objects
-    (optimizer, step, teacher, ...) are ignored. TF2 checkpoints of Keras 3 functional models
-    match layers by position, not by name, so ``model`` must be built from the same config
-    (``model_config.json`` beside the checkpoint; ``load_model`` does that). A variable with a
-    different shape raises ValueError; a model variable absent from the checkpoint raises
-    AssertionError naming it. Returns the prefix.
-    """
-    prefix = resolve_checkpoint(checkpoint)
-    status = tf.train.Checkpoint(model=model).restore(prefix).expect_partial()
-    status.assert_existing_objects_matched()
-    return prefix
-
-
-def model_dir_of(checkpoint: str) -> str:
-    """The directory holding ``model_config.json`` for a checkpoint directory or prefix."""
-    return checkpoint if os.path.isdir(checkpoint) else os.path.dirname(checkpoint) or "."
-
-
-def load_model(checkpoint: str) -> tuple[keras.Model, str]:
-    """Rebuilds the model of a checkpoint directory or prefix and restores its weights.
-
-    The config is read from the directory (of the prefix). Returns (model, checkpoint prefix).
-    """
-    resolve_checkpoint(checkpoint)
-    model = build_from_model_dir(model_dir_of(checkpoint))
-    return model, restore_weights(model, checkpoint)

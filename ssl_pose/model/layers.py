@@ -28,7 +28,7 @@ with the layer's index and, under ``tf.distribute``, with the replica id, so rep
 different masks), until it is called again: all forward passes of one step (VAT's clean, power
 iteration and adversarial passes) then share their masks. Unlike the RLReLU slope, the holder is
 not a dependency of the model, so model checkpoints and saved model directories keep the
-variables they had (``load_model`` and ``restore_weights`` read older ones); the training loop
+variables they had (``ssl_pose.run_dir.load_model`` reads older ones); the training loop
 checkpoints it beside the model (``dropout_seed_variables``).
 
 Leaky ReLU (Table 2's "+ lrelu") uses the fixed slope 0.2, the default of TF1's

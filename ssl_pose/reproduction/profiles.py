@@ -155,7 +155,8 @@ _TABLE = {
         # DAU-Net-16-4 for DAU-Net-64-3: a quarter of the width, one more resolution level so
         # the reduced-resolution network still sees enough context for the End joint (at depth
         # 3 it never found it: README, "Quick-profile results"); short runs decay the learning
-        # rate and evaluate an average of the weights.
+        # rate. The weight average goes to the run's averaged/; the tables report the final
+        # training checkpoint (README, "Training").
         config.ENDOVIS: DatasetProfile((128, 160), None, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
                                        4, 3000, 5, AUTO, 500, _QUICK_SCHEDULE + _REPRODUCIBLE),
         config.RMIT: DatasetProfile((96, 128), 64, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},

@@ -42,6 +42,7 @@ from typing import Any
 
 import ssl_pose
 from ssl_pose import config
+from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.postprocess.settings import PostprocessSettings
 from ssl_pose.reproduction.profiles import MAIN, SCALES, Profile
 
@@ -336,21 +337,6 @@ def command_flags(module: str) -> set[str]:
     return names
 
 
-def _read_json(path: str) -> dict | None:
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except (OSError, ValueError):
-        return None
-
-
-def _write_json(path: str, doc: dict) -> None:
-    tmp = path + ".tmp"
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(doc, f, indent=1, sort_keys=True, allow_nan=True)
-    os.replace(tmp, path)
-
-
 @dataclasses.dataclass
 class StepRecord:
     """One step of a run as the table's JSON reports it."""
@@ -387,7 +373,7 @@ class Runner:
         return resolve(spec, self.data, self.results_dir)
 
     def _step(self, run_key: str, name: str, marker: str, settings: dict, argv: list[str]) -> None:
-        done = _read_json(marker)
+        done = read_json(marker)
         command = shlex.join(argv)
         if done is not None and done.get("settings") == settings:
             self.steps.setdefault(run_key, []).append(
@@ -401,7 +387,7 @@ class Runner:
         if code != 0:
             raise CommandError(f"{name} of run {run_key} failed with exit code {code} (its "
                                f"output is above): {command}")
-        _write_json(marker, {"settings": settings, "command": command, "wall_time_s": elapsed,
+        write_json(marker, {"settings": settings, "command": command, "wall_time_s": elapsed,
                              "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
         self.steps.setdefault(run_key, []).append(StepRecord(name, command, False, elapsed))
 
@@ -444,7 +430,7 @@ class Runner:
             flags["joints"] = dict(spec.flags)["joints"]
         flags.update(dict(evaluation.flags))
         os.makedirs(out, exist_ok=True)
-        trained = _read_json(os.path.join(resolved.directory, TRAIN_MARKER)) or {}
+        trained = read_json(os.path.join(resolved.directory, TRAIN_MARKER)) or {}
         settings = {"run": resolved.settings, "trained": trained.get("finished"),
                     "eval_flags": {k: v for k, v in flags.items()
                                    if k not in ("checkpoint", "output_dir", "data_root",
@@ -452,7 +438,7 @@ class Runner:
         self._step(resolved.key, f"evaluation ({evaluation.folder})",
                    os.path.join(out, EVAL_MARKER), settings,
                    command_argv(EVALUATE_MODULE, flags, self.python))
-        metrics = _read_json(os.path.join(out, METRICS_FILE))
+        metrics = read_json(os.path.join(out, METRICS_FILE))
         if metrics is None:
             raise CommandError(f"the evaluate command finished but wrote no readable "
                                f"{os.path.join(out, METRICS_FILE)}")

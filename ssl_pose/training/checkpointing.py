@@ -1,7 +1,7 @@
 """Training checkpoints: the latest ones for resuming, and the best one by a chosen metric.
 
 A training checkpoint (``tf.train.Checkpoint``) holds the model (attribute ``model``, so
-``ssl_pose.model.restore_weights`` reads it), the optimizer (Adam moments, iteration count, loss
+``ssl_pose.run_dir.restore_weights`` reads it), the optimizer (Adam moments, iteration count, loss
 scale), the step, the ``tf.random.Generator`` of the loop, the models' random-seed states
 (dropout), the student's per-step dropout seed (``dropout_seed``), and the method's state (mean teacher's ``teacher``) and, when enabled, the weight
 average. It does **not** hold a tf.data iterator: the input pipeline is rebuilt with
@@ -26,11 +26,9 @@ import tempfile
 
 import tensorflow as tf
 
-from ssl_pose.model import load_model_config, save_model_config
-
-CHECKPOINT_PREFIX = "ckpt"
-BEST_DIR = "best"
-BEST_STATE = "best.json"
+from ssl_pose.jsonfile import write_json
+from ssl_pose.run_dir import (BEST_DIR, BEST_STATE, CHECKPOINT_PREFIX, load_model_config,
+                               save_model_config)
 
 
 class IncompatibleCheckpointError(ValueError):
@@ -123,7 +121,7 @@ class BestCheckpoint:
     ``metric`` is a key of the dict ``evaluate_fn`` returns and ``mode`` "max" or "min". The best
     value and its step are stored in ``best/best.json`` (so a resumed run continues the
     comparison), the model config in ``best/model_config.json`` and the weights as a
-    ``tf.train.Checkpoint(model=...)``, so ``ssl_pose.model.load_model(model_dir + '/best')``
+    ``tf.train.Checkpoint(model=...)``, so ``ssl_pose.run_dir.load_model(model_dir + '/best')``
     loads it.
     """
 
@@ -176,9 +174,6 @@ class BestCheckpoint:
         self.best_value, self.best_step = value, step
         if self.is_chief:
             save_model_config(self.directory, self.model_config)
-            tmp = self._state_path() + ".tmp"
-            with open(tmp, "w") as f:
-                json.dump({"metric": self.metric, "mode": self.mode, "value": value,
-                           "step": step}, f, indent=2)
-            os.replace(tmp, self._state_path())
+            write_json(self._state_path(), {"metric": self.metric, "mode": self.mode,
+                                            "value": value, "step": step})
         return True

@@ -36,11 +36,11 @@ import tensorflow as tf
 from ssl_pose.model import (
     build_dau_net,
     dropout_seed_variables,
-    save_model_config,
     set_dropout_seed,
     set_rlrelu_slope,
 )
 from ssl_pose.model.layers import RLRELU_LOWER, RLRELU_UPPER
+from ssl_pose.run_dir import AVERAGED_DIR, save_model_config, write_settings
 from ssl_pose.training import checkpointing
 from ssl_pose.training.ema import WeightEMA
 from ssl_pose.training.progress import Progress, format_losses
@@ -49,8 +49,6 @@ from ssl_pose.training.settings import TrainSettings, resolve
 from ssl_pose.training.summaries import TrainingSummaries
 from ssl_pose.training.task import TOTAL, Task
 
-SETTINGS_FILE = "settings.json"
-AVERAGED_DIR = "averaged"
 
 COMPLETED = "completed"
 INTERRUPTED = "interrupted"
@@ -238,8 +236,7 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
     if chief:
         os.makedirs(model_dir, exist_ok=True)
         save_model_config(model_dir, config)
-        with open(os.path.join(model_dir, SETTINGS_FILE), "w") as f:
-            f.write(settings.to_json() + "\n")
+        write_settings(model_dir, settings.to_dict())
 
     task = make_task(settings)
     with _precision_policy(loop.precision), strategy.scope():

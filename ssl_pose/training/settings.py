@@ -11,7 +11,6 @@ values.
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Any
 
 from ssl_pose import config
@@ -230,9 +229,6 @@ class TrainSettings:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
 
 def resolve(settings: TrainSettings) -> TrainSettings:
     """Fill every None that means "the paper's value for this dataset", then validate.
@@ -355,24 +351,3 @@ def from_dict(values: dict[str, Any]) -> TrainSettings:
             data, input_size=tuple(data.input_size) if data.input_size else None,
             joints=tuple(data.joints) if data.joints else None)
     return TrainSettings(**kwargs)
-
-
-def recorded_data_settings(checkpoint: str) -> dict | None:
-    """The ``data`` settings a training run recorded in its ``settings.json`` (beside the
-    checkpoint directory or prefix ``checkpoint``), or None when there is none (e.g. a
-    converted original checkpoint)."""
-    import os
-
-    from ssl_pose.model.dau_net import model_dir_of
-
-    path = os.path.join(model_dir_of(checkpoint), "settings.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f).get("data", {})
-
-
-def recorded_input_size(checkpoint: str) -> tuple[int, int] | None:
-    """The input size a training run recorded (``recorded_data_settings``), or None."""
-    size = (recorded_data_settings(checkpoint) or {}).get("input_size")
-    return tuple(size) if size else None

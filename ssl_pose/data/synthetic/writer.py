@@ -30,6 +30,7 @@ from ssl_pose.config import ENDOVIS, ENDOVIS_SPEC, RMIT, RMIT_SPEC
 from ssl_pose.data import layout
 from ssl_pose.data.synthetic import endovis_scene, rmit_scene
 from ssl_pose.data.synthetic.profiles import ENDOVIS_SIZES, RMIT_SIZES, check_profile
+from ssl_pose.jsonfile import write_json
 
 GENERATOR_VERSION = 2
 MARKER_FILE = ".ssl_pose_synthetic.json"
@@ -140,9 +141,8 @@ def _chunks(dataset, profile, seed, split, sequence, frames, root):
 
 def write_marker(root: str, dataset: str, profile: str, seed: int) -> None:
     """Records (generator version, dataset, profile, seed) in ``root``; written last."""
-    with open(os.path.join(root, MARKER_FILE), "w") as f:
-        json.dump(marker_content(dataset, profile, seed), f, indent=2, sort_keys=True)
-        f.write("\n")
+    write_json(os.path.join(root, MARKER_FILE), marker_content(dataset, profile, seed),
+               sort_keys=True)
 
 
 def marker_content(dataset: str, profile: str, seed: int) -> dict:
