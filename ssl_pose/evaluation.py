@@ -179,7 +179,7 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
             by_index[int(row)] = FrameResult(record, pred, np.array([x.score for x in instruments]),
                                              float(tvs[i]), error, missed)
         if target_maps is not None:
-            sq_sum += float(((maps.astype(np.float64) - target_maps) ** 2).mean(axis=(1, 2, 3)).sum())
+            sq_sum += float(metrics.frame_map_mse(maps, target_maps).sum())
             mse_frames += len(maps)
         if on_batch is not None:
             on_batch(len(maps))

@@ -354,14 +354,20 @@ def summarize(counts: JointCounts, spec) -> dict[str, dict[str, float]]:
     return table
 
 
-def map_mse(pred_maps, target_maps) -> float:
-    """Tables 4 and 7: mean squared error of raw output maps against target maps, the mean over
-    each frame's pixels and channels, averaged over frames. Arrays ``(N, H, W, C)`` (or one
-    frame ``(H, W, C)``) of equal shape."""
+def frame_map_mse(pred_maps, target_maps) -> np.ndarray:
+    """Each frame's mean squared error of raw output maps against target maps, over its pixels
+    and channels: float64 ``(N,)`` for arrays ``(N, H, W, C)`` (or ``(1,)`` for one frame
+    ``(H, W, C)``) of equal shape. Tables 4 and 7 report its mean over a split's frames
+    (``map_mse``)."""
     pred, target = np.asarray(pred_maps, np.float64), np.asarray(target_maps, np.float64)
     if pred.shape != target.shape or pred.ndim not in (3, 4):
         raise ValueError(f"map_mse: expected equal (N, H, W, C) or (H, W, C) shapes, got "
                          f"{pred.shape} and {target.shape}")
     if pred.ndim == 3:
         pred, target = pred[None], target[None]
-    return float(((pred - target) ** 2).mean(axis=(1, 2, 3)).mean())
+    return ((pred - target) ** 2).mean(axis=(1, 2, 3))
+
+
+def map_mse(pred_maps, target_maps) -> float:
+    """Tables 4 and 7: the mean over frames of ``frame_map_mse``."""
+    return float(frame_map_mse(pred_maps, target_maps).mean())

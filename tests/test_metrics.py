@@ -262,7 +262,9 @@ def test_map_mse_is_the_mean_of_per_frame_means():
     pred = np.zeros((2, 2, 2, 1))
     target = np.ones((2, 2, 2, 1))
     target[1, 0] = 0.0  # frame 1: half the pixels differ
+    np.testing.assert_allclose(metrics.frame_map_mse(pred, target), [1.0, 0.5])
     assert metrics.map_mse(pred, target) == pytest.approx(0.75)
+    assert metrics.frame_map_mse(pred[0], target[0]).tolist() == [1.0]
     with pytest.raises(ValueError, match="equal"):
         metrics.map_mse(pred, target[:1])
 

@@ -9,9 +9,11 @@ Two ways of drawing ``a`` in training are offered:
 - ``"shared"`` (the original implementation): ONE value per training step, shared by every
   RLReLU of the network. The value lives in a single scalar ``tf.Variable`` per network
   (``RLReLUSlope``), created by ``build_dau_net`` and referenced by all its RLReLU layers. The
-  training loop draws it once per step with ``sample_rlrelu_slope`` (or sets it with
-  ``set_rlrelu_slope``) before calling the model with ``training=True``; every model call of
-  that step (e.g. the several forward passes of VAT) then sees the same slope. The variable is a
+  training loop draws one value per step with ``draw_rlrelu_slope`` and sets it with
+  ``set_rlrelu_slope`` on every network of the step (the student, and mean teacher's teacher)
+  before calling them with ``training=True`` (``sample_rlrelu_slope`` does both for one
+  network); every model call of that step (e.g. the several forward passes of VAT) then sees
+  the same slope. The variable is a
   plain ``tf.Variable``, not a Keras weight: it is not trainable, is not part of
   ``model.weights`` / ``model.count_params()`` (so an EMA teacher or a weight copy ignores it),
   and is tracked by ``tf.train.Checkpoint`` / SavedModel like any other dependency. Until the
@@ -114,14 +116,6 @@ class RLReLUSlope(tf.Module):
     def assign(self, value) -> tf.Tensor:
         """Sets the slope to ``value`` (a float scalar); returns the assigned value."""
         return self.value.assign(tf.cast(value, tf.float32))
-
-    def sample(self, rng: tf.random.Generator | None = None) -> tf.Tensor:
-        """Draws ``a = 1 / U(3, 8)`` from ``rng`` (global RNG when None); stores and returns it."""
-        if rng is None:
-            u = tf.random.uniform([], RLRELU_LOWER, RLRELU_UPPER)
-        else:
-            u = rng.uniform([], RLRELU_LOWER, RLRELU_UPPER)
-        return self.assign(1.0 / u)
 
 
 class RLReLU(keras.layers.Layer):
@@ -273,19 +267,23 @@ def set_rlrelu_slope(model: keras.Model, value) -> None:
         slope.assign(value)
 
 
-def sample_rlrelu_slope(model: keras.Model, rng: tf.random.Generator | None = None):
-    """Draws one ``a = 1 / U(3, 8)`` and sets it for every shared RLReLU of ``model``.
+def draw_rlrelu_slope(rng: tf.random.Generator | None = None) -> tf.Tensor:
+    """One training slope ``a = 1 / U(3, 8)``, a float32 scalar tensor, from ``rng`` (a
+    ``tf.random.Generator``; the global TF RNG when None)."""
+    u = (tf.random.uniform if rng is None else rng.uniform)([], RLRELU_LOWER, RLRELU_UPPER)
+    return 1.0 / u
 
-    Call once per training step, before the forward passes of that step. ``rng`` is a
-    ``tf.random.Generator`` (the global TF RNG when None). Returns the drawn slope (float32
-    scalar tensor), or None when the model has no shared-mode RLReLU (then nothing is drawn).
+
+def sample_rlrelu_slope(model: keras.Model, rng: tf.random.Generator | None = None):
+    """Draws one slope (``draw_rlrelu_slope``) and sets it for every shared RLReLU of ``model``.
+
+    Call once per training step, before the forward passes of that step. Returns the drawn
+    slope, or None when the model has no shared-mode RLReLU (then nothing is drawn).
     """
-    slopes = rlrelu_slopes(model)
-    if not slopes:
+    if not rlrelu_slopes(model):
         return None
-    value = slopes[0].sample(rng)
-    for slope in slopes[1:]:
-        slope.assign(value)
+    value = draw_rlrelu_slope(rng)
+    set_rlrelu_slope(model, value)
     return value
 
 

@@ -39,7 +39,7 @@ from ssl_pose.model import (
     set_dropout_seed,
     set_rlrelu_slope,
 )
-from ssl_pose.model.layers import RLRELU_LOWER, RLRELU_UPPER
+from ssl_pose.model.layers import draw_rlrelu_slope
 from ssl_pose.run_dir import AVERAGED_DIR, save_model_config, write_settings
 from ssl_pose.training import checkpointing
 from ssl_pose.training.ema import WeightEMA
@@ -266,7 +266,7 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
     @tf.function(autograph=False)
     def train_step(batch):
         step = step_var.read_value()
-        slope = 1.0 / generator.uniform([], RLRELU_LOWER, RLRELU_UPPER)
+        slope = draw_rlrelu_slope(generator)
         for m in slope_models:
             set_rlrelu_slope(m, slope)
         set_dropout_seed(model, generator.make_seeds(1)[:, 0])
