@@ -5,7 +5,7 @@
 
 --original is a checkpoint prefix written by the original repo's tf.train.Saver
 (e.g. .../model.ckpt-50000) or a directory holding one (its latest). Variable names are those
-of REFERENCE.md section 3, with or without the "dau-net/" scope; optimizer state is ignored.
+of docs/method.md section 3, with or without the "dau-net/" scope; optimizer state is ignored.
 --ema loads the ExponentialMovingAverage copies (the teacher of a mean-teacher run) instead.
 
 --base_features, --depth and --num_outputs default to what the checkpoint's shapes say;

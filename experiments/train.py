@@ -7,7 +7,7 @@ r"""Train DAU-Net supervised or with one of the paper's semi-supervised methods.
         --pseudo_label_dir=runs/sup/pseudo ...
     python -m experiments.train --flagfile=runs/sup/flags.txt
 
-Methods (REFERENCE.md section 6; README.md, "Training"): supervised (labelled frames only);
+Methods (docs/method.md section 6; README.md, "Training"): supervised (labelled frames only);
 mean_teacher and vat (batches of int(0.8 * batch) labelled + the rest unlabelled frames);
 pseudo_label (the rest from a pseudo-label folder written by ``experiments.pseudo_label``, or,
 with --zero_unlabelled_targets, every unlabelled frame with zero targets plus the label noise, as

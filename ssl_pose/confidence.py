@@ -1,4 +1,4 @@
-"""Total-variation confidence of output maps (REFERENCE.md section 4).
+"""Total-variation confidence of output maps (docs/method.md section 4).
 
 ``V(y) = sum_c sum_ij |y[i+1,j,c] - y[i,j,c]| + |y[i,j+1,c] - y[i,j,c]|``: the anisotropic total
 variation of one image over all its channels, computed on the raw network output at network

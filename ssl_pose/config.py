@@ -1,7 +1,7 @@
 """Dataset specifications: joint names, channel order, frame and input sizes, thresholds.
 
 This is the one table that names channels; nothing else in the package hard-codes a joint index.
-Values follow REFERENCE.md sections 1-3 and 8 (and the paper where they differ from the
+Values follow docs/method.md sections 1-3 and 8 (and the paper where they differ from the
 original code).
 
 Channel order of every target / output tensor: the joints first (``joint_names``), then one

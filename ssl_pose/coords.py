@@ -2,7 +2,7 @@
 
 OpenCV's and tf.image's bilinear resize align pixel centres, so a point ``x`` of the original
 frame sits at ``(x + 0.5) / s - 0.5`` in an image downscaled by ``s`` and a prediction ``x'``
-maps back to ``(x' + 0.5) * s - 0.5`` (REFERENCE.md section 2). Targets, predictions and metrics
+maps back to ``(x' + 0.5) * s - 0.5`` (docs/method.md section 2). Targets, predictions and metrics
 all go through these two functions; ``s`` is per axis: ``frame_size / input_size``.
 
 Coordinates are ``(x, y)`` = (column, row) in pixels, last axis of size 2. NaN (a missing joint)

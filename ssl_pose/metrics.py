@@ -1,4 +1,4 @@
-"""Detection metrics of the paper (REFERENCE.md section 8) and the map MSE of Tables 4 and 7.
+"""Detection metrics of the paper (docs/method.md section 8) and the map MSE of Tables 4 and 7.
 
 Per joint type: precision, recall, F1, RMSE over true positives, and two MAEs, with a distance
 threshold T = ``spec.threshold_px`` in ORIGINAL-frame pixels. Every coordinate here is (x, y)
@@ -206,7 +206,7 @@ def _two_pose_missing_cost(poses: list[np.ndarray], j: int) -> float:
 def _original_frame(pred, gt, spec, fallback) -> JointCounts:
     """One frame under the original evaluate.py's rule.
 
-    Reproduced behaviours (REFERENCE.md section 8):
+    Reproduced behaviours (docs/method.md section 8):
       * ground truth: the first arg-max (raster order) of each instrument's label map, rendered
         at frame resolution and resized bilinearly, present only if neither coordinate of that
         arg-max is 0. Computed from the keypoints: each joint of the first two instruments (the

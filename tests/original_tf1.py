@@ -1,6 +1,6 @@
 """An independent TF1 writer of checkpoints in the original code's format, for tests.
 
-The reference network below is written from REFERENCE.md section 3 with TF1 ops (conv2d,
+The reference network below is written from docs/method.md section 3 with TF1 ops (conv2d,
 conv2d_transpose, group norm written out, RLReLU at the inference slope, sigmoid attention) in
 graph mode, with the original variable names; nothing here uses ``ssl_pose``.
 """

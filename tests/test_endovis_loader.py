@@ -34,7 +34,7 @@ def test_real_counts_equal_table1(real):
 
 
 def test_real_quirk_counts(real):
-    # Counted by hand from the files (REFERENCE.md section 1 and a direct read of the JSON).
+    # Counted by hand from the files (docs/method.md section 1 and a direct read of the JSON).
     train, test = real["train"][1].counts, real["test"][1].counts
     assert train["tracked_point_ignored"] == 420 + 235 + 249 + 225
     assert test["tracked_point_ignored"] == 160 + 76 + 71 + 76

@@ -1,6 +1,6 @@
 """Original TF1 checkpoints: a TF1 graph of the spec, saved by tf.compat.v1.train.Saver, loads.
 
-The reference network (tests/original_tf1.py) is written from REFERENCE.md section 3 with TF1
+The reference network (tests/original_tf1.py) is written from docs/method.md section 3 with TF1
 ops in graph mode, with the original variable names; the Keras model must reproduce its output.
 """
 import numpy as np

@@ -5,7 +5,7 @@ frame, in video order: ``{"filename": ".../Dataset1/Raw/img_000001_raw.png", "cl
 "annotations": [{"class": "HeadPoint", "id": "tool1", "x": 412.0, "y": 300.5}, ...]}``. The k-th
 entry (1-based) is frame k of the video; an entry with no pose annotation is an unlabelled frame.
 
-The real files have quirks (REFERENCE.md section 1). Each is handled by a fixed rule and counted
+The real files have quirks (docs/method.md section 1). Each is handled by a fixed rule and counted
 in the returned LoadSummary (``ENDOVIS_QUIRKS`` names and describes them):
 
 - ``TrackedPoint`` annotations are not pose joints: ignored.

@@ -65,7 +65,7 @@ def scan_images(paths) -> list[ImageProblem]:
 def load_frame(path: tf.Tensor, input_size: tuple[int, int], window=None) -> tf.Tensor:
     """Read one frame file and return float32 ``(H, W, 3)`` RGB in [-1, 1] at ``input_size``.
 
-    Bilinear resize with half-pixel centres (as OpenCV's ``INTER_LINEAR``, REFERENCE.md section
+    Bilinear resize with half-pixel centres (as OpenCV's ``INTER_LINEAR``, docs/method.md section
     2), rounded to 8 bits as OpenCV's resize of a uint8 frame is (so cached and uncached frames
     are identical, see ``cache_frames``), then ``(v - 127.5) / 127.5``. Grey or RGBA files are
     converted to RGB. ``window`` (x0, y0, x1, y1), x1 / y1 exclusive: cut that pixel window

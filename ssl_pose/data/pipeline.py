@@ -1,6 +1,6 @@
 """tf.data input pipelines: decode -> resize -> targets -> augment -> label noise -> batch.
 
-Three training streams (REFERENCE.md section 6), each a dataset of batch dicts
+Three training streams (docs/method.md section 6), each a dataset of batch dicts
 ``{"image": (B, H, W, 3) float32 in [-1, 1], "targets": (B, H, W, C) float32,
 "label_mask": (B,) float32}``:
 
@@ -50,7 +50,7 @@ class PipelineSettings:
       labelled_fraction: share of labelled samples in mixed / pseudo batches (paper: 0.8).
       seed: base seed of every random choice in the pipeline.
       parallel_calls: parallelism of the per-sample map (``tf.data.AUTOTUNE`` by default).
-      zero_pseudo_targets: the original's pseudo-labelling behaviour (REFERENCE.md section 6):
+      zero_pseudo_targets: the original's pseudo-labelling behaviour (docs/method.md section 6):
         every unlabelled frame is used, with zero targets plus the label noise, instead of
         the confident pseudo labels.
     """

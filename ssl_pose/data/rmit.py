@@ -3,7 +3,7 @@
 One text file per sequence (``layout.rmit_annotation_file``), one line per frame in video order:
 ``fname x1 y1 x2 y2 x3 y3 x4 y4``. Which point is which joint, and whether a pair is (x, y) or
 (row, col), are settings (``RmitFormat``) because the original code is inconsistent about both
-(REFERENCE.md section 1): its bounding-box helper drops the first point as "the shaft" while the
+(docs/method.md section 1): its bounding-box helper drops the first point as "the shaft" while the
 paper drops the end point, and its heatmap script passes ``(x1, y1)`` to a Gaussian that expects
 ``(row, col)``. The defaults follow the paper: points in the order tip1, tip2, shaft, end, each
 stored as (x, y).

@@ -1,4 +1,4 @@
-"""Target maps rendered on the fly from keypoints (REFERENCE.md section 2).
+"""Target maps rendered on the fly from keypoints (docs/method.md section 2).
 
 One joint map per joint and one connection map per limb (``spec.limbs``), in that channel order,
 rendered directly at the network input size. Every distance is measured in ORIGINAL-frame

@@ -1,4 +1,4 @@
-"""DAU-Net-<base features>-<depth>: the attention U-Net of the paper (REFERENCE.md section 3).
+"""DAU-Net-<base features>-<depth>: the attention U-Net of the paper (docs/method.md section 3).
 
 Layout ("depth" = number of resolution levels, so ``depth - 1`` max-pools, as in the original
 code; the paper's text says 3 downsamplings, but its 2.1M parameter count is the code's):

@@ -2,7 +2,7 @@
 dropout whose masks can be fixed for a training step.
 
 RLReLU (randomized leaky ReLU, Xu et al. 2015) is ``f(x) = relu(x) - a * relu(-x)``. During
-training ``a = 1 / U(3, 8)``; at inference ``a = 1 / 5.5`` (REFERENCE.md section 3).
+training ``a = 1 / U(3, 8)``; at inference ``a = 1 / 5.5`` (docs/method.md section 3).
 
 Two ways of drawing ``a`` in training are offered:
 

@@ -1,4 +1,4 @@
-"""Import of TF1 checkpoints written by the original implementation (REFERENCE.md section 3).
+"""Import of TF1 checkpoints written by the original implementation (docs/method.md section 3).
 
 The original graph names its variables (scope ``dau-net/``, also accepted without it):
 

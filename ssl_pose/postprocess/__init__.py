@@ -1,4 +1,4 @@
-"""Post-processing: raw network output maps -> instruments (REFERENCE.md section 5).
+"""Post-processing: raw network output maps -> instruments (docs/method.md section 5).
 
 ``postprocess`` dispatches to the single-instrument arg-max parse (RMIT, or any spec without
 limbs) or the multi-instrument parse (EndoVis). Coordinates come out as (x, y) original-frame

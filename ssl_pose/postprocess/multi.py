@@ -1,6 +1,6 @@
 """Multi-instrument parse (EndoVis): joint peaks, limb line integrals, Hungarian, chaining.
 
-REFERENCE.md section 5. One frame's raw network output ``(H, W, num_joints + num_limbs)`` at
+docs/method.md section 5. One frame's raw network output ``(H, W, num_joints + num_limbs)`` at
 input resolution goes through, in order:
 
   blur_joint_maps -> peak_thresholds / nms_peaks -> top_k_candidates -> high_boost (only in
@@ -454,7 +454,7 @@ def parse_multi(maps, tv: float | None, spec, settings: PostprocessSettings = Po
     Args:
       maps: float ``(H, W, spec.num_maps)`` raw network output at input resolution (joint maps
         then connection maps, ``DatasetSpec`` channel order); finite values.
-      tv: total variation of the raw output (REFERENCE.md section 4), which gates the high-boost
+      tv: total variation of the raw output (docs/method.md section 4), which gates the high-boost
         of the connection maps (``settings.tv_boost_band``); None: no gating.
       spec: the DatasetSpec (joints, limbs, frame size, max instruments).
       settings: the PostprocessSettings.

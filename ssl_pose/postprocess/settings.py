@@ -1,4 +1,4 @@
-"""The one settings object of the post-processing (REFERENCE.md section 5)."""
+"""The one settings object of the post-processing (docs/method.md section 5)."""
 from __future__ import annotations
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""Single-instrument parse (RMIT): blur each joint map, take its arg-max (REFERENCE.md s. 5)."""
+"""Single-instrument parse (RMIT): blur each joint map, take its arg-max (docs/method.md s. 5)."""
 from __future__ import annotations
 
 import numpy as np

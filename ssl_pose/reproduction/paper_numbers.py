@@ -9,7 +9,7 @@ where the paper shows them (Tables 3, 9 and 10).
 The paper's own numbers are kept as printed even where they do not agree with each other (e.g.
 Table 6's Right Clasper F1 74.7 is not the harmonic mean of its 86.0 / 75.8).
 
-Tables are numbered in the order the source defines them (REFERENCE.md section 9).
+Tables are numbered in the order the source defines them (docs/method.md section 9).
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Profiles of the paper-table runs: how big every run is, per dataset, in one small table.
 
 ``paper``
-    The paper's settings (section "Training Details", REFERENCE.md sections 3 and 6): inputs
+    The paper's settings (section "Training Details", docs/method.md sections 3 and 6): inputs
     256 x 320 (EndoVis) and 288 x 384 (RMIT), 128 x 128 RMIT bounding-box crops (Table 2),
     DAU-Net-64-3 or DAU-Net-32-3 as each table says, 50,000 iterations of batch 5, float32,
     the methods' own checkpoint interval (200, VAT 250). Runs on the real data only.

@@ -41,7 +41,7 @@ Interpretations of the paper (its text is the source; where it is silent, the ch
   ``ssl_pose.metrics.summarize``).
 
 Checkpoints: every table reports each run's final checkpoint. The paper chose the checkpoints of
-Tables 4 and 7 by test-set loss (REFERENCE.md section 6); those tables say so.
+Tables 4 and 7 by test-set loss (docs/method.md section 6); those tables say so.
 """
 from __future__ import annotations
 
@@ -64,14 +64,14 @@ PRF1 = ("precision", "recall", "f1", "rmse")
 PR_RMSE = ("precision", "recall", "rmse")
 F1_RMSE = ("f1", "rmse")
 RULE_TITLES = {
-    "paper": "metric rule: paper (REFERENCE.md section 8)",
+    "paper": "metric rule: paper (docs/method.md section 8)",
     "original": "metric rule: original (the original code's evaluate.py)",
 }
 FINAL_CHECKPOINT = "Checkpoint: the final one of each run (not selected by test-set loss)."
 TEST_LOSS_NOTE = ("The paper chose this table's checkpoints by test-set loss; ours are the final "
-                  "checkpoints (REFERENCE.md section 6).")
+                  "checkpoints (docs/method.md section 6).")
 ORIGINAL_RULE_NOTE = ("The paper's metric rule does not reproduce the numbers the original code "
-                      "computed (REFERENCE.md section 8); both are shown.")
+                      "computed (docs/method.md section 8); both are shown.")
 PARSE_TITLES = {"paper": "parse: paper", "extended": "parse: extended"}
 PARSE_NOTES = {
     "paper": "EndoVis instruments are formed by the paper's parse: limbs chained through "

@@ -1,4 +1,4 @@
-"""Mean teacher (Tarvainen & Valpola 2017) as the paper defines it (REFERENCE.md section 6).
+"""Mean teacher (Tarvainen & Valpola 2017) as the paper defines it (docs/method.md section 6).
 
 The teacher is a second network of the student's architecture whose weights are the EMA of ALL
 the student's weights (trainable and non-trainable), decay 0.95, updated after every optimizer

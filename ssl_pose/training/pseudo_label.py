@@ -1,4 +1,4 @@
-"""Pseudo-labelling (Yalniz et al. 2019 style, REFERENCE.md section 6): confidence rule and loss.
+"""Pseudo-labelling (Yalniz et al. 2019 style, docs/method.md section 6): confidence rule and loss.
 
 The method: train the supervised model; predict every unlabelled training frame; keep the
 prediction (all raw output maps) as a soft target when its total variation (TV, low = flat maps

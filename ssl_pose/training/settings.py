@@ -1,6 +1,6 @@
 """Training hyperparameters: small frozen dataclasses holding the paper's defaults.
 
-Values follow REFERENCE.md section 6 and the paper's "Learning" / "Regularization" paragraphs:
+Values follow docs/method.md section 6 and the paper's "Learning" / "Regularization" paragraphs:
 Adam with default parameters, learning rate 1e-3 held constant, 50,000 iterations, batch 5
 (``int(0.8 * 5) = 4`` labelled + 1 unlabelled sample when a method uses unlabelled data),
 checkpoints every 200 iterations (250 for VAT), label noise U(-0.01, 0.01), dropout 10%
@@ -40,7 +40,7 @@ CROP_INPUT_SIZE = config.CROP_INPUT_SIZE
 
 @dataclasses.dataclass(frozen=True)
 class ModelSettings:
-    """DAU-Net architecture (REFERENCE.md section 3); the paper's final model is DAU-Net-64-3.
+    """DAU-Net architecture (docs/method.md section 3); the paper's final model is DAU-Net-64-3.
 
     ``dropout=None`` means the paper's rate for the dataset (``DatasetSpec.dropout``).
     """
@@ -112,7 +112,7 @@ class PseudoLabelSettings:
     """Pseudo-labelling's data side (the loss is the supervised one over every sample).
 
     ``folder``: a pseudo-label folder written by ``python -m experiments.pseudo_label``.
-    ``zero_unlabelled_targets``: the original code's behaviour (REFERENCE.md section 6): every
+    ``zero_unlabelled_targets``: the original code's behaviour (docs/method.md section 6): every
     unlabelled training frame is used, each with zero target maps plus the label noise (as every
     training target), and no folder is needed.
     Its published pseudo-labelling numbers are those of this setting.
@@ -129,7 +129,7 @@ class DataSettings:
     ``input_size`` (height, width) and ``augment`` (policy name) default to the dataset's
     paper values when None. ``label_noise``: half-width of the per-sample uniform offset added
     to the training targets (paper 0.01). ``labelled_fraction``: share of each batch that is
-    labelled when a method uses unlabelled data (``int(0.8 * batch)``, REFERENCE.md section 6).
+    labelled when a method uses unlabelled data (``int(0.8 * batch)``, docs/method.md section 6).
     ``joints``: train on these joints only (None: all of the dataset's), e.g. RMIT's 3-point
     annotation (Tip1, Tip2, Shaft) of Tables 2 and 10; the network outputs their maps (and the
     limbs between them). ``rmit_crops``: train on the supplementary's ground-truth bounding-box

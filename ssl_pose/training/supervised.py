@@ -1,4 +1,4 @@
-"""Supervised training: the masked MSE over labelled samples (REFERENCE.md section 6)."""
+"""Supervised training: the masked MSE over labelled samples (docs/method.md section 6)."""
 from __future__ import annotations
 
 import tensorflow as tf

@@ -81,7 +81,7 @@ class Task:
     def supervised_loss(self, predictions, batch) -> tf.Tensor:
         """Masked MSE: mean over ``label_mask = 1`` samples of each sample's MSE, times
         ``loop.loss_scale_factor`` (1.0 = the paper; 1.25 = the original's batch / n_labelled
-        for batch 5, REFERENCE.md section 6)."""
+        for batch 5, docs/method.md section 6)."""
         mse = per_sample_mse(predictions, batch["targets"])
         return self.settings.loop.loss_scale_factor * masked_mean(mse, batch["label_mask"])
 

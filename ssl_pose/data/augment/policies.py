@@ -1,7 +1,7 @@
 """Augmentation policies: the original's staged composition with the paper's op lists.
 
 A policy is a sequence of stages; each stage applies exactly one of its ops, chosen uniformly
-(REFERENCE.md section 7): stage 1 one of {none, hflip, vflip}; stage 2 one of the policy's
+(docs/method.md section 7): stage 1 one of {none, hflip, vflip}; stage 2 one of the policy's
 geometric ops; stage 3 (RMIT "heavy") one of the photometric ops.
 
 Stage 1 of every policy but "none" is {none, hflip, vflip}; the policies differ in the rest:

@@ -1,4 +1,4 @@
-"""Swap sides and random swapping (the paper's Training Details, REFERENCE.md section 7).
+"""Swap sides and random swapping (the paper's Training Details, docs/method.md section 7).
 
 Both cut the frame at a vertical split column found from the clasper annotations (EndoVis
 joint names, ``ssl_pose.config.ENDOVIS_SPEC``). Columns ``[0, s)`` are the left part, ``[s, W)``

@@ -4,7 +4,7 @@ A sequence is planned once (:func:`plan_sequence`: instruments, smooth trajector
 drift, smoke events), then any frame can be rendered independently (:func:`render_frame`),
 which is what lets the writer split a sequence across worker processes.
 
-Time runs on the *paper timeline* of the sequence (its real frame count, REFERENCE.md section
+Time runs on the *paper timeline* of the sequence (its real frame count, docs/method.md section
 1); a profile with fewer frames samples that timeline evenly, so a small profile still covers
 the whole range of motion, while motion blur always uses the displacement over one real frame.
 

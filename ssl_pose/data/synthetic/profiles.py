@@ -3,7 +3,7 @@
 ``smoke``: a few frames per sequence, all sequences and the full layout (tests).
 ``quick``: enough for CPU training runs at reduced resolution (minutes to generate).
 ``paper``: the frame counts and label fractions of the real datasets (Table 1 of the paper,
-REFERENCE.md section 1).
+docs/method.md section 1).
 
 EndoVis entries are ``(frames, labelled frames)`` per sequence. RMIT entries are
 ``(lines, unlabelled lines in the training half, unlabelled lines in the test half)``: the
