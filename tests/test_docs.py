@@ -1,8 +1,9 @@
 """The method document and the citations of it in the repository.
 
 Code comments, docstrings, tests and README cite ``docs/method.md section N``; every cited
-section must exist in the document, and nothing may cite the specification file the document
-replaced (its name is built below so that this file does not contain it either).
+section must exist in the document, and nothing may cite ``OLD_SPEC``, a file outside the
+repository that older citations named (its name is built below so that this file does not
+contain it either).
 """
 import os
 import re
@@ -34,8 +35,8 @@ def cited_sections(text: str) -> list[tuple[int, int]]:
     found = []
     for match in _CITATION.finditer(text):
         line = text.count("\n", 0, match.start()) + 1
-        spec = match.group(1)
-        for part in re.split(r"[\s#*]*(?:,|and)[\s#*]*", spec):
+        numbers = match.group(1)
+        for part in re.split(r"[\s#*]*(?:,|and)[\s#*]*", numbers):
             bounds = [int(v) for v in re.split(r"[\s#*]*-[\s#*]*", part.strip())]
             for n in range(bounds[0], bounds[-1] + 1):
                 found.append((line, n))
@@ -105,7 +106,7 @@ def test_the_code_cites_the_method_document(texts):
     assert len(cited) >= 20, sorted(cited)
 
 
-def test_nothing_cites_the_old_specification(texts):
+def test_nothing_cites_the_old_file(texts):
     assert THIS_FILE in texts  # the scan sees the test files
     offenders = [f"{path}:{text.count(chr(10), 0, text.index(OLD_SPEC)) + 1}"
                  for path, text in texts.items() if OLD_SPEC in text and path != THIS_FILE]
