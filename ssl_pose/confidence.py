@@ -4,9 +4,10 @@
 variation of one image over all its channels, computed on the raw network output at network
 resolution (equal to ``tf.image.total_variation``). Low TV means flat maps, i.e. low confidence.
 
-The paper's absolute thresholds are stated for each dataset's own paper outputs
-(``paper_output_size``): 700, 1000 (multi-instrument frames) and 400 (single-instrument frames)
-for EndoVis's 256 x 320 x 9 outputs, 400 for RMIT's 288 x 384 x 4. The TV of a fixed-shape peak
+The absolute thresholds are stated for each dataset's own paper outputs
+(``paper_output_size``): 1000 (multi-instrument frames) and 400 (single-instrument frames), the
+paper's, and the original code's 700 (the lower end of the uncertain band), for EndoVis's
+256 x 320 x 9 outputs; 400 for RMIT's 288 x 384 x 4. The TV of a fixed-shape peak
 (a blob whose size is a fixed fraction of the frame) grows linearly with the image scale: its
 pixel differences shrink as 1/s while their number grows as s**2. ``scale_tv_threshold``
 applies that rule to move a threshold to another output size. Thresholds are not rescaled for a

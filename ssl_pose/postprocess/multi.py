@@ -283,7 +283,8 @@ def parse_instruments(candidates: list[Candidates], scores: list[np.ndarray],
                       settings: PostprocessSettings) -> list[tuple[np.ndarray, float]]:
     """Chain the kept limb pairs into instruments through their shared candidates.
 
-    ``settings.parse == "paper"`` (default) is the paper's step 6 (section "Post-processing"):
+    ``settings.parse == "paper"`` (default) is the paper's parse (section "Post-processing":
+    "the instrument is parsed"; docs/method.md section 5, step 7):
 
     1. Every candidate is a node and every kept pair an edge; an instrument is a connected
        component holding at least one pair. Because the skeleton is a tree and each limb's

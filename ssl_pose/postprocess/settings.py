@@ -37,8 +37,9 @@ class PostprocessSettings:
         channel ``c`` is ``min(max(nms_mean_factor * mean(map_c), nms_base_thresholds[c]),
         nms_max_threshold)``, computed on the blurred map; one base value per joint channel.
       tv_boost_band: open interval ``(low, high)`` of total variation in which the connection
-        maps are high-boosted (the paper's uncertain band 700 < TV < 1000, for EndoVis's
-        256 x 320 x 9 outputs; TV of a fixed-shape peak grows linearly with the image scale).
+        maps are high-boosted (the original code's uncertain band 700 < TV < 1000, for
+        EndoVis's 256 x 320 x 9 outputs; TV of a fixed-shape peak grows linearly with the
+        image scale).
       max_candidates: at most this many peaks per joint channel, the most confident first (k=5).
       min_limb_samples: least number of samples of a line integral (>= 2: both endpoints); a
         segment of length ``L`` pixels is sampled at ``max(min_limb_samples, ceil(L) + 1)``
@@ -51,8 +52,9 @@ class PostprocessSettings:
         ``DatasetSpec.max_instruments`` (2 for EndoVis).
       parse: how the multi-instrument parse forms instruments from the kept limb pairs
         (``ssl_pose.postprocess.multi.parse_instruments``), one of PARSES: "paper" (default,
-        the paper, section "Post-processing", step 6: limbs chained through shared joints,
-        each candidate in at most one instrument, instruments of at least one limb) or
+        the paper's, section "Post-processing"; docs/method.md section 5, step 7: limbs
+        chained through shared joints, each candidate in at most one instrument, instruments
+        of at least one limb) or
         "extended" (also extends instruments through touching joints, which two instruments
         may then share, and keeps a lone joint as a one-joint instrument).
     """

@@ -16,7 +16,7 @@ Power methods (``VATSettings.power_method``):
 - ``"exact"`` (default): J^T J u from one forward-mode product J u
   (``tf.autodiff.ForwardAccumulator``) and one backward product J^T (J u) (a gradient tape) per
   iteration. It needs no xi, so ``xi`` is ignored.
-- ``"original"``: the finite difference of the paper and Miyato et al.'s code,
+- ``"original"``: the finite difference of the original code and Miyato et al.'s,
   g = grad_r D(r) at r = xi * u, xi = 1e-6, u <- normalize(g). With unit-norm slices the
   per-pixel step is about xi / sqrt(H W), below float32's spacing for inputs in [-1, 1], so
   x + r == x for most pixels and g is mostly rounding noise; under bfloat16 / float16 the step
@@ -31,9 +31,9 @@ seed, before each), so g also follows the difference between masks; the slope st
 The published vat.py did not run, compared against the labels instead of f(x), and built its
 perturbed branches with fresh weights: not reproduced.
 
-Our reading of ``normalize()`` (the paper: max, then L2 normalisation): per sample and per input
-channel, divide by the maximum absolute value over H, W, then by the L2 norm over H, W. So every
-(sample, channel) slice of ``normalize(d)`` has unit L2 norm over the image plane and ``r_adv``
+Our reading of ``normalize()`` (the original code: max, then L2 normalisation): per sample and
+per input channel, divide by the maximum absolute value over H, W, then by the L2 norm over H, W.
+So every (sample, channel) slice of ``normalize(d)`` has unit L2 norm over the image plane and ``r_adv``
 has norm ``eps`` per slice. With several input channels the iteration is therefore a power
 iteration with a per-channel normalisation (with one channel, the plain power method on each
 sample's J^T J). A slice that is all zero stays zero (``divide_no_nan``), so an all-zero
