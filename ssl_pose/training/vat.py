@@ -32,11 +32,11 @@ The published vat.py did not run, compared against the labels instead of f(x), a
 perturbed branches with fresh weights: not reproduced.
 
 Our reading of ``normalize()`` (the original code: max, then L2 normalisation): per sample and
-per input channel, divide by the maximum absolute value over H, W, then by the L2 norm over H, W.
-So every (sample, channel) slice of ``normalize(d)`` has unit L2 norm over the image plane and ``r_adv``
-has norm ``eps`` per slice. With several input channels the iteration is therefore a power
-iteration with a per-channel normalisation (with one channel, the plain power method on each
-sample's J^T J). A slice that is all zero stays zero (``divide_no_nan``), so an all-zero
+per input channel, divide by the maximum absolute value over H, W, then by the L2 norm over H,
+W. So every (sample, channel) slice of ``normalize(d)`` has unit L2 norm over the image plane
+and ``r_adv`` has norm ``eps`` per slice. With several input channels the iteration is therefore
+a power iteration with a per-channel normalisation (with one channel, the plain power method on
+each sample's J^T J). A slice that is all zero stays zero (``divide_no_nan``), so an all-zero
 direction (a network that ignores its input) gives ``r_adv = 0`` rather than NaN. Miyato et
 al.'s code instead adds 1e-12 to the maximum and 1e-6 under the square root; those constants
 shrink the perturbation below ``eps`` whenever the gradient is small, so they are not used. The
