@@ -30,8 +30,8 @@ class PostprocessSettings:
         "constant" (zeros, default) or "reflect101" (OpenCV's default, the original's). The
         mirror image of a peak within about 10 px of the edge adds to it under "reflect101"
         and pulls the blurred maximum onto the edge pixel; End points, where instruments leave
-        the frame, often lie there (on perfect maps of the real EndoVis test labels the End
-        RMSE is 1.8 px with "reflect101", 1.1 px with "constant").
+        the frame, often lie there (README, "Evaluation", gives the End error of both on the
+        oracle maps of the real EndoVis test labels).
       nms_window: side of the square maximum filter of the non-maximum suppression (20).
       nms_mean_factor / nms_base_thresholds / nms_max_threshold: the peak threshold of joint
         channel ``c`` is ``min(max(nms_mean_factor * mean(map_c), nms_base_thresholds[c]),

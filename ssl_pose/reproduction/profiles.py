@@ -16,8 +16,8 @@
 
     The quick profile has a second, smaller **sweep scale** for the EndoVis tables that train
     many models (Tables 4, 7, 8: five, six and four models, three of them VAT, whose step
-    costs 2.5-3 supervised steps): 64 x 80 inputs and 1,000 iterations, so that each of
-    those tables fits an hour on a 2-core CPU. Its models are compared with each other within
+    costs several supervised steps): 64 x 80 inputs and 1,000 iterations, sized for an hour
+    per table on a 2-core CPU (README, "Paper tables", has the times). Its models are compared with each other within
     their tables; they are not the models of Tables 5, 6, 9, 11, 12 (README, "Quick-profile
     results"). The paper and smoke profiles have no separate sweep scale: a sweep run there is
     the main run with the same settings, and shares its cached model. ``Profile.without_sweep``
@@ -25,7 +25,7 @@
     with time to spare.
 ``smoke``
     Tiny settings (32 x 40 inputs, DAU-Net-4-3, 3 iterations) on the smoke stand-in, so that
-    every table's whole path (train -> evaluate -> render) runs in about a minute; tests.
+    tests can run every table's whole path (train -> evaluate -> render).
 
 A table names its model by the paper's name ("DAU-Net-64-3"); ``DatasetProfile.base_features``
 maps that name to the width actually trained at this profile. Everything here is a train
@@ -142,7 +142,7 @@ _PAPER_FEATURES = {"DAU-Net-64-3": 64, "DAU-Net-32-3": 32}
 _QUICK_SCHEDULE = (("lr_schedule", "cosine"), ("lr_final_fraction", 0.05),
                    ("weight_average_decay", 0.99))
 # Deterministic TF ops, so that `make tableN` gives the README's numbers again on the same kind
-# of machine; measured at no cost on a float32 quick run (README, "Quick-profile results").
+# of machine (their cost: README, "Quick-profile results").
 _REPRODUCIBLE = (("deterministic", True),)
 
 # The values the lead tunes live here, one row per dataset and profile.
