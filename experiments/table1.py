@@ -15,7 +15,7 @@ only has the paper's sizes at profile "paper"; the header of the table names the
 dataset and says "SYNTHETIC" where the stand-in was used. Environment variables such as
 SSL_POSE_ENDOVIS_LABELS are not read: pass the folder as a flag.
 
-Writes table1.md, table1.csv and table1.json to --output_dir and prints the Markdown.
+Writes table1.md, table1.csv, table1.tex and table1.json to --output_dir and prints the Markdown.
 """
 from __future__ import annotations
 
@@ -111,6 +111,35 @@ def _pair(labelled, total) -> str:
     return "---" if labelled is None else f"{labelled} / {total}"
 
 
+def _grid(rows: list[Table1Row]) -> tuple[list[str], list[list[tuple[str, bool]]]]:
+    """(column titles, one list of (cell text, differs from the paper) per table row): the
+    paper's layout, each cell ``ours (paper: theirs)``, the row title first."""
+    header = [""] + [f"{COLUMN_TITLES[d]} {'training' if s == 'train' else 'testing'}"
+                     for d, s in COLUMNS]
+    cells = {(r.dataset, r.split, r.sequence): r for r in rows}
+    sequences = sorted({r.sequence for r in rows if r.sequence != TOTAL}) + [TOTAL]
+    body = []
+    for sequence in sequences:
+        out = [(f"Seq {sequence}" if sequence != TOTAL else TOTAL, True)]
+        for dataset, split in COLUMNS:
+            r = cells.get((dataset, split, sequence))
+            if r is None or (r.labelled is None and r.paper_labelled is None):
+                out.append(("---", False))
+                continue
+            cell = f"{_pair(r.labelled, r.total)} (paper: {_pair(r.paper_labelled, r.paper_total)})"
+            out.append((cell, not r.matches_paper and r.labelled is not None))
+        body.append(out)
+    return header, body
+
+
+def _source_lines(rows: list[Table1Row], sources: dict[str, str]) -> list[str]:
+    """Where each dataset's data came from, and how many cells equal the paper's."""
+    lines = [f"{COLUMN_TITLES[d]}: {sources[d]}" for d in config.DATASETS if d in sources]
+    matched = sum(r.matches_paper for r in rows if r.labelled is not None)
+    compared = sum(r.labelled is not None for r in rows)
+    return lines + [f"{matched} of {compared} cells equal the paper's."]
+
+
 def render_markdown(rows: list[Table1Row], sources: dict[str, str]) -> str:
     """The table in the paper's layout, each cell ``ours (paper: theirs)``, under a source header.
 
@@ -119,35 +148,46 @@ def render_markdown(rows: list[Table1Row], sources: dict[str, str]) -> str:
       sources: dataset name -> description of where its data came from.
     """
     lines = ["# Table 1: labelled / total frames per sequence", ""]
-    lines += [f"- {COLUMN_TITLES[d]}: {sources[d]}" for d in config.DATASETS if d in sources]
-    matched = sum(r.matches_paper for r in rows if r.labelled is not None)
-    compared = sum(r.labelled is not None for r in rows)
-    lines += [f"- {matched} of {compared} cells equal the paper's.", ""]
-    header = [""] + [f"{COLUMN_TITLES[d]} {'training' if s == 'train' else 'testing'}"
-                     for d, s in COLUMNS]
+    lines += [f"- {line}" for line in _source_lines(rows, sources)] + [""]
+    header, body = _grid(rows)
     lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    cells = {(r.dataset, r.split, r.sequence): r for r in rows}
-    sequences = sorted({r.sequence for r in rows if r.sequence != TOTAL}) + [TOTAL]
-    for sequence in sequences:
-        out = [f"**Seq {sequence}**" if sequence != TOTAL else f"**{TOTAL}**"]
-        for dataset, split in COLUMNS:
-            r = cells.get((dataset, split, sequence))
-            if r is None or (r.labelled is None and r.paper_labelled is None):
-                out.append("---")
-                continue
-            cell = f"{_pair(r.labelled, r.total)} (paper: {_pair(r.paper_labelled, r.paper_total)})"
-            out.append(cell if r.matches_paper or r.labelled is None else f"**{cell}**")
-        lines.append("| " + " | ".join(out) + " |")
+    for cells in body:
+        lines.append("| " + " | ".join(f"**{text}**" if bold else text
+                                       for text, bold in cells) + " |")
     lines += ["", "Bold: differs from the paper."]
     return "\n".join(lines) + "\n"
 
 
+def render_latex(rows: list[Table1Row], sources: dict[str, str]) -> str:
+    """The cells of ``render_markdown`` as a booktabs ``table``; cells that differ from the
+    paper in bold, the sources in comments and the caption."""
+    from ssl_pose.reproduction.render import latex_escape
+
+    header, body = _grid(rows)
+    notes = _source_lines(rows, sources)
+    lines = ["% Table 1: labelled / total frames per sequence"] + [f"% {n}" for n in notes]
+    lines += [r"\begin{table}[t]", r"\centering", r"\small",
+              r"\begin{tabular}{l" + "c" * (len(header) - 1) + "}", r"\toprule",
+              " & ".join(latex_escape(h) for h in header) + r" \\", r"\midrule"]
+    for cells in body:
+        lines.append(" & ".join(rf"\textbf{{{latex_escape(t)}}}" if bold and i else latex_escape(t)
+                                for i, (t, bold) in enumerate(cells)) + r" \\")
+    lines += [r"\bottomrule", r"\end{tabular}"]
+    caption = ("Table 1: labelled / total frames per sequence (paper's in parentheses; bold: "
+               "differs from the paper). " + "; ".join(notes))
+    lines += [rf"\caption{{{latex_escape(caption)}}}", r"\end{table}"]
+    return "\n".join(lines) + "\n"
+
+
 def write_outputs(rows, sources, summaries, output_dir: str) -> str:
-    """Writes table1.md, table1.csv, table1.json to ``output_dir``; returns the Markdown."""
+    """Writes table1.md, table1.csv, table1.tex, table1.json to ``output_dir``; returns the
+    Markdown."""
     os.makedirs(output_dir, exist_ok=True)
     markdown = render_markdown(rows, sources)
     with open(os.path.join(output_dir, "table1.md"), "w", encoding="utf-8") as f:
         f.write(markdown)
+    with open(os.path.join(output_dir, "table1.tex"), "w", encoding="utf-8") as f:
+        f.write(render_latex(rows, sources))
     fields = [f.name for f in dataclasses.fields(Table1Row)] + ["matches_paper"]
     with open(os.path.join(output_dir, "table1.csv"), "w", newline="", encoding="utf-8") as f:
         writer = csv.writer(f)

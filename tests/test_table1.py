@@ -45,6 +45,16 @@ def test_real_endovis_cells_equal_the_paper(real_endovis):
     assert "- 12 of 12 cells equal the paper's." in md
 
 
+def test_latex_has_the_markdown_cells_with_differences_in_bold():
+    rows = [table1.Table1Row("endovis", "train", "1", 210, 1107, 210, 1107),
+            table1.Table1Row("endovis", "train", table1.TOTAL, 211, 1107, 210, 1107)]
+    tex = table1.render_latex(rows, {"endovis": "labels_v2"})
+    assert "Seq 1 & 210 / 1107 (paper: 210 / 1107) & --- & --- & --- \\\\" in tex
+    assert "Total & \\textbf{211 / 1107 (paper: 210 / 1107)} & --- & --- & --- \\\\" in tex
+    assert "EndoVis: labels\\_v2; 1 of 2 cells equal the paper's." in tex
+    assert tex.count("\\begin{tabular}{lcccc}") == 1 and tex.rstrip().endswith("\\end{table}")
+
+
 def test_rmit_from_text_files_of_the_paper_sizes(tmp_path):
     write_rmit(tmp_path, PAPER_RMIT)
     rm = {s: rmit.load_rmit_split(str(tmp_path), s)[0] for s in ("train", "test")}
@@ -77,6 +87,8 @@ def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir):
     assert "- 20 of 20 cells equal the paper's." in result.stdout
     assert "SYNTHETIC" not in result.stdout
     assert (out / "table1.md").read_text() in result.stdout
+    assert ("Total & 940 / 4479 (paper: 940 / 4479) & 910 / 4495 (paper: 910 / 4495) & "
+            in (out / "table1.tex").read_text())
     with open(out / "table1.csv") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 12 + 8 and rows[0]["labelled"] == "210" and rows[0]["matches_paper"] == "True"
