@@ -13,8 +13,9 @@ One optimizer step (``train_step``, a ``tf.function``):
    ``optimizer.apply_gradients`` (which all-reduces them by summation);
 3. the method's post-step update (mean teacher's EMA), the weight average if enabled, step + 1.
 
-Around it (eagerly): non-finite loss detection, progress, summaries, periodic evaluation with a
-best checkpoint, periodic checkpoints, clean stop on SIGINT / SIGTERM, and resumption from the
+Around it (eagerly): non-finite loss detection, progress, then the periodic actions
+(``ssl_pose.training.actions``: summaries, images, evaluation with a best checkpoint,
+checkpoints, in that order), clean stop on SIGINT / SIGTERM, and resumption from the
 latest checkpoint in ``model_dir`` (the input position comes from the step alone:
 ``dataset_fn(start_step)`` must yield the batch of global step ``start_step + k`` as element k).
 Dropout, label noise and augmentation belong to training only: evaluation calls the model with
@@ -42,6 +43,7 @@ from ssl_pose.model import (
 from ssl_pose.model.layers import draw_rlrelu_slope
 from ssl_pose.run_dir import AVERAGED_DIR, save_model_config, write_settings
 from ssl_pose.training import checkpointing
+from ssl_pose.training.actions import PeriodicAction, StepOutcome, run_due
 from ssl_pose.training.ema import WeightEMA
 from ssl_pose.training.progress import Progress, format_losses
 from ssl_pose.training.schedules import current_learning_rate, learning_rate_schedule
@@ -298,23 +300,40 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
         optimizer.apply_gradients(zip(grads, variables))
         return terms
 
-    def evaluate(step: int) -> dict:
-        if average is not None:
-            average.swap()
-        try:
-            metrics = {k: float(v) for k, v in evaluate_fn(model, step).items()}
-            if best is not None:
-                best.update(step, metrics)
-        finally:
-            if average is not None:
-                average.swap()
-        summaries.scalars(step, {f"eval/{k}": v for k, v in metrics.items()})
-        return metrics
-
     end = loop.iterations if stop_at_step is None else min(loop.iterations, stop_at_step)
     history = []
     status = COMPLETED if start >= loop.iterations else INTERRUPTED
     progress = Progress(loop.iterations, start, progress_stream, loop.log_every)
+
+    def write_summaries(outcome: StepOutcome) -> None:
+        scalars = {f"loss/{k}": v for k, v in outcome.values.items()}
+        scalars["learning_rate"] = current_learning_rate(optimizer)
+        scalars.update({f"method/{k}": float(v)
+                        for k, v in task.scalars(outcome.step - 1).items()})
+        summaries.scalars(outcome.step, scalars)
+        summaries.batch_scalars(outcome.step, outcome.batch)
+
+    def evaluate(outcome: StepOutcome) -> None:
+        if average is not None:
+            average.swap()
+        try:
+            metrics = {k: float(v) for k, v in evaluate_fn(model, outcome.step).items()}
+            if best is not None:
+                best.update(outcome.step, metrics)
+        finally:
+            if average is not None:
+                average.swap()
+        summaries.scalars(outcome.step, {f"eval/{k}": v for k, v in metrics.items()})
+        progress.message(f"step {outcome.step} evaluation: {format_losses(metrics)}")
+
+    actions = [
+        PeriodicAction("summaries", loop.summary_every, write_summaries),
+        PeriodicAction("images", loop.image_summary_every,
+                       lambda o: summaries.images(o.step, o.batch)),
+        PeriodicAction("evaluation", loop.eval_every if evaluate_fn is not None else 0, evaluate),
+        PeriodicAction("checkpoint", loop.checkpoint_every, lambda o: saver.save(o.step),
+                       at_last=True),
+    ]
     step = start
     flag: dict = {}
     if start < end:
@@ -333,21 +352,9 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
                 _check_finite(step, values, saver)
                 history.append(values)
                 progress.update(step, values)
-                local = strategy.experimental_local_results(batch)[0]
-                if step % loop.summary_every == 0:
-                    scalars = {f"loss/{k}": v for k, v in values.items()}
-                    scalars["learning_rate"] = current_learning_rate(optimizer)
-                    scalars.update({f"method/{k}": float(v)
-                                    for k, v in task.scalars(step - 1).items()})
-                    summaries.scalars(step, scalars)
-                    summaries.batch_scalars(step, local)
-                if step % loop.image_summary_every == 0:
-                    summaries.images(step, local)
-                if evaluate_fn is not None and loop.eval_every and step % loop.eval_every == 0:
-                    metrics = evaluate(step)
-                    progress.message(f"step {step} evaluation: {format_losses(metrics)}")
-                if step % loop.checkpoint_every == 0 or step == end or flag:
-                    saver.save(step)
+                run_due(actions, StepOutcome(step, values,
+                                             strategy.experimental_local_results(batch)[0],
+                                             last=step == end or bool(flag)))
                 if flag:
                     progress.message(f"{flag['signal']} received: checkpoint written at step "
                                      f"{step}; run again with the same model_dir to resume")
