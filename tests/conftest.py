@@ -1,11 +1,138 @@
-"""Shared test fixtures."""
+"""Shared test fixtures: the repository root, child-process runners for the commands, a
+stand-in interpreter for the table runner and the smoke stand-in data.
+
+Tests marked ``slow`` run commands in child processes, train models for more than a few
+steps, or go end to end; ``pytest -m "not slow"`` (``make test-fast``) leaves them out.
+"""
+import collections
+import json
 import os
+import subprocess
+import sys
 
 import pytest
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 
 ENDOVIS_LABELS_ENV = "SSL_POSE_ENDOVIS_LABELS"
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMMAND_TIMEOUT = 600  # seconds a child process may take before the test fails
+
+
+CHILD_PROCESS_FIXTURES = ("run_command", "run_script")
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "slow: runs commands in child processes, trains a model for more than a few "
+        "steps or goes end to end; left out by make test-fast")
+
+
+def pytest_collection_modifyitems(items):
+    """A test that starts a child process through the runners below must be marked slow, so
+    that ``-m "not slow"`` stays free of them; one error names every test that is not."""
+    unmarked = [item.nodeid for item in items
+                if set(CHILD_PROCESS_FIXTURES) & set(getattr(item, "fixturenames", ()))
+                and item.get_closest_marker("slow") is None]
+    if unmarked:
+        raise pytest.UsageError("tests using " + " / ".join(CHILD_PROCESS_FIXTURES)
+                                + " must be marked @pytest.mark.slow: " + ", ".join(unmarked))
+
+
+@pytest.fixture(scope="session")
+def repo_root():
+    """The repository's root folder (holds ``experiments/`` and ``ssl_pose/``)."""
+    return REPO_ROOT
+
+
+def _run_python(argv, env, timeout, expect_ok):
+    """``python ARGV`` (this interpreter) from the repository root, with this process's
+    environment updated by ``env`` (a value of None removes the variable); text output
+    captured. ``expect_ok``: fail the test, showing the output's end, unless the exit status
+    is 0."""
+    child_env = {**os.environ, **(env or {})}
+    child_env = {name: value for name, value in child_env.items() if value is not None}
+    proc = subprocess.run([sys.executable, *argv], cwd=REPO_ROOT, env=child_env,
+                          capture_output=True, text=True, timeout=timeout)
+    if expect_ok:
+        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    return proc
+
+
+@pytest.fixture(scope="session")
+def run_command():
+    """``run_command(name, *args, env=None, expect_ok=True, timeout=COMMAND_TIMEOUT)``: runs
+    ``python -m experiments.<name> ARGS`` in a child process as a user does (see
+    ``_run_python``) and returns the ``subprocess.CompletedProcess``."""
+    def run(name, *args, env=None, expect_ok=True, timeout=COMMAND_TIMEOUT):
+        return _run_python(["-m", f"experiments.{name}", *args], env, timeout, expect_ok)
+    return run
+
+
+@pytest.fixture(scope="session")
+def run_script():
+    """``run_script(source, *args, env=None, expect_ok=True, timeout=COMMAND_TIMEOUT)``: runs
+    ``python -c SOURCE ARGS`` in a child process (see ``_run_python``), for checks that need a
+    fresh interpreter; returns the ``subprocess.CompletedProcess``."""
+    def run(source, *args, env=None, expect_ok=True, timeout=COMMAND_TIMEOUT):
+        return _run_python(["-c", source, *args], env, timeout, expect_ok)
+    return run
+
+
+# The stand-in commands run by ``fake_python``: every call is logged; ``FAKE_FAIL=<module>``
+# makes that command exit with status 3; pseudo_label makes its output folder; evaluate writes
+# a hand-made metrics.json (per-joint values that tell the joints and metric rules apart) and,
+# unless ``FAKE_NO_TV_REPORT`` is set, a tv_report.csv of 12 frames; train does nothing.
+FAKE_COMMAND = r'''
+import json, os, sys
+module = sys.argv[2]
+flags = dict(a[2:].split("=", 1) for a in sys.argv[3:])
+with open(os.environ["FAKE_LOG"], "a") as f:
+    f.write(json.dumps([module, flags]) + "\n")
+if os.environ.get("FAKE_FAIL") == module:
+    sys.exit(3)
+if module == "experiments.pseudo_label":
+    os.makedirs(flags["output"], exist_ok=True)
+if module == "experiments.evaluate":
+    joints = {"endovis": ["LeftClasper", "RightClasper", "Head", "Shaft", "End"],
+              "rmit": ["Tip1", "Tip2", "Shaft", "End"]}[flags["dataset"]]
+    scale = 0.5 if flags["metric_rule"] == "paper" else 0.25
+    row = lambda i: {"precision": scale, "recall": 1.0, "f1": 0.1 * (i + 1), "rmse": 2.0 + i,
+                     "mae": 1.0 + i, "mae_tp": 10.0 + i}
+    groups = {g: {j: row(i) for i, j in enumerate(joints)} for g in ("seen", "unseen", "all")}
+    os.makedirs(flags["output_dir"], exist_ok=True)
+    with open(os.path.join(flags["output_dir"], "metrics.json"), "w") as f:
+        json.dump({"groups": groups, "map_mse": 0.0125, "synthetic": True}, f)
+    if not os.environ.get("FAKE_NO_TV_REPORT"):
+        with open(os.path.join(flags["output_dir"], "tv_report.csv"), "w") as f:
+            f.write("split,sequence,frame,tv,error_px,missed_joints,instruments\n")
+            for i in range(12):
+                f.write(f"test,{i % 3 + 1 if flags['dataset'] == 'rmit' else i % 6 + 1},{i},"
+                        f"{600 + 25 * i},{'nan' if i == 5 else 40 - 3 * i},0,1\n")
+'''
+
+FakePython = collections.namedtuple("FakePython", "path calls")
+
+
+@pytest.fixture
+def fake_python(tmp_path, monkeypatch):
+    """An interpreter stand-in for ``ssl_pose.reproduction.runs.Runner(python=...)`` that runs
+    ``FAKE_COMMAND`` instead of the commands: ``path`` is the executable, ``calls()`` the
+    ``[module, {flag: value}]`` of every command it was asked to run, in order."""
+    script = tmp_path / "fake_command.py"
+    script.write_text(FAKE_COMMAND)
+    wrapper = tmp_path / "python"
+    wrapper.write_text(f"#!/bin/sh\nexec {sys.executable} {script} \"$@\"\n")
+    wrapper.chmod(0o755)
+    log = tmp_path / "commands.log"
+    monkeypatch.setenv("FAKE_LOG", str(log))
+    monkeypatch.delenv("FAKE_FAIL", raising=False)
+    monkeypatch.delenv("FAKE_NO_TV_REPORT", raising=False)
+
+    def calls():
+        return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
+
+    return FakePython(str(wrapper), calls)
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -58,3 +185,4 @@ def smoke_endovis_root(synthetic_data_dir):
 @pytest.fixture(scope="session")
 def smoke_rmit_root(synthetic_data_dir):
     return os.path.join(synthetic_data_dir, "synthetic", "rmit-smoke")
+

@@ -2,12 +2,8 @@
 side by side (each command defines its flags when run as a program)."""
 import json
 import os
-import subprocess
-import sys
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-COMMANDS = sorted(name[:-3] for name in os.listdir(os.path.join(REPO, "experiments"))
-                  if name.endswith(".py") and name != "__init__.py")
+import pytest
 
 PROBE = '''
 import importlib, json, sys
@@ -22,11 +18,12 @@ print(json.dumps({"imported": imported, "figures": sorted(set(flags.FLAGS) - bef
 '''
 
 
-def test_importing_the_commands_defines_no_flags():
-    assert {"train", "evaluate", "pseudo_label", "tables", "figures", "benchmark"} <= set(COMMANDS)
-    proc = subprocess.run([sys.executable, "-c", PROBE, *COMMANDS], cwd=REPO, capture_output=True,
-                          text=True, timeout=300, env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"})
-    assert proc.returncode == 0, proc.stderr[-3000:]
+@pytest.mark.slow
+def test_importing_the_commands_defines_no_flags(repo_root, run_script):
+    commands = sorted(name[:-3] for name in os.listdir(os.path.join(repo_root, "experiments"))
+                      if name.endswith(".py") and name != "__init__.py")
+    assert {"train", "evaluate", "pseudo_label", "tables", "figures", "benchmark"} <= set(commands)
+    proc = run_script(PROBE, *commands, env={"TF_CPP_MIN_LOG_LEVEL": "3"}, timeout=300)
     found = json.loads(proc.stdout.strip().splitlines()[-1])
     assert found["imported"] == []
     # experiments.figures takes the data and results flags of experiments.tables.

@@ -7,8 +7,6 @@ Expected values are computed from the TF1 graph's own output maps and from the l
 import csv
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -21,7 +19,6 @@ from ssl_pose.model import build_dau_net, load_original_checkpoint, save_model_c
 
 from original_tf1 import original_arrays, save_tf1
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BASE, DEPTH, OUTPUTS, HEIGHT, WIDTH = 4, 3, 9, 32, 40
 SIZE_FLAGS = [f"--input_height={HEIGHT}", f"--input_width={WIDTH}", "--batch_size=16"]
 METRIC_COLUMNS = ["group", "joint", "metric", "a", "b", "difference"]
@@ -83,15 +80,11 @@ def models(tmp_path_factory, smoke_endovis_root):
             "maps": maps, "targets": targets, "records": records}
 
 
-def _compare(args, smoke_root, expect_ok=True):
+def _compare(run_command, args, smoke_root, expect_ok=True):
     """Runs the command in a subprocess, as a user does."""
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-    proc = subprocess.run([sys.executable, "-m", "experiments.compare_checkpoints",
-                           "--dataset=endovis", f"--data_root={smoke_root}", *SIZE_FLAGS, *args],
-                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-    if expect_ok:
-        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    return proc
+    return run_command("compare_checkpoints", "--dataset=endovis", f"--data_root={smoke_root}",
+                       *SIZE_FLAGS, *args, env={"TF_CPP_MIN_LOG_LEVEL": "2"},
+                       expect_ok=expect_ok)
 
 
 @pytest.fixture(autouse=True)
@@ -139,9 +132,11 @@ def _tv(maps):
             + np.abs(np.diff(maps, axis=2)).sum(axis=(1, 2, 3)))
 
 
-def test_the_same_weights_ours_and_original_agree(models, smoke_endovis_root, tmp_path):
+@pytest.mark.slow
+def test_the_same_weights_ours_and_original_agree(models, smoke_endovis_root, tmp_path,
+                                                   run_command):
     out, overlays = tmp_path / "compare", tmp_path / "overlays"
-    proc = _compare([f"--checkpoint={models['ours']}",
+    proc = _compare(run_command, [f"--checkpoint={models['ours']}",
                      f"--original_checkpoint={models['original']}", f"--output_dir={out}",
                      f"--overlays={overlays}", "--disagreements=3"], smoke_endovis_root)
     assert f"A: checkpoint {models['ours']}" in proc.stdout
@@ -268,8 +263,9 @@ def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root,
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")
 
 
-def test_an_error_is_one_line_on_the_command_line(smoke_endovis_root, tmp_path):
-    proc = _compare([f"--checkpoint={tmp_path / 'a'}", f"--checkpoint_b={tmp_path / 'b'}"],
+@pytest.mark.slow
+def test_an_error_is_one_line_on_the_command_line(smoke_endovis_root, tmp_path, run_command):
+    proc = _compare(run_command, [f"--checkpoint={tmp_path / 'a'}", f"--checkpoint_b={tmp_path / 'b'}"],
                     smoke_endovis_root, expect_ok=False)
     assert proc.returncode != 0
     assert f"--checkpoint={tmp_path / 'a'} (side A): no such checkpoint directory or prefix" \

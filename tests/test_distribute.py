@@ -10,8 +10,8 @@ import textwrap
 
 import pytest
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TIMEOUT = 240
+pytestmark = pytest.mark.slow  # every test trains in child processes
 
 COMMON = '''
 import json, sys
@@ -56,9 +56,11 @@ print(json.dumps({"replicas": strategy.num_replicas_in_sync, "status": result.st
 '''
 
 
-def _run(script, args, env=None):
-    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(script), *args], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+def _run(repo_root, script, args, env=None):
+    """Starts ``python -c SCRIPT ARGS`` from ``repo_root`` (workers must run side by side)."""
+    return subprocess.Popen([sys.executable, "-c", textwrap.dedent(script), *args],
+                            cwd=repo_root, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True,
                             env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3", **(env or {})})
 
 
@@ -83,8 +85,9 @@ def _free_ports(n):
     return ports
 
 
-def test_mirrored_run_follows_the_single_device_loss_curve(smoke_endovis_root, tmp_path):
-    result = _result(_run(MIRRORED, [smoke_endovis_root, str(tmp_path)]))
+def test_mirrored_run_follows_the_single_device_loss_curve(smoke_endovis_root, tmp_path,
+                                                          repo_root):
+    result = _result(_run(repo_root, MIRRORED, [smoke_endovis_root, str(tmp_path)]))
     assert result["replicas"] == 2
     assert len(result["single"]) == len(result["mirrored"]) == 4
     for single, mirrored in zip(result["single"], result["mirrored"]):
@@ -95,10 +98,11 @@ def test_mirrored_run_follows_the_single_device_loss_curve(smoke_endovis_root, t
     assert result["single"][-1]["supervised"] != result["single"][0]["supervised"]
 
 
-def test_multi_worker_run_of_two_local_processes_completes(smoke_endovis_root, tmp_path):
+def test_multi_worker_run_of_two_local_processes_completes(smoke_endovis_root, tmp_path,
+                                                          repo_root):
     ports = _free_ports(2)
     cluster = {"worker": [f"127.0.0.1:{p}" for p in ports]}
-    procs = [_run(MULTI_WORKER, [smoke_endovis_root, str(tmp_path)],
+    procs = [_run(repo_root, MULTI_WORKER, [smoke_endovis_root, str(tmp_path)],
                   {"TF_CONFIG": json.dumps({"cluster": cluster,
                                             "task": {"type": "worker", "index": i}})})
              for i in range(2)]

@@ -1,8 +1,6 @@
 """The evaluate command end to end, in subprocesses as a user runs it."""
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -11,16 +9,16 @@ from ssl_pose import config, metrics
 from ssl_pose.data import sources
 from ssl_pose.data.records import FrameRecord
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
-
-def _evaluate(args, data_dir, expect_ok=True):
-    env = dict(os.environ, SSL_POSE_DATA_DIR=data_dir, TF_CPP_MIN_LOG_LEVEL="2")
-    proc = subprocess.run([sys.executable, "-m", "experiments.evaluate", *args], cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=300)
-    if expect_ok:
-        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    return proc
+@pytest.fixture
+def evaluate(run_command, synthetic_data_dir):
+    """``evaluate(args, expect_ok=True)``: the evaluate command in a child process, reading the
+    smoke stand-in through ``SSL_POSE_DATA_DIR``."""
+    def run(args, expect_ok=True):
+        return run_command("evaluate", *args, expect_ok=expect_ok, timeout=300,
+                           env={"SSL_POSE_DATA_DIR": synthetic_data_dir,
+                                "TF_CPP_MIN_LOG_LEVEL": "2"})
+    return run
 
 
 @pytest.fixture(scope="module")
@@ -37,11 +35,12 @@ def tiny_checkpoint(tmp_path_factory):
     return str(folder)
 
 
-def test_oracle_predictions_file_recomputes_the_printed_metrics(synthetic_data_dir, tmp_path):
+@pytest.mark.slow
+def test_oracle_predictions_file_recomputes_the_printed_metrics(synthetic_data_dir, evaluate,
+                                                                tmp_path):
     out, pred = tmp_path / "eval", tmp_path / "pred.json"
-    proc = _evaluate(["--dataset=endovis", "--oracle", "--profile=smoke", f"--output_dir={out}",
-                      f"--predictions={pred}", "--input_height=64", "--input_width=80"],
-                     synthetic_data_dir)
+    proc = evaluate(["--dataset=endovis", "--oracle", "--profile=smoke", f"--output_dir={out}",
+                     f"--predictions={pred}", "--input_height=64", "--input_width=80"])
     assert "Prec.  Rec.   F1     RMSE" in proc.stdout and "SYNTHETIC data" in proc.stdout
     assert "mean error by TV quartile" in proc.stdout
     summary = json.loads((out / "metrics.json").read_text())
@@ -76,13 +75,12 @@ def test_oracle_predictions_file_recomputes_the_printed_metrics(synthetic_data_d
             assert recomputed[joint]["f1"] == pytest.approx(summary["groups"][group][joint]["f1"])
 
 
-def test_checkpoint_evaluation_writes_overlays_and_tv_report(synthetic_data_dir, tiny_checkpoint,
-                                                             tmp_path):
+@pytest.mark.slow
+def test_checkpoint_evaluation_writes_overlays_and_tv_report(tiny_checkpoint, evaluate, tmp_path):
     out, overlays = tmp_path / "eval", tmp_path / "overlays"
-    proc = _evaluate(["--dataset=endovis", f"--checkpoint={tiny_checkpoint}", "--profile=smoke",
-                      "--input_height=32", "--input_width=40", f"--output_dir={out}",
-                      f"--overlays={overlays}", "--metric_rule=strict", "--parse=extended"],
-                     synthetic_data_dir)
+    proc = evaluate(["--dataset=endovis", f"--checkpoint={tiny_checkpoint}", "--profile=smoke",
+                     "--input_height=32", "--input_width=40", f"--output_dir={out}",
+                     f"--overlays={overlays}", "--metric_rule=strict", "--parse=extended"])
     assert "rule 'strict'" in proc.stdout and "parse 'extended'" in proc.stdout
     summary = json.loads((out / "metrics.json").read_text())
     # 32 x 40 is an eighth of 256 x 320 per side: 21 -> 2.6 -> 3, 20 -> 2.5 -> 3.
@@ -95,10 +93,11 @@ def test_checkpoint_evaluation_writes_overlays_and_tv_report(synthetic_data_dir,
     assert rows[0].startswith("split,sequence,frame,tv,error_px") and len(rows) == n_frames + 1
 
 
-def test_bad_flags_fail_before_work_with_the_reason(synthetic_data_dir, tmp_path):
-    proc = _evaluate(["--oracle", f"--checkpoint={tmp_path}"], synthetic_data_dir, False)
+@pytest.mark.slow
+def test_bad_flags_fail_before_work_with_the_reason(evaluate, tmp_path):
+    proc = evaluate(["--oracle", f"--checkpoint={tmp_path}"], expect_ok=False)
     assert proc.returncode != 0 and "exactly one of --checkpoint" in proc.stderr
-    proc = _evaluate([f"--checkpoint={tmp_path / 'nope'}"], synthetic_data_dir, False)
+    proc = evaluate([f"--checkpoint={tmp_path / 'nope'}"], expect_ok=False)
     assert proc.returncode != 0 and "no such checkpoint" in proc.stderr
 
 
@@ -146,11 +145,12 @@ def _crop_oracle_distances(records, joints):
     return np.array(rows)
 
 
-def test_rmit_crop_oracle_on_three_points(synthetic_data_dir, tmp_path):
+@pytest.mark.slow
+def test_rmit_crop_oracle_on_three_points(synthetic_data_dir, evaluate, tmp_path):
     out = tmp_path / "eval"
-    proc = _evaluate(["--dataset=rmit", "--oracle", "--profile=smoke", "--rmit_crops",
-                      "--joints=Tip1,Tip2,Shaft", "--input_height=32", "--input_width=32",
-                      f"--output_dir={out}"], synthetic_data_dir)
+    proc = evaluate(["--dataset=rmit", "--oracle", "--profile=smoke", "--rmit_crops",
+                     "--joints=Tip1,Tip2,Shaft", "--input_height=32", "--input_width=32",
+                     f"--output_dir={out}"])
     summary = json.loads((out / "metrics.json").read_text())
     joints = ["Tip1", "Tip2", "Shaft"]
     assert summary["joints"] == joints and summary["rmit_crops"]

@@ -1,7 +1,5 @@
 """Frame extraction: a tiny MJPG video becomes numbered PNG frames matching the label names."""
 import os
-import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -9,8 +7,6 @@ import pytest
 
 from experiments import extract_frames
 from ssl_pose.data import layout
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def frames():
@@ -84,17 +80,16 @@ def test_find_videos_errors(tmp_path):
         extract_frames.find_endovis_videos(str(tmp_path), "train", "Video.avi")
 
 
-def test_cli_walks_the_download_into_the_loader_layout(tmp_path):
+@pytest.mark.slow
+def test_cli_walks_the_download_into_the_loader_layout(tmp_path, run_command):
     videos = tmp_path / "Tracking_Robotic_Testing"
     os.makedirs(videos / "Dataset2")
     write_video(str(videos / "Dataset2" / "clip.avi"), frames())
     root = tmp_path / "endovis"
-    cmd = [sys.executable, "-m", "experiments.extract_frames", f"--endovis_videos={videos}",
-           "--split=test", f"--output={root}", "--video_glob=*.avi"]
-    result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
+    args = [f"--endovis_videos={videos}", "--split=test", f"--output={root}", "--video_glob=*.avi"]
+    result = run_command("extract_frames", *args)
     assert "test Dataset2: 5 frames written" in result.stderr
     frame_dir = layout.endovis_frame_dir(str(root), "test", 2)
     assert sorted(os.listdir(frame_dir)) == [f"img_000{k}.png" for k in range(1, 6)]
-    again = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+    again = run_command("extract_frames", *args, expect_ok=False)
     assert again.returncode != 0 and "pass --overwrite" in again.stderr

@@ -1,8 +1,6 @@
 """Figures: the drawing functions on hand-made arrays, random swapping's origin mask, and the
 figures command on the smoke profile with the runs it reuses from the cache."""
 import os
-import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -10,7 +8,6 @@ import pytest
 
 from ssl_pose import config, figures, viz
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENDOVIS, RMIT = config.ENDOVIS_SPEC, config.RMIT_SPEC
 NAN = np.nan
 
@@ -174,35 +171,6 @@ def test_title_bar_puts_the_text_above_the_image():
 
 # --- the command -------------------------------------------------------------------------------
 
-FAKE_COMMAND = r'''
-import json, os, sys
-module = sys.argv[2]
-flags = dict(a[2:].split("=", 1) for a in sys.argv[3:])
-if module == "experiments.evaluate":
-    os.makedirs(flags["output_dir"], exist_ok=True)
-    with open(os.path.join(flags["output_dir"], "metrics.json"), "w") as f:
-        json.dump({"groups": {}, "map_mse": 0.01}, f)
-    if not os.environ.get("FAKE_NO_TV_REPORT"):
-        with open(os.path.join(flags["output_dir"], "tv_report.csv"), "w") as f:
-            f.write("split,sequence,frame,tv,error_px,missed_joints,instruments\n")
-            for i in range(12):
-                f.write(f"test,{i % 3 + 1 if flags['dataset'] == 'rmit' else i % 6 + 1},{i},"
-                        f"{600 + 25 * i},{'nan' if i == 5 else 40 - 3 * i},0,1\n")
-'''
-
-
-@pytest.fixture
-def fake_python(tmp_path):
-    """An interpreter stand-in for the runner: train does nothing, evaluate writes a
-    hand-made metrics.json and tv_report.csv."""
-    script = tmp_path / "fake_command.py"
-    script.write_text(FAKE_COMMAND)
-    wrapper = tmp_path / "python"
-    wrapper.write_text(f"#!/bin/sh\nexec {sys.executable} {script} \"$@\"\n")
-    wrapper.chmod(0o755)
-    return str(wrapper)
-
-
 def _smoke_runner(results, python):
     from ssl_pose.reproduction import profiles, runs
 
@@ -226,20 +194,16 @@ def test_missing_tv_report_is_named(tmp_path, fake_python, monkeypatch):
 
     monkeypatch.setenv("FAKE_NO_TV_REPORT", "1")
     with pytest.raises(ValueError, match=r"wrote no .*eval-paper/tv_report.csv"):
-        evaluated_run(_smoke_runner(tmp_path / "res", fake_python), RMIT_64)
+        evaluated_run(_smoke_runner(tmp_path / "res", fake_python.path), RMIT_64)
 
 
-def _figures(args, data_dir, tmp_path):
-    env = dict(os.environ, SSL_POSE_DATA_DIR=data_dir, TF_CPP_MIN_LOG_LEVEL="2",
-               SSL_POSE_CACHE_DIR=str(tmp_path / "cache"))
-    return subprocess.run([sys.executable, "-m", "experiments.figures"] + args, cwd=REPO,
-                          env=env, capture_output=True, text=True, timeout=300)
-
-
-def test_bad_flags_fail_before_work(synthetic_data_dir, tmp_path):
+@pytest.mark.slow
+def test_bad_flags_fail_before_work(synthetic_data_dir, tmp_path, run_command):
     """Through the real entry point (app.run), before anything is trained."""
-    proc = _figures(["--profile=huge", f"--results_dir={tmp_path}"], synthetic_data_dir,
-                    tmp_path)
+    proc = run_command("figures", "--profile=huge", f"--results_dir={tmp_path}",
+                       expect_ok=False, timeout=300,
+                       env={"SSL_POSE_DATA_DIR": synthetic_data_dir, "TF_CPP_MIN_LOG_LEVEL": "2",
+                            "SSL_POSE_CACHE_DIR": str(tmp_path / "cache")})
     assert proc.returncode != 0 and "unknown profile 'huge'" in proc.stderr
     assert not os.path.exists(tmp_path / "runs")
 
@@ -270,7 +234,7 @@ def test_command_draws_every_figure_from_the_cached_table_runs(synthetic_data_di
     monkeypatch.setenv("SSL_POSE_CACHE_DIR", str(tmp_path / "cache"))
     # The tables' runs, "trained" by the stand-in commands and given tiny untrained weights:
     # the command must reuse them from the cache, not train.
-    runner = _smoke_runner(tmp_path / "results", fake_python)
+    runner = _smoke_runner(tmp_path / "results", fake_python.path)
     for run_spec, spec in ((ENDOVIS_SUPERVISED, ENDOVIS), (RMIT_64, RMIT)):
         runner.evaluate(run_spec, EvalSpec("paper"))
         _save_tiny_model(runner.resolve(run_spec).directory, spec)

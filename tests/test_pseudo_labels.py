@@ -1,7 +1,4 @@
 import json
-import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -37,7 +34,6 @@ def test_index_round_trip_and_missing_folder_error(tmp_path):
 
 # --- the pseudo_label command with a stand-in network whose outputs are known ---------------
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIZE = (64, 80)  # a quarter of EndoVis's 256 x 320 per side: TV thresholds scale by 1/4
 STAND_IN = r'''
 import sys
@@ -96,9 +92,11 @@ def _tv(maps):  # anisotropic total variation, computed here independently
     return float(np.abs(np.diff(maps, axis=0)).sum() + np.abs(np.diff(maps, axis=1)).sum())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("parse", ["paper", "extended"])
 def test_pseudo_label_command_counts_instruments_with_the_parse(parse, synthetic_data_dir,
-                                                               smoke_endovis_root, tmp_path):
+                                                               smoke_endovis_root, tmp_path,
+                                                               run_script):
     from ssl_pose.data import sources
 
     two = _instrument_maps([LEFT, RIGHT])
@@ -114,15 +112,13 @@ def test_pseudo_label_command_counts_instruments_with_the_parse(parse, synthetic
     model_dir = tmp_path / "model"
     model_dir.mkdir()
     (model_dir / "model_config.json").write_text(json.dumps({"depth": 3}))
-    env = dict(os.environ, SSL_POSE_DATA_DIR=synthetic_data_dir, TF_CPP_MIN_LOG_LEVEL="2")
     out = tmp_path / "pseudo"
-    proc = subprocess.run(
-        [sys.executable, "-c", STAND_IN, str(tmp_path / "maps.npy"), f"--checkpoint={model_dir}",
-         f"--output={out}", "--profile=smoke", f"--input_height={SIZE[0]}",
-         f"--input_width={SIZE[1]}", f"--multi_threshold={multi}",
-         f"--single_threshold={single}", f"--parse={parse}", "--batch_size=4"],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    run_script(STAND_IN, str(tmp_path / "maps.npy"), f"--checkpoint={model_dir}",
+               f"--output={out}", "--profile=smoke", f"--input_height={SIZE[0]}",
+               f"--input_width={SIZE[1]}", f"--multi_threshold={multi}",
+               f"--single_threshold={single}", f"--parse={parse}", "--batch_size=4",
+               env={"SSL_POSE_DATA_DIR": synthetic_data_dir, "TF_CPP_MIN_LOG_LEVEL": "2"},
+               timeout=300)
     source = sources.resolve_source("endovis", data_root=smoke_endovis_root)
     unlabelled = [r for r in sources.load_split(source, "train")[0] if not r.labelled]
     # The paper's parse sees one instrument beside the blob (kept at the single threshold);

@@ -2,15 +2,11 @@
 import csv
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 
 from experiments import table1
 from ssl_pose.data import endovis, layout, rmit
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def write_rmit(root, sizes):
@@ -65,14 +61,13 @@ def test_differing_cells_are_bold_and_counted(tmp_path):
     assert "- 0 of 8 cells equal the paper's." in md
 
 
-def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir):
+@pytest.mark.slow
+def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir, run_command):
     os.makedirs(tmp_path / "rmit")
     write_rmit(tmp_path / "rmit", PAPER_RMIT)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "experiments.table1", f"--endovis_labels={endovis_labels_dir}",
-           f"--rmit_root={tmp_path / 'rmit'}", f"--output_dir={out}"]
-    result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
+    result = run_command("table1", f"--endovis_labels={endovis_labels_dir}",
+                         f"--rmit_root={tmp_path / 'rmit'}", f"--output_dir={out}")
     assert f"- EndoVis: labels from {endovis_labels_dir}" in result.stdout
     assert "- 20 of 20 cells equal the paper's." in result.stdout
     assert "SYNTHETIC" not in result.stdout
@@ -88,10 +83,11 @@ def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir):
     assert quirks["idless_assigned"] == 202
 
 
-def test_cli_error_on_missing_rmit_root(tmp_path, endovis_labels_dir):
-    cmd = [sys.executable, "-m", "experiments.table1", f"--endovis_labels={endovis_labels_dir}",
-           f"--rmit_root={tmp_path / 'none'}", f"--output_dir={tmp_path / 'out'}"]
-    result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+@pytest.mark.slow
+def test_cli_error_on_missing_rmit_root(tmp_path, endovis_labels_dir, run_command):
+    result = run_command("table1", f"--endovis_labels={endovis_labels_dir}",
+                         f"--rmit_root={tmp_path / 'none'}", f"--output_dir={tmp_path / 'out'}",
+                         expect_ok=False)
     assert result.returncode == 1
     assert "error: RMIT root" in result.stderr and "data/README.md" in result.stderr
 

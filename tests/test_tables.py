@@ -12,16 +12,12 @@ import io
 import json
 import os
 import re
-import subprocess
-import sys
 
 import pytest
 
 from ssl_pose import hardware
 from ssl_pose.reproduction import paper_numbers as pn
 from ssl_pose.reproduction import profiles, render, runs, tables
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 # --- published numbers ---------------------------------------------------------------------
@@ -261,47 +257,6 @@ def test_same_settings_under_another_name_reuse_the_folder(tmp_path):
 
 # --- the runner with stand-in commands ---------------------------------------------------------
 
-FAKE_COMMAND = r'''
-import json, os, sys
-args = sys.argv[1:]
-module = args[1]
-flags = dict(a[2:].split("=", 1) for a in args[2:])
-with open(os.environ["FAKE_LOG"], "a") as f:
-    f.write(json.dumps([module, flags]) + "\n")
-if os.environ.get("FAKE_FAIL") == module:
-    sys.exit(3)
-if module == "experiments.pseudo_label":
-    os.makedirs(flags["output"], exist_ok=True)
-if module == "experiments.evaluate":
-    joints = {"endovis": ["LeftClasper", "RightClasper", "Head", "Shaft", "End"],
-              "rmit": ["Tip1", "Tip2", "Shaft", "End"]}[flags["dataset"]]
-    scale = 0.5 if flags["metric_rule"] == "paper" else 0.25
-    row = lambda i: {"precision": scale, "recall": 1.0, "f1": 0.1 * (i + 1), "rmse": 2.0 + i,
-                     "mae": 1.0 + i, "mae_tp": 10.0 + i}
-    groups = {g: {j: row(i) for i, j in enumerate(joints)} for g in ("seen", "unseen", "all")}
-    os.makedirs(flags["output_dir"], exist_ok=True)
-    with open(os.path.join(flags["output_dir"], "metrics.json"), "w") as f:
-        json.dump({"groups": groups, "map_mse": 0.0125, "synthetic": True}, f)
-'''
-
-
-@pytest.fixture
-def fake_python(tmp_path, monkeypatch):
-    script = tmp_path / "fake_command.py"
-    script.write_text(FAKE_COMMAND)
-    wrapper = tmp_path / "python"
-    wrapper.write_text(f"#!/bin/sh\nexec {sys.executable} {script} \"$@\"\n")
-    wrapper.chmod(0o755)
-    log = tmp_path / "commands.log"
-    monkeypatch.setenv("FAKE_LOG", str(log))
-    monkeypatch.delenv("FAKE_FAIL", raising=False)
-
-    def calls():
-        return [json.loads(line) for line in log.read_text().splitlines()] if log.exists() else []
-
-    return str(wrapper), calls
-
-
 # The commands' flags, plus those Tables 2 and 5 use once the commands define them.
 ALL_FLAGS = {m: runs.command_flags(m) | {"rmit_crops", "tv_boost"}
              for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE, runs.PSEUDO_LABEL_MODULE)}
@@ -536,6 +491,7 @@ def _check_outputs(result, definition, directory):
     return doc
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("number", range(2, 13))
 def test_table_end_to_end(number, e2e):
     results, builder = e2e
@@ -562,6 +518,7 @@ def test_three_point_tables_train_on_the_three_points(tmp_path):
     assert "joints" not in runs.resolve(tables.RMIT_64, _smoke_data(), str(tmp_path)).train_flags
 
 
+@pytest.mark.slow
 def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
     # Table 5 evaluates its run under two metric rules; the second asks for the training again
     # and gets the cache. The table that trained the run says so; a later table says reused.
@@ -579,14 +536,13 @@ def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
     assert training_steps() == [(True, True)]
 
 
-def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir):
+@pytest.mark.slow
+def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir, run_command):
     results, _ = e2e
-    env = dict(os.environ, SSL_POSE_DATA_DIR=synthetic_data_dir, TF_CPP_MIN_LOG_LEVEL="2")
+    env = {"SSL_POSE_DATA_DIR": synthetic_data_dir, "TF_CPP_MIN_LOG_LEVEL": "2"}
     for number in (1, 6):
-        proc = subprocess.run(
-            [sys.executable, "-m", "experiments.tables", f"--table={number}", "--profile=smoke",
-             f"--results_dir={results}"], cwd=REPO, env=env, capture_output=True, text=True)
-        assert proc.returncode == 0, proc.stderr[-2000:]
+        proc = run_command("tables", f"--table={number}", "--profile=smoke",
+                           f"--results_dir={results}", env=env)
         assert f"# Table {number}" in proc.stdout
         for suffix in ("md", "csv", "tex", "json"):
             assert os.path.isfile(os.path.join(results, f"table{number}", f"table{number}.{suffix}"))
@@ -594,13 +550,12 @@ def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir):
     assert "[run]" not in proc.stdout
 
 
-def test_tables_command_rejects_bad_flags():
-    proc = subprocess.run([sys.executable, "-m", "experiments.tables", "--table=13"], cwd=REPO,
-                          capture_output=True, text=True)
+@pytest.mark.slow
+def test_tables_command_rejects_bad_flags(run_command):
+    proc = run_command("tables", "--table=13", expect_ok=False)
     assert proc.returncode != 0 and "--table=13: expected 1..12 or 'all'" in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "experiments.tables", "--table=3",
-                           "--profile=smoke", "--rmit_root=/nonexistent"], cwd=REPO,
-                          capture_output=True, text=True)
+    proc = run_command("tables", "--table=3", "--profile=smoke", "--rmit_root=/nonexistent",
+                       expect_ok=False)
     assert proc.returncode != 0 and "runs on the synthetic stand-in" in proc.stderr
 
 

@@ -2,8 +2,6 @@
 through a flagfile, and every bad input refused with its reason before training."""
 import json
 import os
-import subprocess
-import sys
 import textwrap
 
 import numpy as np
@@ -13,34 +11,36 @@ from ssl_pose.data import sources
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = ["--profile=smoke", "--base_features=4", "--depth=2", "--input_height=32",
         "--input_width=40", "--log_every=1", "--augment=none"]
 
 
 def _env(data_dir):
-    return dict(os.environ, SSL_POSE_DATA_DIR=data_dir, TF_CPP_MIN_LOG_LEVEL="3")
-
-
-def _train(args, data_dir):
-    proc = subprocess.run([sys.executable, "-m", "experiments.train", *args], cwd=REPO,
-                          env=_env(data_dir), capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    return proc.stdout
+    return {"SSL_POSE_DATA_DIR": data_dir, "TF_CPP_MIN_LOG_LEVEL": "3"}
 
 
 @pytest.fixture(scope="module")
-def sup_run(synthetic_data_dir, tmp_path_factory):
+def train(run_command, synthetic_data_dir):
+    """``train(args) -> stdout``: the train command in a child process on the smoke stand-in;
+    the test fails unless it exits with status 0."""
+    def run(args):
+        return run_command("train", *args, env=_env(synthetic_data_dir), timeout=300).stdout
+    return run
+
+
+@pytest.fixture(scope="module")
+def sup_run(train, tmp_path_factory):
     """A 2-step supervised run, then resumed to 4 steps from a flagfile."""
     model_dir = tmp_path_factory.mktemp("run") / "supervised"
-    first = _train([*TINY, "--iterations=2", f"--model_dir={model_dir}"], synthetic_data_dir)
+    first = train([*TINY, "--iterations=2", f"--model_dir={model_dir}"])
     flagfile = model_dir.parent / "flags.txt"
     flagfile.write_text("\n".join([*TINY, "--iterations=4",
                                    f"--model_dir={model_dir}"]) + "\n")
-    second = _train([f"--flagfile={flagfile}"], synthetic_data_dir)
+    second = train([f"--flagfile={flagfile}"])
     return model_dir, first, second
 
 
+@pytest.mark.slow
 def test_run_writes_resolved_settings_and_resumes(sup_run):
     model_dir, first, second = sup_run
     assert "SYNTHETIC" in first and "completed at step 2" in first
@@ -62,10 +62,11 @@ def test_run_writes_resolved_settings_and_resumes(sup_run):
     assert os.listdir(model_dir / "train")
 
 
-def test_selection_run_holds_out_and_evaluates_the_validation_split(synthetic_data_dir, tmp_path):
+@pytest.mark.slow
+def test_selection_run_holds_out_and_evaluates_the_validation_split(train, tmp_path):
     model_dir = tmp_path / "selected"
-    out = _train([*TINY, "--iterations=2", "--eval_every=1", "--best_metric=map_mse",
-                  "--best_mode=min", f"--model_dir={model_dir}"], synthetic_data_dir)
+    out = train([*TINY, "--iterations=2", "--eval_every=1", "--best_metric=map_mse",
+                 "--best_mode=min", f"--model_dir={model_dir}"])
     # smoke: 2, 1, 1, 1 labelled frames per training sequence; ceil(0.1 * n) = 1 each
     assert ("validation split: 4 labelled training frames held out of training "
             "(train1: 1, train2: 1, train3: 1, train4: 1)") in out
@@ -98,7 +99,9 @@ print(json.dumps(results))
 '''
 
 
-def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data_dir, tmp_path):
+@pytest.mark.slow
+def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data_dir, tmp_path,
+                                                         run_script):
     model_dir, _, _ = sup_run
     fresh = str(tmp_path / "fresh")
     cases = [
@@ -117,11 +120,8 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
          "--best_metric=unseen/f1 is not among the results of evaluating the validation split"),
     ]
     argvs = [[*TINY, f"--model_dir={fresh}", "--iterations=1", *args] for args, _ in cases]
-    env = _env(synthetic_data_dir)
-    env.pop("TF_CONFIG", None)
-    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(BAD_INPUTS), json.dumps(argvs)],
-                          cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-4000:]
+    proc = run_script(textwrap.dedent(BAD_INPUTS), json.dumps(argvs), timeout=300,
+                      env={**_env(synthetic_data_dir), "TF_CONFIG": None})
     messages = json.loads(proc.stdout.strip().splitlines()[-1])
     for (args, expected), message in zip(cases, messages):
         assert expected in message, (args, message)
@@ -129,20 +129,19 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
     assert not (model_dir / "ckpt-5.index").exists()
 
 
+@pytest.mark.slow
 def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(sup_run, synthetic_data_dir,
-                                                                smoke_endovis_root, tmp_path):
+                                                                smoke_endovis_root, tmp_path,
+                                                                run_command):
     from ssl_pose.data import pseudo_labels
 
     model_dir, _, _ = sup_run
     folder = tmp_path / "pseudo"
     env = _env(synthetic_data_dir)
     # thresholds of 0 keep every frame: the untrained network's TV is not meaningful
-    proc = subprocess.run(
-        [sys.executable, "-m", "experiments.pseudo_label", f"--checkpoint={model_dir}",
-         f"--output={folder}", "--profile=smoke", "--multi_threshold=0",
-         "--single_threshold=0"], cwd=REPO, env=env, capture_output=True, text=True,
-        timeout=300)
-    assert proc.returncode == 0, proc.stderr[-4000:]
+    proc = run_command("pseudo_label", f"--checkpoint={model_dir}", f"--output={folder}",
+                       "--profile=smoke", "--multi_threshold=0", "--single_threshold=0",
+                       env=env, timeout=300)
     labels, header = pseudo_labels.read_index(str(folder))
     assert "kept 16 of 16 frames" in proc.stdout and len(labels) == 16  # smoke: 16 unlabelled
     assert header["map_shape"] == [32, 40, 9] and header["settings"]["rule"] == "paper"
@@ -151,9 +150,8 @@ def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(sup_run, synthe
     from ssl_pose.confidence import total_variation_np
 
     assert total_variation_np(maps) == pytest.approx(labels[0].tv, rel=1e-2)
-    again = subprocess.run(
-        [sys.executable, "-m", "experiments.pseudo_label", f"--checkpoint={model_dir}",
-         f"--output={folder}"], cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    again = run_command("pseudo_label", f"--checkpoint={model_dir}", f"--output={folder}",
+                        env=env, expect_ok=False, timeout=300)
     assert again.returncode != 0 and "pass --overwrite" in again.stderr
     # the training input of --method=pseudo_label: 4 labelled + 1 pseudo-labelled, all mask 1,
     # the pseudo target being one of the written maps

@@ -24,8 +24,6 @@ from ssl_pose.training.loop import _make_optimizer
 from ssl_pose.training.progress import Progress
 
 H, W, BATCH = 32, 40, 5
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-
 
 
 @pytest.fixture(scope="module")
@@ -134,8 +132,9 @@ def test_sigterm_checkpoints_and_stops_cleanly_then_resumes(source, tmp_path):
                                                             "completed")
 
 
+@pytest.mark.slow
 def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(smoke_endovis_root,
-                                                                     tmp_path):
+                                                                     tmp_path, repo_root):
     script = textwrap.dedent(f'''
         from ssl_pose.data import sources
         from ssl_pose.training import settings as S, train
@@ -149,8 +148,9 @@ def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(smoke_endov
         train(settings, training_dataset_fn(settings, source)[0], {str(tmp_path)!r})
     ''')
     stderr = open(tmp_path / "stderr.txt", "w+")
-    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.DEVNULL,
-                            stderr=stderr, env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"})
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=repo_root,
+                            stdout=subprocess.DEVNULL, stderr=stderr,
+                            env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"})
     try:
         deadline = time.monotonic() + 300
         while time.monotonic() < deadline and proc.poll() is None:

@@ -220,6 +220,7 @@ def test_the_loop_seeds_the_students_dropout_and_checkpoints_it(smoke_source, tm
     assert [bool(reader.get_tensor(k)) for k in names if reader.get_tensor(k).ndim == 0] == [True]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("method", S.METHODS)
 def test_each_method_trains_and_writes_a_checkpoint(method, smoke_source, tmp_path):
     settings = tiny_settings(method, iterations=24)

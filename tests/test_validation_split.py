@@ -4,8 +4,6 @@ import dataclasses
 import json
 import os
 import shutil
-import subprocess
-import sys
 
 import cv2
 import numpy as np
@@ -21,7 +19,6 @@ from ssl_pose.training import model_config
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPEC = config.ENDOVIS_SPEC
 SIZE = (32, 40)
 FRACTION = 0.4
@@ -238,18 +235,17 @@ def test_rmit_smoke_split_holds_the_first_labelled_frame_of_each_sequence(smoke_
     assert sum(r.labelled for r in training) == len(everything) - 3
 
 
-def _evaluate(args):
-    return subprocess.run([sys.executable, "-m", "experiments.evaluate", *args], cwd=REPO,
-                          env=dict(os.environ, TF_CPP_MIN_LOG_LEVEL="3"), capture_output=True,
-                          text=True, timeout=300)
+@pytest.mark.slow
+def test_evaluate_command_reads_the_validation_split(marked_root, tmp_path, run_command):
+    def evaluate(*args, expect_ok=True):
+        return run_command("evaluate", *args, env={"TF_CPP_MIN_LOG_LEVEL": "3"}, timeout=300,
+                           expect_ok=expect_ok)
 
-
-def test_evaluate_command_reads_the_validation_split(marked_root, tmp_path):
     labels = f"--endovis_labels={layout.endovis_labels_dir(marked_root)}"
-    proc = _evaluate(["--oracle", labels, "--split=validation", "--validation_fraction=0.4",
-                      "--input_height=32", "--input_width=40", f"--output_dir={tmp_path}"])
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = evaluate("--oracle", labels, "--split=validation", "--validation_fraction=0.4",
+                    "--input_height=32", "--input_width=40", f"--output_dir={tmp_path}")
     assert "endovis validation: 8 labelled frames" in proc.stdout
-    bad = _evaluate(["--oracle", labels, "--split=validation", "--validation_fraction=1"])
+    bad = evaluate("--oracle", labels, "--split=validation", "--validation_fraction=1",
+                   expect_ok=False)
     assert bad.returncode != 0
     assert "validation_fraction must be in (0, 1)" in bad.stderr

@@ -2,9 +2,6 @@
 masks it relies on (eagerly, in tf.function, under tf.distribute, in checkpoints), and its loss
 term computed by hand."""
 import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import keras
@@ -17,7 +14,6 @@ from ssl_pose.model.layers import SeededDropout
 from ssl_pose.training import settings as S
 from ssl_pose.training.vat import adversarial_perturbation, normalize, vat_loss
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIDE = 8  # Jacobians are built explicitly: (8 * 8 * 9) x (8 * 8 * 3) for one sample
 
 
@@ -235,11 +231,9 @@ print(json.dumps(result))
 '''
 
 
-def test_dropout_seed_under_mirrored_strategy_differs_per_replica():
-    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(MIRRORED)], cwd=REPO,
-                          capture_output=True, text=True, timeout=240,
-                          env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"})
-    assert proc.returncode == 0, proc.stderr[-3000:]
+@pytest.mark.slow
+def test_dropout_seed_under_mirrored_strategy_differs_per_replica(run_script):
+    proc = run_script(textwrap.dedent(MIRRORED), timeout=240, env={"TF_CPP_MIN_LOG_LEVEL": "3"})
     runs = [[[np.array(t) for t in ts] for ts in run]
             for run in json.loads(proc.stdout.splitlines()[-1])]
     (out1, again1, loss1), (out2, _, _), (out3, _, _) = runs
