@@ -1,10 +1,11 @@
 """Shared test fixtures: the repository root, child-process runners for the commands, a
-stand-in interpreter for the table runner and the smoke stand-in data.
+stand-in interpreter for the table runner, the smoke stand-in data, and one tiny trained run.
 
 Tests marked ``slow`` run commands in child processes, train models for more than a few
 steps, or go end to end; ``pytest -m "not slow"`` (``make test-fast``) leaves them out.
 """
 import collections
+import io
 import json
 import os
 import subprocess
@@ -186,3 +187,34 @@ def smoke_endovis_root(synthetic_data_dir):
 def smoke_rmit_root(synthetic_data_dir):
     return os.path.join(synthetic_data_dir, "synthetic", "rmit-smoke")
 
+
+def _train_tiny_run(dataset, data_root, model_dir):
+    """Trains the smoke profile's network for ``dataset`` (its DAU-Net size, input size,
+    iterations and batch) in this process through ``ssl_pose.training.train``, without
+    augmentation; ``model_dir`` receives a normal run directory (settings.json,
+    model_config.json, the final checkpoint). Returns ``model_dir``."""
+    from ssl_pose.data import sources
+    from ssl_pose.reproduction import profiles
+    from ssl_pose.training import settings as S
+    from ssl_pose.training import train
+    from ssl_pose.training.data import training_dataset_fn
+
+    smoke = profiles.get_profile("smoke").dataset(dataset)
+    settings = S.resolve(S.TrainSettings(
+        dataset=dataset,
+        model=S.ModelSettings(base_features=smoke.features("DAU-Net-64-3"), depth=smoke.depth),
+        data=S.DataSettings(data_root=data_root, input_size=smoke.input_size, augment="none"),
+        loop=S.LoopSettings(iterations=smoke.iterations, batch_size=smoke.batch_size,
+                            checkpoint_every=smoke.iterations)))
+    source = sources.resolve_source(dataset, data_root=data_root)
+    train(settings, training_dataset_fn(settings, source)[0], model_dir,
+          progress_stream=io.StringIO())
+    return model_dir
+
+
+@pytest.fixture(scope="session")
+def tiny_endovis_run(smoke_endovis_root, tmp_path_factory):
+    """A run directory of the smoke profile's EndoVis network, trained once per session on
+    the EndoVis smoke stand-in (``_train_tiny_run``). Shared: read it, write nothing into it."""
+    return _train_tiny_run("endovis", smoke_endovis_root,
+                           str(tmp_path_factory.mktemp("tiny_endovis_run")))

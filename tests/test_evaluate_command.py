@@ -21,20 +21,6 @@ def evaluate(run_command, synthetic_data_dir):
     return run
 
 
-@pytest.fixture(scope="module")
-def tiny_checkpoint(tmp_path_factory):
-    import tensorflow as tf
-
-    from ssl_pose.model import build_dau_net, save_model_config
-
-    folder = tmp_path_factory.mktemp("model")
-    cfg = dict(base_features=4, depth=2, num_outputs=9)
-    model = build_dau_net(**cfg)
-    save_model_config(str(folder), cfg)
-    tf.train.Checkpoint(model=model).save(str(folder / "ckpt"))
-    return str(folder)
-
-
 @pytest.mark.slow
 def test_oracle_predictions_file_recomputes_the_printed_metrics(synthetic_data_dir, evaluate,
                                                                 tmp_path):
@@ -76,9 +62,10 @@ def test_oracle_predictions_file_recomputes_the_printed_metrics(synthetic_data_d
 
 
 @pytest.mark.slow
-def test_checkpoint_evaluation_writes_overlays_and_tv_report(tiny_checkpoint, evaluate, tmp_path):
+def test_checkpoint_evaluation_writes_overlays_and_tv_report(tiny_endovis_run, evaluate,
+                                                             tmp_path):
     out, overlays = tmp_path / "eval", tmp_path / "overlays"
-    proc = evaluate(["--dataset=endovis", f"--checkpoint={tiny_checkpoint}", "--profile=smoke",
+    proc = evaluate(["--dataset=endovis", f"--checkpoint={tiny_endovis_run}", "--profile=smoke",
                      "--input_height=32", "--input_width=40", f"--output_dir={out}",
                      f"--overlays={overlays}", "--metric_rule=strict", "--parse=extended"])
     assert "rule 'strict'" in proc.stdout and "parse 'extended'" in proc.stdout

@@ -130,15 +130,16 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
 
 
 @pytest.mark.slow
-def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(sup_run, synthetic_data_dir,
+def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(tiny_endovis_run,
+                                                                synthetic_data_dir,
                                                                 smoke_endovis_root, tmp_path,
                                                                 run_command):
     from ssl_pose.data import pseudo_labels
 
-    model_dir, _, _ = sup_run
+    model_dir = tiny_endovis_run
     folder = tmp_path / "pseudo"
     env = _env(synthetic_data_dir)
-    # thresholds of 0 keep every frame: the untrained network's TV is not meaningful
+    # thresholds of 0 keep every frame: the barely trained network's TV is not meaningful
     proc = run_command("pseudo_label", f"--checkpoint={model_dir}", f"--output={folder}",
                        "--profile=smoke", "--multi_threshold=0", "--single_threshold=0",
                        env=env, timeout=300)
