@@ -92,13 +92,14 @@ def test_cli_error_on_missing_rmit_root(tmp_path, endovis_labels_dir, run_comman
     assert "error: RMIT root" in result.stderr and "data/README.md" in result.stderr
 
 
-def test_synthetic_stand_in_is_the_default_and_named(tmp_path, monkeypatch):
+def test_synthetic_stand_in_is_the_default_and_named(synthetic_data_dir, monkeypatch):
     from ssl_pose.data.synthetic import ENDOVIS_SIZES, RMIT_SIZES
 
-    monkeypatch.setenv("SSL_POSE_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("SSL_POSE_DATA_DIR", synthetic_data_dir)
     endo, _, endo_source = table1.load_endovis(synthetic_profile="smoke")
     rm, _, rm_source = table1.load_rmit(synthetic_profile="smoke")
-    assert endo_source.startswith("SYNTHETIC stand-in (profile smoke)") and str(tmp_path) in endo_source
+    assert endo_source.startswith("SYNTHETIC stand-in (profile smoke)")
+    assert synthetic_data_dir in endo_source
     assert rm_source.startswith("SYNTHETIC stand-in (profile smoke)")
     rows = table1.build_table1(endo, rm)
     cells = {(r.dataset, r.split, r.sequence): (r.labelled, r.total) for r in rows}
@@ -109,7 +110,7 @@ def test_synthetic_stand_in_is_the_default_and_named(tmp_path, monkeypatch):
     assert RMIT_SIZES["smoke"][3] == (8, 1, 1)
     assert cells[("rmit", "train", 3)] == (3, 4) and cells[("rmit", "test", 3)] == (3, 4)
     # A flag-given root holding the stand-in is named synthetic too.
-    root = os.path.join(str(tmp_path), "synthetic", "rmit-smoke")
+    root = os.path.join(synthetic_data_dir, "synthetic", "rmit-smoke")
     assert table1.load_rmit(root)[2] == f"SYNTHETIC stand-in at {root}, not the real data"
     md = table1.render_markdown(rows, {"endovis": endo_source, "rmit": rm_source})
     assert md.count("SYNTHETIC") == 2
