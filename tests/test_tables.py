@@ -520,13 +520,14 @@ def test_three_point_tables_train_on_the_three_points(tmp_path):
 
 @pytest.mark.slow
 def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
-    # Table 5 evaluates its run under two metric rules; the second asks for the training again
+    # Table 6 evaluates its run under two metric rules; the second asks for the training again
     # and gets the cache. The table that trained the run says so; a later table says reused.
     results, builder = e2e
     fresh = tables.run("fresh-for-steps", tables.ENDOVIS, dropout=0.2)
-    table5 = tables.get_table(5)
+    table6 = tables.get_table(6)
+    assert len(table6.evaluations()) == 2
     definition = dataclasses.replace(
-        table5, columns=tuple(dataclasses.replace(c, run=fresh) for c in table5.columns))
+        table6, columns=tuple(dataclasses.replace(c, run=fresh) for c in table6.columns))
 
     def training_steps():
         (record,) = builder.build(definition).runs
