@@ -8,7 +8,7 @@ DATA_ROOT ?=
 TABLE_FLAGS = --profile=$(PROFILE) $(if $(DATA_ROOT),--data_root=$(DATA_ROOT))
 SWEEP_FLAGS = $(if $(filter main,$(SWEEP_SCALE)),--nosweep_scale)
 
-.PHONY: install test bench table1 tables figures clean-venv
+.PHONY: install test test-fast bench table1 tables figures clean-venv
 
 install: $(STAMP)
 
@@ -19,7 +19,11 @@ $(STAMP): setup.py
 	@touch $(STAMP)
 
 test: $(STAMP)
-	$(PY) -m pytest tests --durations=15
+	$(PY) -m pytest tests --strict-markers --durations=15
+
+# The tests not marked slow (no child processes, no training beyond a few steps).
+test-fast: $(STAMP)
+	$(PY) -m pytest tests --strict-markers -m "not slow" --durations=10
 
 bench: $(STAMP)
 	$(PY) -m experiments.benchmark
