@@ -21,7 +21,7 @@ $(STAMP): setup.py
 test: $(STAMP)
 	$(PY) -m pytest tests --strict-markers --durations=15
 
-# The tests not marked slow (no child processes, no training beyond a few steps).
+# The tests not marked slow (tests/conftest.py says what slow means).
 test-fast: $(STAMP)
 	$(PY) -m pytest tests --strict-markers -m "not slow" --durations=10
 

@@ -1,8 +1,10 @@
 """Shared test fixtures: the repository root, child-process runners for the commands, a
 stand-in interpreter for the table runner, the smoke stand-in data, and one tiny trained run.
 
-Tests marked ``slow`` run commands in child processes, train models for more than a few
-steps, or go end to end; ``pytest -m "not slow"`` (``make test-fast``) leaves them out.
+Tests marked ``slow`` take seconds rather than a fraction of one: they run commands in child
+processes, train a model, go end to end (a whole command in-process, a whole real test split)
+or trace large TensorFlow graphs; ``pytest -m "not slow"`` (``make test-fast``) leaves them
+out.
 """
 import collections
 import io
@@ -25,8 +27,10 @@ CHILD_PROCESS_FIXTURES = ("run_command", "run_script")
 
 def pytest_configure(config):
     config.addinivalue_line(
-        "markers", "slow: runs commands in child processes, trains a model for more than a few "
-        "steps or goes end to end; left out by make test-fast")
+        "markers", "slow: takes seconds, not a fraction of one: runs commands in child "
+        "processes, trains a model, goes end to end (a whole command in-process, a whole real "
+        "test split) or traces large TensorFlow graphs (Jacobians, augmentation policies, "
+        "SavedModel export); left out by make test-fast")
 
 
 def pytest_collection_modifyitems(items):

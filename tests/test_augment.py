@@ -524,6 +524,7 @@ def test_none_policy_is_identity_and_stage_choices_cover_the_stages():
     assert seen == {1: set(range(3)), 2: set(range(3)), 3: set(range(11))}
 
 
+@pytest.mark.slow
 def test_policy_dispatch_under_tf_function_is_deterministic_and_tracks_keypoints():
     s = _sample(RIGHT_TOOL, LEFT_TOOL)
     partner = _sample([(t[0] + 10, t[1]) for t in RIGHT_TOOL], seed=1)
@@ -544,6 +545,7 @@ def test_policy_dispatch_under_tf_function_is_deterministic_and_tracks_keypoints
             assert_peaks_follow({k: tf.constant(v) for k, v in o.items()}, min_joints=1)
 
 
+@pytest.mark.slow
 def test_uses_partner_matches_the_random_swap_draw_in_a_tf_data_map():
     a = _sample(RIGHT_TOOL, image=np.full((H, W, 3), 0.5, np.float32))
     # Interpolating a's 0.5 with the black fill never exceeds 0.5: values > 0.6 are b's.
@@ -566,6 +568,7 @@ def test_uses_partner_matches_the_random_swap_draw_in_a_tf_data_map():
     assert 0 < drawn < 20
 
 
+@pytest.mark.slow
 def test_ops_accept_unknown_static_image_size():
     signature = {
         "image": tf.TensorSpec([None, None, 3], tf.float32),

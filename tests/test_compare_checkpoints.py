@@ -181,6 +181,7 @@ def test_the_same_weights_ours_and_original_agree(models, smoke_endovis_root, tm
     assert sorted(os.listdir(overlays))[0].startswith("01_test") and len(os.listdir(overlays)) == 3
 
 
+@pytest.mark.slow
 def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path):
     """B's maps are all -1: no peaks, so B finds nothing, its TV is 0 and the map difference
     is the mean of (maps_A + 1) ** 2, computed here from the TF1 graph's maps."""
@@ -221,6 +222,7 @@ def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path):
     assert len(os.listdir(overlays)) == 2
 
 
+@pytest.mark.slow
 def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root, tmp_path):
     def error(*args):
         with pytest.raises(app.UsageError) as caught:

@@ -35,6 +35,7 @@ def _parse(command, *args):
     return flag_values
 
 
+@pytest.mark.slow
 def test_saved_model_serves_raw_frames_of_any_size(tmp_path):
     model, prefix = _model_dir(tmp_path / "model")
     out = str(tmp_path / "saved")
@@ -86,6 +87,7 @@ def test_export_rejects_bad_arguments_before_work(tmp_path):
         _parse(export_command, "--checkpoint=x", "--output=y", "--input_width=0")
 
 
+@pytest.mark.slow
 def test_convert_checkpoint_command_writes_a_model_directory(tmp_path):
     original = str(tmp_path / "original" / "model.ckpt-50000")
     expected = save_tf1(original, original_arrays(BASE, DEPTH, OUTPUTS), _images())

@@ -224,6 +224,7 @@ def _figures_in_process(args):
         flags.FLAGS.unparse_flags()
 
 
+@pytest.mark.slow
 def test_command_draws_every_figure_from_the_cached_table_runs(synthetic_data_dir, tmp_path,
                                                                fake_python, monkeypatch,
                                                                capsys):

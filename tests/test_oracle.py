@@ -5,6 +5,7 @@ The remaining misses of a perfect map are physical: two instruments' claspers cl
 14 input px merge into one peak of the blurred sum, and labels missing a joint count as FN.
 """
 import numpy as np
+import pytest
 import tensorflow as tf
 
 from ssl_pose import confidence, coords, metrics
@@ -64,6 +65,7 @@ def _assert_oracle(counts, spec=ENDOVIS_SPEC):
         assert table[name]["rmse"] <= MAX_RMSE_PX, (name, table[name])
 
 
+@pytest.mark.slow
 def test_oracle_on_real_test_labels(endovis_labels_dir):
     records, _ = load_endovis_split(endovis_labels_dir, "test")
     records = [r for r in records if r.labelled]
@@ -85,6 +87,7 @@ def _resolvable(record, spec=ENDOVIS_SPEC, settings=PostprocessSettings()) -> bo
     return not (gaps[off_diagonal] < settings.nms_window).any()
 
 
+@pytest.mark.slow
 def test_oracle_on_synthetic_smoke(smoke_endovis_root):
     """The stand-in's smoke test split has only 10 labelled frames, so one frame of merged
     peaks decides its numbers. The paper's parse gives a merged peak to one instrument, so

@@ -31,6 +31,7 @@ def _take(ds, n):
     return [{k: v.numpy() for k, v in batch.items()} for batch in ds.take(n)]
 
 
+@pytest.mark.slow
 def test_resumed_stream_yields_the_same_batches_as_an_uninterrupted_one(tables):
     labelled, unlabelled = tables
     settings = pipeline.PipelineSettings(SIZE, augment_policy="endovis", seed=3)

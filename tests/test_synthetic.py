@@ -227,6 +227,7 @@ def test_unseen_geometry_differs_from_training():
     assert all(g.jaw_curve > 0 for g in unseen) and all(g.jaw_curve == 0 for g in train)
 
 
+@pytest.mark.slow
 def test_ensure_synthetic_reuses_and_regenerates(tmp_path):
     root = str(tmp_path / "rmit-smoke")
     assert ensure_synthetic("rmit", "smoke", root=root, seed=0) == root

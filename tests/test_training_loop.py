@@ -81,6 +81,7 @@ def read_run(model_dir, config):
             int(optimizer.iterations.numpy()))
 
 
+@pytest.mark.slow
 def test_resumed_run_ends_with_identical_weights(source, tmp_path):
     """With deterministic ops, 6 steps in one go == 3 steps, stop, resume to 6 (dropout,
     RLReLU slope draws, optimizer state and teacher all restored)."""
@@ -101,6 +102,7 @@ def test_resumed_run_ends_with_identical_weights(source, tmp_path):
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_nan_loss_stops_with_step_and_term_and_keeps_last_checkpoint(source, tmp_path):
     settings = tiny_settings(iterations=10, checkpoint_every=2)
     with pytest.raises(NonFiniteLossError, match=r"'supervised' is nan at step 5.*ckpt-4"):
@@ -112,6 +114,7 @@ def test_nan_loss_stops_with_step_and_term_and_keeps_last_checkpoint(source, tmp
     assert all(np.all(np.isfinite(w.numpy())) for w in model.weights)
 
 
+@pytest.mark.slow
 def test_sigterm_checkpoints_and_stops_cleanly_then_resumes(source, tmp_path):
     def send_sigterm(step):
         if int(step) == 2:
@@ -172,6 +175,7 @@ def test_sigkill_during_training_leaves_a_loadable_latest_checkpoint(smoke_endov
     assert len(model.weights) > 0
 
 
+@pytest.mark.slow
 def test_best_checkpoint_keeps_the_best_evaluation(source, tmp_path):
     scores = {2: 0.5, 4: 0.9, 6: 0.7}
     seen = []
@@ -195,6 +199,7 @@ def test_best_checkpoint_keeps_the_best_evaluation(source, tmp_path):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
 
 
+@pytest.mark.slow
 def test_model_dir_of_another_architecture_is_refused_before_training(source, tmp_path):
     first = tiny_settings(iterations=1)
     train(first, pipeline_fn(first, source), str(tmp_path), progress_stream=quiet())
@@ -205,6 +210,7 @@ def test_model_dir_of_another_architecture_is_refused_before_training(source, tm
     assert tf.train.latest_checkpoint(str(tmp_path)).endswith("ckpt-1")
 
 
+@pytest.mark.slow
 def test_mixed_bfloat16_trains_with_float32_losses_and_outputs(source, tmp_path):
     settings = tiny_settings("vat", iterations=3, precision="mixed_bfloat16")
     result = train(settings, pipeline_fn(settings, source), str(tmp_path),
@@ -246,6 +252,7 @@ def test_progress_redraws_one_line_on_a_terminal():
     assert out.getvalue().startswith("\r[====] 4/4 ")
 
 
+@pytest.mark.slow
 def test_weight_average_is_evaluated_and_exported(source, tmp_path):
     """decay 0.5, one step: average = 0.5 * initial + 0.5 * trained weights; evaluation sees
     the average, the training checkpoint keeps the trained weights."""

@@ -130,6 +130,7 @@ def cosine(a, b):
     return float(a @ b / np.linalg.norm(a) / np.linalg.norm(b))
 
 
+@pytest.mark.slow
 def test_vat_perturbation_has_norm_epsilon_and_the_jtj_direction():
     model = build_dau_net(base_features=4, depth=2, num_outputs=9, dropout=0.0)
     images = tf.random.stateless_uniform([2, H, W, 3], [1, 2], -1.0, 1.0)
@@ -194,6 +195,7 @@ def test_mean_teacher_total_for_one_batch_with_dropout():
     assert float(terms["total"]) == pytest.approx(supervised + weight * consistency, rel=1e-5)
 
 
+@pytest.mark.slow
 def test_vat_total_for_one_batch_with_dropout():
     """total = supervised + MSE(f(x), f(x + r_adv)), all passes with the step's masks."""
     settings = S.resolve(dataclasses.replace(tiny_settings("vat"),
@@ -211,6 +213,7 @@ def test_vat_total_for_one_batch_with_dropout():
     assert float(terms["total"]) == pytest.approx(supervised + vat, rel=1e-4)
 
 
+@pytest.mark.slow
 def test_the_loop_seeds_the_students_dropout_and_checkpoints_it(smoke_source, tmp_path):
     settings = tiny_settings("mean_teacher", iterations=1)
     train(settings, dataset_fn(settings, smoke_source), str(tmp_path), progress_stream=_Null())
@@ -249,6 +252,7 @@ def test_each_method_trains_and_writes_a_checkpoint(method, smoke_source, tmp_pa
     assert (tmp_path / "settings.json").is_file() and (tmp_path / "model_config.json").is_file()
 
 
+@pytest.mark.slow
 def test_mean_teacher_weights_follow_the_ema_recurrence(smoke_source, tmp_path):
     """After each of 2 steps, teacher_k == d * teacher_{k-1} + (1 - d) * student_k for every
     weight, with teacher_0 = the initial student (rebuilt from the run's seed)."""

@@ -49,6 +49,7 @@ def start_direction(shape, seed):
     return normalize(tf.random.stateless_normal(shape, seed=seed))
 
 
+@pytest.mark.slow
 def test_default_direction_is_normalized_jtj_u_of_the_explicit_jacobian():
     keras.utils.set_random_seed(0)
     model, x = tiny_net(), images()
@@ -121,6 +122,7 @@ def test_dropout_layers_of_one_seed_draw_different_masks_at_the_rate():
     assert (a != b).mean() > 0.2  # independent masks: 2 * 0.3 * 0.7 = 0.42 differ
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_direction_with_dropout():
     keras.utils.set_random_seed(1)
     model, x = tiny_net(dropout=0.1), images(2, 16)
@@ -133,6 +135,7 @@ def test_same_seed_gives_the_same_direction_with_dropout():
     np.testing.assert_allclose(directions[0], directions[1], rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_vat_loss_is_the_mse_to_the_perturbed_pass_with_the_same_masks():
     keras.utils.set_random_seed(2)
     model, x, seed, eps = tiny_net(dropout=0.1), images(), tf.constant([4, 4]), 0.5
@@ -164,6 +167,7 @@ def test_unknown_power_method_is_refused():
         S.resolve(S.TrainSettings(method="vat", vat=S.VATSettings(power_method="taylor")))
 
 
+@pytest.mark.slow
 def test_exact_direction_holds_under_mixed_bfloat16():
     """bfloat16 products (8-bit mantissa) against the float32 direction of the same weights."""
     keras.utils.set_random_seed(0)
