@@ -10,8 +10,8 @@ from experiments import make_synthetic
 from ssl_pose import config, viz
 from ssl_pose.data import layout
 from ssl_pose.data.synthetic import (
-    ENDOVIS_SIZES, MARKER_FILE, RMIT_SIZES, endovis_scene, ensure_synthetic, generate_endovis,
-    generate_rmit, read_marker, rmit_frame_name, writer)
+    ENDOVIS_SIZES, MARKER_FILE, RMIT_SIZES, endovis_scene, ensure_synthetic, read_marker,
+    rmit_frame_name, writer)
 from ssl_pose.data.synthetic.profiles import (
     check_profile, endovis_labelled_frames, rmit_unlabelled_lines)
 
@@ -21,13 +21,15 @@ RH, RW = config.RMIT_SPEC.frame_size
 
 
 @pytest.fixture(scope="module")
-def endovis_root(tmp_path_factory):
-    return generate_endovis(str(tmp_path_factory.mktemp("endovis")), profile="smoke", seed=0)
+def endovis_root(smoke_endovis_root):
+    """The session's smoke stand-in: ensure_synthetic's output, the generator at seed 0."""
+    return smoke_endovis_root
 
 
 @pytest.fixture(scope="module")
-def rmit_root(tmp_path_factory):
-    return generate_rmit(str(tmp_path_factory.mktemp("rmit")), profile="smoke", seed=0)
+def rmit_root(smoke_rmit_root):
+    """The session's smoke stand-in: ensure_synthetic's output, the generator at seed 0."""
+    return smoke_rmit_root
 
 
 def _entries(root, split, seq):
