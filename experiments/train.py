@@ -7,7 +7,7 @@ r"""Train DAU-Net supervised or with one of the paper's semi-supervised methods.
         --pseudo_label_dir=runs/sup/pseudo ...
     python -m experiments.train --flagfile=runs/sup/flags.txt
 
-Methods (REFERENCE.md section 6; README.md, "Training"): supervised (labelled frames only);
+Methods (docs/method.md section 6; README.md, "Training"): supervised (labelled frames only);
 mean_teacher and vat (batches of int(0.8 * batch) labelled + the rest unlabelled frames);
 pseudo_label (the rest from a pseudo-label folder written by ``experiments.pseudo_label``, or,
 with --zero_unlabelled_targets, every unlabelled frame with zero targets plus the label noise, as
@@ -46,6 +46,7 @@ import os
 
 from absl import app, flags, logging
 
+from ssl_pose import config
 from ssl_pose.training import settings as S
 
 FLAGS = flags.FLAGS
@@ -55,7 +56,7 @@ def define_flags() -> None:
     if "zero_unlabelled_targets" in FLAGS:  # already defined in this process
         return
     # Data.
-    flags.DEFINE_enum("dataset", "endovis", ["endovis", "rmit"], "Dataset to train on.")
+    flags.DEFINE_enum("dataset", config.ENDOVIS, list(config.DATASETS), "Dataset to train on.")
     flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
                         "stand-in of --profile.")
     flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
@@ -216,7 +217,7 @@ class PeriodicEvaluation:
     """
 
     def __init__(self, settings: S.TrainSettings, source, batch_size: int):
-        from ssl_pose import config, metrics
+        from ssl_pose import metrics
         from ssl_pose.data import pipeline, sources
         from ssl_pose.data.records import select_joints
 

@@ -1,4 +1,4 @@
-"""Detection metrics of the paper (REFERENCE.md section 8) and the map MSE of Tables 4 and 7.
+"""Detection metrics of the paper (docs/method.md section 8) and the map MSE of Tables 4 and 7.
 
 Per joint type: precision, recall, F1, RMSE over true positives, and two MAEs, with a distance
 threshold T = ``spec.threshold_px`` in ORIGINAL-frame pixels. Every coordinate here is (x, y)
@@ -206,7 +206,7 @@ def _two_pose_missing_cost(poses: list[np.ndarray], j: int) -> float:
 def _original_frame(pred, gt, spec, fallback) -> JointCounts:
     """One frame under the original evaluate.py's rule.
 
-    Reproduced behaviours (REFERENCE.md section 8):
+    Reproduced behaviours (docs/method.md section 8):
       * ground truth: the first arg-max (raster order) of each instrument's label map, rendered
         at frame resolution and resized bilinearly, present only if neither coordinate of that
         arg-max is 0. Computed from the keypoints: each joint of the first two instruments (the
@@ -354,14 +354,20 @@ def summarize(counts: JointCounts, spec) -> dict[str, dict[str, float]]:
     return table
 
 
-def map_mse(pred_maps, target_maps) -> float:
-    """Tables 4 and 7: mean squared error of raw output maps against target maps, the mean over
-    each frame's pixels and channels, averaged over frames. Arrays ``(N, H, W, C)`` (or one
-    frame ``(H, W, C)``) of equal shape."""
+def frame_map_mse(pred_maps, target_maps) -> np.ndarray:
+    """Each frame's mean squared error of raw output maps against target maps, over its pixels
+    and channels: float64 ``(N,)`` for arrays ``(N, H, W, C)`` (or ``(1,)`` for one frame
+    ``(H, W, C)``) of equal shape. Tables 4 and 7 report its mean over a split's frames
+    (``map_mse``)."""
     pred, target = np.asarray(pred_maps, np.float64), np.asarray(target_maps, np.float64)
     if pred.shape != target.shape or pred.ndim not in (3, 4):
         raise ValueError(f"map_mse: expected equal (N, H, W, C) or (H, W, C) shapes, got "
                          f"{pred.shape} and {target.shape}")
     if pred.ndim == 3:
         pred, target = pred[None], target[None]
-    return float(((pred - target) ** 2).mean(axis=(1, 2, 3)).mean())
+    return ((pred - target) ** 2).mean(axis=(1, 2, 3))
+
+
+def map_mse(pred_maps, target_maps) -> float:
+    """Tables 4 and 7: the mean over frames of ``frame_map_mse``."""
+    return float(frame_map_mse(pred_maps, target_maps).mean())

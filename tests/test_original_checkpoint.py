@@ -1,13 +1,14 @@
 """Original TF1 checkpoints: a TF1 graph of the spec, saved by tf.compat.v1.train.Saver, loads.
 
-The reference network (tests/original_tf1.py) is written from REFERENCE.md section 3 with TF1
+The reference network (tests/original_tf1.py) is written from docs/method.md section 3 with TF1
 ops in graph mode, with the original variable names; the Keras model must reproduce its output.
 """
 import numpy as np
 import pytest
 import tensorflow as tf
 
-from ssl_pose.model import build_dau_net, load_original_checkpoint, restore_weights
+from ssl_pose.model import build_dau_net, load_original_checkpoint
+from ssl_pose.run_dir import restore_weights
 from ssl_pose.model.original_checkpoint import CheckpointMismatchError, infer_original_config
 
 from original_tf1 import original_arrays, save_tf1

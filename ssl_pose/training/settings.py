@@ -1,6 +1,6 @@
 """Training hyperparameters: small frozen dataclasses holding the paper's defaults.
 
-Values follow REFERENCE.md section 6 and the paper's "Learning" / "Regularization" paragraphs:
+Values follow docs/method.md section 6 and the paper's "Learning" / "Regularization" paragraphs:
 Adam with default parameters, learning rate 1e-3 held constant, 50,000 iterations, batch 5
 (``int(0.8 * 5) = 4`` labelled + 1 unlabelled sample when a method uses unlabelled data),
 checkpoints every 200 iterations (250 for VAT), label noise U(-0.01, 0.01), dropout 10%
@@ -11,7 +11,6 @@ values.
 from __future__ import annotations
 
 import dataclasses
-import json
 from typing import Any
 
 from ssl_pose import config
@@ -41,7 +40,7 @@ CROP_INPUT_SIZE = config.CROP_INPUT_SIZE
 
 @dataclasses.dataclass(frozen=True)
 class ModelSettings:
-    """DAU-Net architecture (REFERENCE.md section 3); the paper's final model is DAU-Net-64-3.
+    """DAU-Net architecture (docs/method.md section 3); the paper's final model is DAU-Net-64-3.
 
     ``dropout=None`` means the paper's rate for the dataset (``DatasetSpec.dropout``).
     """
@@ -113,7 +112,7 @@ class PseudoLabelSettings:
     """Pseudo-labelling's data side (the loss is the supervised one over every sample).
 
     ``folder``: a pseudo-label folder written by ``python -m experiments.pseudo_label``.
-    ``zero_unlabelled_targets``: the original code's behaviour (REFERENCE.md section 6): every
+    ``zero_unlabelled_targets``: the original code's behaviour (docs/method.md section 6): every
     unlabelled training frame is used, each with zero target maps plus the label noise (as every
     training target), and no folder is needed.
     Its published pseudo-labelling numbers are those of this setting.
@@ -130,7 +129,7 @@ class DataSettings:
     ``input_size`` (height, width) and ``augment`` (policy name) default to the dataset's
     paper values when None. ``label_noise``: half-width of the per-sample uniform offset added
     to the training targets (paper 0.01). ``labelled_fraction``: share of each batch that is
-    labelled when a method uses unlabelled data (``int(0.8 * batch)``, REFERENCE.md section 6).
+    labelled when a method uses unlabelled data (``int(0.8 * batch)``, docs/method.md section 6).
     ``joints``: train on these joints only (None: all of the dataset's), e.g. RMIT's 3-point
     annotation (Tip1, Tip2, Shaft) of Tables 2 and 10; the network outputs their maps (and the
     limbs between them). ``rmit_crops``: train on the supplementary's ground-truth bounding-box
@@ -229,9 +228,6 @@ class TrainSettings:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
 
 def resolve(settings: TrainSettings) -> TrainSettings:
@@ -355,24 +351,3 @@ def from_dict(values: dict[str, Any]) -> TrainSettings:
             data, input_size=tuple(data.input_size) if data.input_size else None,
             joints=tuple(data.joints) if data.joints else None)
     return TrainSettings(**kwargs)
-
-
-def recorded_data_settings(checkpoint: str) -> dict | None:
-    """The ``data`` settings a training run recorded in its ``settings.json`` (beside the
-    checkpoint directory or prefix ``checkpoint``), or None when there is none (e.g. a
-    converted original checkpoint)."""
-    import os
-
-    from ssl_pose.model.dau_net import model_dir_of
-
-    path = os.path.join(model_dir_of(checkpoint), "settings.json")
-    if not os.path.isfile(path):
-        return None
-    with open(path) as f:
-        return json.load(f).get("data", {})
-
-
-def recorded_input_size(checkpoint: str) -> tuple[int, int] | None:
-    """The input size a training run recorded (``recorded_data_settings``), or None."""
-    size = (recorded_data_settings(checkpoint) or {}).get("input_size")
-    return tuple(size) if size else None
