@@ -170,6 +170,7 @@ def test_mixed_stream_keeps_the_unlabelled_frames(marked_root, reference_images)
     assert set(labelled) == TRAINING_KEYS and set(unlabelled) == UNLABELLED_KEYS
 
 
+@pytest.mark.slow
 def test_random_swap_partners_are_never_validation_frames(marked_root):
     """Every sample random-swapped: no image holds a white (validation) column, while the same
     stream without the hold-out does (so the check can see a validation partner)."""

@@ -65,6 +65,7 @@ def test_default_direction_is_normalized_jtj_u_of_the_explicit_jacobian():
     assert np.mean(cosines) >= 0.99 and min(cosines) >= 0.98, cosines
 
 
+@pytest.mark.slow
 def test_power_iterations_converge_to_the_top_eigenvector_of_jtj():
     """One input channel and one sample: normalize() is the plain L2 normalisation, so the
     iteration is the power method on J^T J."""
