@@ -7,8 +7,6 @@ Expected values are computed from the TF1 graph's own output maps and from the l
 import csv
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -22,7 +20,6 @@ from ssl_pose.run_dir import save_model_config
 
 from original_tf1 import original_arrays, save_tf1
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 BASE, DEPTH, OUTPUTS, HEIGHT, WIDTH = 4, 3, 9, 32, 40
 SIZE_FLAGS = [f"--input_height={HEIGHT}", f"--input_width={WIDTH}", "--batch_size=16"]
 METRIC_COLUMNS = ["group", "joint", "metric", "a", "b", "difference"]
@@ -84,15 +81,11 @@ def models(tmp_path_factory, smoke_endovis_root):
             "maps": maps, "targets": targets, "records": records}
 
 
-def _compare(args, smoke_root, expect_ok=True):
+def _compare(run_command, args, smoke_root, expect_ok=True):
     """Runs the command in a subprocess, as a user does."""
-    env = dict(os.environ, TF_CPP_MIN_LOG_LEVEL="2")
-    proc = subprocess.run([sys.executable, "-m", "experiments.compare_checkpoints",
-                           "--dataset=endovis", f"--data_root={smoke_root}", *SIZE_FLAGS, *args],
-                          cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
-    if expect_ok:
-        assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
-    return proc
+    return run_command("compare_checkpoints", "--dataset=endovis", f"--data_root={smoke_root}",
+                       *SIZE_FLAGS, *args, env={"TF_CPP_MIN_LOG_LEVEL": "2"},
+                       expect_ok=expect_ok)
 
 
 @pytest.fixture(autouse=True)
@@ -140,9 +133,11 @@ def _tv(maps):
             + np.abs(np.diff(maps, axis=2)).sum(axis=(1, 2, 3)))
 
 
-def test_the_same_weights_ours_and_original_agree(models, smoke_endovis_root, tmp_path):
+@pytest.mark.slow
+def test_the_same_weights_ours_and_original_agree(models, smoke_endovis_root, tmp_path,
+                                                   run_command):
     out, overlays = tmp_path / "compare", tmp_path / "overlays"
-    proc = _compare([f"--checkpoint={models['ours']}",
+    proc = _compare(run_command, [f"--checkpoint={models['ours']}",
                      f"--original_checkpoint={models['original']}", f"--output_dir={out}",
                      f"--overlays={overlays}", "--disagreements=3"], smoke_endovis_root)
     assert f"A: checkpoint {models['ours']}" in proc.stdout
@@ -187,6 +182,7 @@ def test_the_same_weights_ours_and_original_agree(models, smoke_endovis_root, tm
     assert sorted(os.listdir(overlays))[0].startswith("01_test") and len(os.listdir(overlays)) == 3
 
 
+@pytest.mark.slow
 def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path):
     """B's maps are all -1: no peaks, so B finds nothing, its TV is 0 and the map difference
     is the mean of (maps_A + 1) ** 2, computed here from the TF1 graph's maps."""
@@ -227,6 +223,7 @@ def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path):
     assert len(os.listdir(overlays)) == 2
 
 
+@pytest.mark.slow
 def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root, tmp_path):
     def error(*args):
         with pytest.raises(app.UsageError) as caught:
@@ -273,8 +270,9 @@ def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root,
     assert not (tmp_path / "out").exists() or not os.listdir(tmp_path / "out")
 
 
-def test_an_error_is_one_line_on_the_command_line(smoke_endovis_root, tmp_path):
-    proc = _compare([f"--checkpoint={tmp_path / 'a'}", f"--checkpoint_b={tmp_path / 'b'}"],
+@pytest.mark.slow
+def test_an_error_is_one_line_on_the_command_line(smoke_endovis_root, tmp_path, run_command):
+    proc = _compare(run_command, [f"--checkpoint={tmp_path / 'a'}", f"--checkpoint_b={tmp_path / 'b'}"],
                     smoke_endovis_root, expect_ok=False)
     assert proc.returncode != 0
     assert f"--checkpoint={tmp_path / 'a'} (side A): no such checkpoint directory or prefix" \

@@ -1,8 +1,6 @@
 """Run directories: where their files are, what commands read from them, and atomic JSON."""
 import json
 import os
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -18,7 +16,6 @@ from ssl_pose.run_dir import (AVERAGED_DIR, BEST_DIR, CONVERSION_FILE, SETTINGS_
 from ssl_pose.training import settings as S
 from ssl_pose.training.loop import model_config
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 RUN_SIZE = (48, 64)  # RMIT trained at a sixth of its paper size, 288 x 384
 
 
@@ -94,6 +91,7 @@ def test_write_json_replaces_whole_files_only(tmp_path):
     assert read_json(str(tmp_path / "missing.json")) is None
 
 
+@pytest.mark.slow
 def test_export_of_a_run_uses_its_dataset_and_trained_size(tmp_path):
     model, run = _run_directory(tmp_path / "run")
     written = export(os.path.join(run, AVERAGED_DIR), str(tmp_path / "saved"))
@@ -114,24 +112,23 @@ def test_export_of_a_run_uses_its_dataset_and_trained_size(tmp_path):
     assert not os.path.exists(tmp_path / "other")
 
 
-def test_exported_run_gives_evaluate_s_total_variation(tmp_path, synthetic_data_dir):
+@pytest.mark.slow
+def test_exported_run_gives_evaluate_s_total_variation(tmp_path, synthetic_data_dir, run_command):
     """The same frames through ``export``'s SavedModel and through ``evaluate`` (which takes
     the size from the run) give the same per-frame TV; at RMIT's paper size it would be about
     six times larger (TV grows with the image side)."""
     _, run = _run_directory(tmp_path / "run")
     export(run, str(tmp_path / "saved"))
     predictions = tmp_path / "predictions.json"
-    env = dict(os.environ, SSL_POSE_DATA_DIR=synthetic_data_dir, TF_CPP_MIN_LOG_LEVEL="2")
-    command = [sys.executable, "-m", "experiments.evaluate", f"--checkpoint={run}/{AVERAGED_DIR}",
-               "--profile=smoke", f"--output_dir={tmp_path / 'eval'}"]
-    refused = subprocess.run(command + ["--dataset=endovis"], cwd=REPO, env=env,
-                             capture_output=True, text=True, timeout=300)
+    env = {"SSL_POSE_DATA_DIR": synthetic_data_dir, "TF_CPP_MIN_LOG_LEVEL": "2"}
+    args = [f"--checkpoint={run}/{AVERAGED_DIR}", "--profile=smoke",
+            f"--output_dir={tmp_path / 'eval'}"]
+    refused = run_command("evaluate", *args, "--dataset=endovis", env=env, expect_ok=False,
+                          timeout=300)
     assert refused.returncode == 1
     assert "--dataset=endovis but the model of" in refused.stderr and "is for rmit" in refused.stderr
     assert not os.path.exists(tmp_path / "eval")
-    proc = subprocess.run(command + [f"--predictions={predictions}"], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    proc = run_command("evaluate", *args, f"--predictions={predictions}", env=env, timeout=300)
     assert "rmit test" in proc.stdout
     frames = read_json(str(predictions))["frames"]
     assert len(frames) >= 4

@@ -2,15 +2,11 @@
 import csv
 import json
 import os
-import subprocess
-import sys
 
 import pytest
 
 from experiments import table1
 from ssl_pose.data import endovis, layout, rmit
-
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def write_rmit(root, sizes):
@@ -75,14 +71,13 @@ def test_differing_cells_are_bold_and_counted(tmp_path):
     assert "- 0 of 8 cells equal the paper's." in md
 
 
-def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir):
+@pytest.mark.slow
+def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir, run_command):
     os.makedirs(tmp_path / "rmit")
     write_rmit(tmp_path / "rmit", PAPER_RMIT)
     out = tmp_path / "out"
-    cmd = [sys.executable, "-m", "experiments.table1", f"--endovis_labels={endovis_labels_dir}",
-           f"--rmit_root={tmp_path / 'rmit'}", f"--output_dir={out}"]
-    result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
-    assert result.returncode == 0, result.stderr
+    result = run_command("table1", f"--endovis_labels={endovis_labels_dir}",
+                         f"--rmit_root={tmp_path / 'rmit'}", f"--output_dir={out}")
     assert f"- EndoVis: labels from {endovis_labels_dir}" in result.stdout
     assert "- 20 of 20 cells equal the paper's." in result.stdout
     assert "SYNTHETIC" not in result.stdout
@@ -100,21 +95,23 @@ def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir):
     assert quirks["idless_assigned"] == 202
 
 
-def test_cli_error_on_missing_rmit_root(tmp_path, endovis_labels_dir):
-    cmd = [sys.executable, "-m", "experiments.table1", f"--endovis_labels={endovis_labels_dir}",
-           f"--rmit_root={tmp_path / 'none'}", f"--output_dir={tmp_path / 'out'}"]
-    result = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
+@pytest.mark.slow
+def test_cli_error_on_missing_rmit_root(tmp_path, endovis_labels_dir, run_command):
+    result = run_command("table1", f"--endovis_labels={endovis_labels_dir}",
+                         f"--rmit_root={tmp_path / 'none'}", f"--output_dir={tmp_path / 'out'}",
+                         expect_ok=False)
     assert result.returncode == 1
     assert "error: RMIT root" in result.stderr and "data/README.md" in result.stderr
 
 
-def test_synthetic_stand_in_is_the_default_and_named(tmp_path, monkeypatch):
+def test_synthetic_stand_in_is_the_default_and_named(synthetic_data_dir, monkeypatch):
     from ssl_pose.data.synthetic import ENDOVIS_SIZES, RMIT_SIZES
 
-    monkeypatch.setenv("SSL_POSE_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("SSL_POSE_DATA_DIR", synthetic_data_dir)
     endo, _, endo_source = table1.load_endovis(synthetic_profile="smoke")
     rm, _, rm_source = table1.load_rmit(synthetic_profile="smoke")
-    assert endo_source.startswith("SYNTHETIC stand-in (profile smoke)") and str(tmp_path) in endo_source
+    assert endo_source.startswith("SYNTHETIC stand-in (profile smoke)")
+    assert synthetic_data_dir in endo_source
     assert rm_source.startswith("SYNTHETIC stand-in (profile smoke)")
     rows = table1.build_table1(endo, rm)
     cells = {(r.dataset, r.split, r.sequence): (r.labelled, r.total) for r in rows}
@@ -125,7 +122,7 @@ def test_synthetic_stand_in_is_the_default_and_named(tmp_path, monkeypatch):
     assert RMIT_SIZES["smoke"][3] == (8, 1, 1)
     assert cells[("rmit", "train", 3)] == (3, 4) and cells[("rmit", "test", 3)] == (3, 4)
     # A flag-given root holding the stand-in is named synthetic too.
-    root = os.path.join(str(tmp_path), "synthetic", "rmit-smoke")
+    root = os.path.join(synthetic_data_dir, "synthetic", "rmit-smoke")
     assert table1.load_rmit(root)[2] == f"SYNTHETIC stand-in at {root}, not the real data"
     md = table1.render_markdown(rows, {"endovis": endo_source, "rmit": rm_source})
     assert md.count("SYNTHETIC") == 2

@@ -2,9 +2,6 @@
 masks it relies on (eagerly, in tf.function, under tf.distribute, in checkpoints), and its loss
 term computed by hand."""
 import json
-import os
-import subprocess
-import sys
 import textwrap
 
 import keras
@@ -18,7 +15,6 @@ from ssl_pose.model.layers import SeededDropout
 from ssl_pose.training import settings as S
 from ssl_pose.training.vat import adversarial_perturbation, normalize, vat_loss
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SIDE = 8  # Jacobians are built explicitly: (8 * 8 * 9) x (8 * 8 * 3) for one sample
 
 
@@ -54,6 +50,7 @@ def start_direction(shape, seed):
     return normalize(tf.random.stateless_normal(shape, seed=seed))
 
 
+@pytest.mark.slow
 def test_default_direction_is_normalized_jtj_u_of_the_explicit_jacobian():
     keras.utils.set_random_seed(0)
     model, x = tiny_net(), images()
@@ -68,6 +65,7 @@ def test_default_direction_is_normalized_jtj_u_of_the_explicit_jacobian():
     assert np.mean(cosines) >= 0.99 and min(cosines) >= 0.98, cosines
 
 
+@pytest.mark.slow
 def test_power_iterations_converge_to_the_top_eigenvector_of_jtj():
     """One input channel and one sample: normalize() is the plain L2 normalisation, so the
     iteration is the power method on J^T J."""
@@ -126,6 +124,7 @@ def test_dropout_layers_of_one_seed_draw_different_masks_at_the_rate():
     assert (a != b).mean() > 0.2  # independent masks: 2 * 0.3 * 0.7 = 0.42 differ
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_direction_with_dropout():
     keras.utils.set_random_seed(1)
     model, x = tiny_net(dropout=0.1), images(2, 16)
@@ -138,6 +137,7 @@ def test_same_seed_gives_the_same_direction_with_dropout():
     np.testing.assert_allclose(directions[0], directions[1], rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow
 def test_vat_loss_is_the_mse_to_the_perturbed_pass_with_the_same_masks():
     keras.utils.set_random_seed(2)
     model, x, seed, eps = tiny_net(dropout=0.1), images(), tf.constant([4, 4]), 0.5
@@ -169,6 +169,7 @@ def test_unknown_power_method_is_refused():
         S.resolve(S.TrainSettings(method="vat", vat=S.VATSettings(power_method="taylor")))
 
 
+@pytest.mark.slow
 def test_exact_direction_holds_under_mixed_bfloat16():
     """bfloat16 products (8-bit mantissa) against the float32 direction of the same weights."""
     keras.utils.set_random_seed(0)
@@ -236,11 +237,9 @@ print(json.dumps(result))
 '''
 
 
-def test_dropout_seed_under_mirrored_strategy_differs_per_replica():
-    proc = subprocess.run([sys.executable, "-c", textwrap.dedent(MIRRORED)], cwd=REPO,
-                          capture_output=True, text=True, timeout=240,
-                          env={**os.environ, "TF_CPP_MIN_LOG_LEVEL": "3"})
-    assert proc.returncode == 0, proc.stderr[-3000:]
+@pytest.mark.slow
+def test_dropout_seed_under_mirrored_strategy_differs_per_replica(run_script):
+    proc = run_script(textwrap.dedent(MIRRORED), timeout=240, env={"TF_CPP_MIN_LOG_LEVEL": "3"})
     runs = [[[np.array(t) for t in ts] for ts in run]
             for run in json.loads(proc.stdout.splitlines()[-1])]
     (out1, again1, loss1), (out2, _, _), (out3, _, _) = runs
