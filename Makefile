@@ -1,5 +1,9 @@
-# Every target bootstraps .venv on first use, so a fresh clone needs only Python 3.11 and pip.
-PYTHON ?= $(shell command -v python3.11 || command -v python3)
+# Every target bootstraps .venv on first use, so a fresh clone needs only Python 3.11, 3.12 or
+# 3.13 with pip. PYTHON is the first of python3.11, python3.12, python3.13 and python3 on PATH
+# that is one of those versions; override it with make PYTHON=/path/to/python3.12.
+SUPPORTED_PYTHON := import sys; sys.exit(not (3, 11) <= sys.version_info[:2] <= (3, 13))
+PYTHON ?= $(firstword $(foreach p,python3.11 python3.12 python3.13 python3,$(shell \
+	command -v $(p) >/dev/null 2>&1 && $(p) -c '$(SUPPORTED_PYTHON)' 2>/dev/null && command -v $(p))))
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
@@ -13,6 +17,10 @@ SWEEP_FLAGS = $(if $(filter main,$(SWEEP_SCALE)),--nosweep_scale)
 install: $(STAMP)
 
 $(STAMP): setup.py
+	@test -x $(PY) || test -n "$(PYTHON)" || { echo "error: no Python 3.11, 3.12 or 3.13 on PATH;" \
+	  "install one, or name it: make PYTHON=/path/to/python3.12 (README.md)" >&2; exit 1; }
+	@test -x $(PY) || $(PYTHON) -c '$(SUPPORTED_PYTHON)' || { echo "error: PYTHON=$(PYTHON) is" \
+	  "not Python 3.11, 3.12 or 3.13 (README.md)" >&2; exit 1; }
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'

@@ -17,7 +17,7 @@ setup(
     name="ssl-pose",
     version=VERSION,
     description="DAU-Net and semi-supervised 2D pose estimation of surgical instruments",
-    python_requires=">=3.11,<3.12",
+    python_requires=">=3.11,<3.14",
     packages=find_packages(include=["ssl_pose", "ssl_pose.*", "experiments", "experiments.*"]),
     install_requires=[
         "tensorflow-cpu==2.21.0",
