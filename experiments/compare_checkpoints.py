@@ -154,12 +154,12 @@ def _load(side: Side):
     """(Keras model, depth, recorded input size or None); UsageError naming the side."""
     from ssl_pose.model import build_dau_net, load_original_checkpoint
     from ssl_pose.model.original_checkpoint import infer_original_config
-    from ssl_pose.run_dir import load_model, load_model_config, model_dir_of, recorded_run
+    from ssl_pose.run_dir import load_model, model_depth, recorded_run
 
     try:
         if not side.original:
             model, _ = load_model(side.path)
-            depth = load_model_config(model_dir_of(side.path))["depth"]
+            depth = model_depth(side.path)
             run = recorded_run(side.path)
             return model, depth, run.input_size if run is not None else None
         cfg = infer_original_config(side.path)

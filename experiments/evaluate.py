@@ -144,12 +144,12 @@ def _build_model(spec):
     import tensorflow as tf
 
     from ssl_pose.model import build_dau_net, load_original_checkpoint
-    from ssl_pose.run_dir import load_model, load_model_config, model_dir_of
+    from ssl_pose.run_dir import load_model, model_depth
     from ssl_pose.model.original_checkpoint import infer_original_config
 
     if FLAGS.checkpoint:
         model, prefix = load_model(FLAGS.checkpoint)
-        depth = load_model_config(model_dir_of(FLAGS.checkpoint))["depth"]
+        depth = model_depth(FLAGS.checkpoint)
         described = f"checkpoint {prefix}"
     else:
         cfg = infer_original_config(FLAGS.original_checkpoint)

@@ -32,8 +32,8 @@ from ssl_pose import config as ssl_config
 from ssl_pose.confidence import total_variation
 from ssl_pose.jsonfile import write_json
 from ssl_pose.model import check_input_size
-from ssl_pose.run_dir import (load_model, load_model_config, model_dir_of, recorded_run,
-                              resolve_checkpoint, run_dataset)
+from ssl_pose.run_dir import (load_model, load_model_config, model_depth, model_dir_of,
+                              recorded_run, resolve_checkpoint, run_dataset)
 
 EXPORT_CONFIG = os.path.join("assets.extra", "export_config.json")
 
@@ -89,7 +89,7 @@ def export(checkpoint: str, output_dir: str, input_size: tuple[int, int] | None 
     else:
         (height, width), size_source = spec.input_size, f"paper size of {spec.name}"
     model_config = load_model_config(model_dir_of(checkpoint))
-    check_input_size(height, width, model_config.get("depth", 3))
+    check_input_size(height, width, model_depth(checkpoint))
 
     model, _ = load_model(prefix)
     server = FrameServer(model, (height, width))

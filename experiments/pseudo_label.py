@@ -65,13 +65,6 @@ def define_flags() -> None:
                        "paper size.")
 
 
-def model_depth(checkpoint: str) -> int:
-    """The network depth recorded in the run's model_config.json."""
-    from ssl_pose.run_dir import load_model_config, model_dir_of
-
-    return int(load_model_config(model_dir_of(checkpoint)).get("depth", 3))
-
-
 def distribution(values) -> str:
     """``n, min / 25% / median / 75% / max`` of the values (``n=0`` when empty)."""
     values = np.asarray(values, np.float64)
@@ -107,7 +100,7 @@ def main(argv):
     from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed
     from ssl_pose.training.progress import Progress
     from ssl_pose.training.pseudo_label import ConfidenceRule
-    from ssl_pose.run_dir import load_model, recorded_run, run_dataset
+    from ssl_pose.run_dir import load_model, model_depth, recorded_run, run_dataset
 
     try:
         run = recorded_run(FLAGS.checkpoint)

@@ -43,7 +43,8 @@ AVERAGED_DIR = "averaged"
 SUMMARY_DIR = "train"
 CONVERSION_FILE = "conversion.json"
 _DOC = "see README.md, 'Training'"
-_BUILD_ARGS = tuple(inspect.signature(build_dau_net).parameters)
+_BUILD_PARAMETERS = inspect.signature(build_dau_net).parameters
+_BUILD_ARGS = tuple(_BUILD_PARAMETERS)
 
 
 def model_dir_of(checkpoint: str) -> str:
@@ -94,6 +95,13 @@ def load_model_config(directory: str) -> dict:
         raise ValueError(f"{path} must hold a JSON object with keys among {_BUILD_ARGS}, "
                          f"got {config!r} ({_DOC})")
     return config
+
+
+def model_depth(checkpoint: str) -> int:
+    """The network depth (resolution levels) of ``checkpoint``'s model: its model directory's
+    model_config.json, or ``build_dau_net``'s default when the file does not say."""
+    config = load_model_config(model_dir_of(checkpoint))
+    return int(config.get("depth", _BUILD_PARAMETERS["depth"].default))
 
 
 def build_from_model_dir(directory: str) -> keras.Model:

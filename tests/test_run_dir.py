@@ -11,8 +11,8 @@ from ssl_pose import config
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.model import build_dau_net
 from ssl_pose.run_dir import (AVERAGED_DIR, BEST_DIR, CONVERSION_FILE, SETTINGS_FILE,
-                              recorded_run, run_dataset, run_dir_of, save_model_config,
-                              write_settings)
+                              model_depth, recorded_run, run_dataset, run_dir_of,
+                              save_model_config, write_settings)
 from ssl_pose.training import settings as S
 from ssl_pose.training.loop import model_config
 
@@ -76,6 +76,15 @@ def test_run_dataset_agrees_with_the_run_or_refuses(tmp_path):
     assert run_dataset(str(converted), None, config.ENDOVIS) == config.RMIT
     with pytest.raises(ValueError, match=r"conversion\.json"):
         run_dataset(str(converted), config.ENDOVIS, config.ENDOVIS)
+
+
+def test_model_depth_reads_the_config_or_the_builder_default(tmp_path):
+    _, run = _run_directory(tmp_path / "run")
+    assert model_depth(os.path.join(run, AVERAGED_DIR, "ckpt-1")) == 2
+    save_model_config(str(tmp_path / "no_depth"), {"base_features": 4, "num_outputs": 9})
+    assert model_depth(str(tmp_path / "no_depth")) == 3  # build_dau_net's default
+    with pytest.raises(ValueError, match=r"no model_config\.json in"):
+        model_depth(str(tmp_path))
 
 
 def test_write_json_replaces_whole_files_only(tmp_path):
