@@ -6,7 +6,11 @@ PYTHON ?= $(firstword $(foreach p,python3.11 python3.12 python3.13 python3,$(she
 	command -v $(p) >/dev/null 2>&1 && $(p) -c '$(SUPPORTED_PYTHON)' 2>/dev/null && command -v $(p))))
 VENV := .venv
 PY := $(VENV)/bin/python
-STAMP := $(VENV)/.installed
+# DEVICE=cpu (tensorflow-cpu) or gpu (the same TensorFlow release with CUDA, setup.py). The venv
+# remembers it in $(VENV)/.device, so later targets keep the build it was installed with.
+DEVICE ?= $(or $(strip $(file < $(VENV)/.device)),cpu)
+OTHER_TENSORFLOW = $(if $(filter gpu,$(DEVICE)),tensorflow-cpu,tensorflow)
+STAMP := $(VENV)/.installed-$(DEVICE)
 PROFILE ?= quick
 DATA_ROOT ?=
 TABLE_FLAGS = --profile=$(PROFILE) $(if $(DATA_ROOT),--data_root=$(DATA_ROOT))
@@ -17,13 +21,20 @@ SWEEP_FLAGS = $(if $(filter main,$(SWEEP_SCALE)),--nosweep_scale)
 install: $(STAMP)
 
 $(STAMP): setup.py
+	@case "$(DEVICE)" in cpu|gpu) ;; *) echo "error: DEVICE=$(DEVICE); expected cpu or gpu" \
+	  "(README.md, 'GPU install')" >&2; exit 1;; esac
 	@test -x $(PY) || test -n "$(PYTHON)" || { echo "error: no Python 3.11, 3.12 or 3.13 on PATH;" \
 	  "install one, or name it: make PYTHON=/path/to/python3.12 (README.md)" >&2; exit 1; }
 	@test -x $(PY) || $(PYTHON) -c '$(SUPPORTED_PYTHON)' || { echo "error: PYTHON=$(PYTHON) is" \
 	  "not Python 3.11, 3.12 or 3.13 (README.md)" >&2; exit 1; }
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	@if $(PY) -m pip show --quiet $(OTHER_TENSORFLOW) >/dev/null 2>&1; then \
+	  echo "removing $(OTHER_TENSORFLOW): the venv gets the $(DEVICE) build"; \
+	  $(PY) -m pip uninstall --quiet --yes $(OTHER_TENSORFLOW); fi
+	SSL_POSE_DEVICE=$(DEVICE) $(PY) -m pip install --quiet -e '.[test]'
+	@rm -f $(VENV)/.installed-*
+	@echo $(DEVICE) > $(VENV)/.device
 	@touch $(STAMP)
 
 test: $(STAMP)

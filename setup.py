@@ -3,6 +3,10 @@
 TensorFlow and Keras are pinned to one tested release: the model's variable layout, the
 original-checkpoint import and the SavedModel export are checked against it, and a silent
 upgrade of either changes numbers users compare against.
+
+SSL_POSE_DEVICE picks the build of that release: ``cpu`` (default, tensorflow-cpu) or ``gpu``
+(``tensorflow[and-cuda]``, the same release with its CUDA libraries). ``make install
+DEVICE=gpu`` sets it and removes the other build from the venv, so never both are installed.
 """
 import os
 import re
@@ -13,6 +17,13 @@ from setuptools import find_packages, setup
 with open(os.path.join(os.path.dirname(os.path.abspath(__file__)), "ssl_pose", "__init__.py")) as f:
     VERSION = re.search(r'^__version__ = "([^"]+)"', f.read(), re.M).group(1)
 
+TENSORFLOW_RELEASE = "2.21.0"
+TENSORFLOW_BUILDS = {"cpu": "tensorflow-cpu", "gpu": "tensorflow[and-cuda]"}
+DEVICE = os.environ.get("SSL_POSE_DEVICE", "cpu")
+if DEVICE not in TENSORFLOW_BUILDS:
+    raise SystemExit(f"error: SSL_POSE_DEVICE={DEVICE!r}; expected one of "
+                     f"{sorted(TENSORFLOW_BUILDS)} (README.md, 'GPU install')")
+
 setup(
     name="ssl-pose",
     version=VERSION,
@@ -20,7 +31,7 @@ setup(
     python_requires=">=3.11,<3.14",
     packages=find_packages(include=["ssl_pose", "ssl_pose.*", "experiments", "experiments.*"]),
     install_requires=[
-        "tensorflow-cpu==2.21.0",
+        f"{TENSORFLOW_BUILDS[DEVICE]}=={TENSORFLOW_RELEASE}",
         "keras==3.15.1",
         "numpy>=1.26,<3",
         "opencv-python-headless>=4.9,<6",

@@ -56,3 +56,47 @@ def test_an_unsupported_python_named_by_the_user_is_refused(tmp_path):
     assert proc.returncode != 0
     assert f"error: PYTHON={old} is not Python 3.11, 3.12 or 3.13" in proc.stderr
     assert not venv.exists()
+
+
+def _install_commands(tmp_path, *args):
+    """The commands ``make -n install`` would run, with a supported fake interpreter."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    _fake_python(bin_dir, "python3.12", supported=True)
+    proc, venv = _make(tmp_path, "-n", "install", *args, path=str(bin_dir))
+    return proc, venv
+
+
+def test_device_gpu_installs_the_cuda_build_and_removes_the_cpu_build(tmp_path):
+    proc, venv = _install_commands(tmp_path, "DEVICE=gpu")
+    assert proc.returncode == 0, proc.stderr
+    assert "SSL_POSE_DEVICE=gpu " in proc.stdout
+    assert "pip uninstall --quiet --yes tensorflow-cpu" in proc.stdout
+    assert f"echo gpu > {venv}/.device" in proc.stdout
+
+
+def test_the_default_device_is_cpu_and_removes_a_gpu_build(tmp_path):
+    proc, venv = _install_commands(tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "SSL_POSE_DEVICE=cpu " in proc.stdout
+    assert "pip uninstall --quiet --yes tensorflow;" in proc.stdout
+    assert f"echo cpu > {venv}/.device" in proc.stdout
+
+
+def test_the_venv_keeps_the_device_it_was_installed_with(tmp_path):
+    venv = tmp_path / "venv"
+    venv.mkdir()
+    (venv / ".device").write_text("gpu\n")
+    proc, _ = _install_commands(tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "SSL_POSE_DEVICE=gpu " in proc.stdout
+
+
+def test_an_unknown_device_is_one_error_before_any_venv(tmp_path):
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    _fake_python(bin_dir, "python3.12", supported=True)
+    proc, venv = _make(tmp_path, "install", "DEVICE=tpu", path=str(bin_dir))
+    assert proc.returncode != 0
+    assert "error: DEVICE=tpu; expected cpu or gpu" in proc.stderr
+    assert not venv.exists()
