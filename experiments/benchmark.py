@@ -16,10 +16,19 @@ postprocess: maps -> instruments for one frame, on realistic stand-ins of networ
   (Du et al. report 89 ms of post-processing).
 
 pipeline: images per second of the labelled EndoVis training stream (see ``bench_pipeline``).
+
+model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mixed_bfloat16:
+  inference at batch 1 and 8, and one supervised training step at batch 5 (slope draw, forward
+  with dropout, MSE, backward, Adam), each with its first call (tracing included), median and
+  least time; the forward GFLOP per frame (``ssl_pose.model.flops``), the GFLOP/s each figure
+  implies, and its ratio to the GFLOP/s of a single 3 x 3 convolution (64 -> 64 channels, same
+  size and precision) timed in the same run, the rate this CPU attains; and the process's peak
+  resident memory. Only ratios within one run compare well on a shared host.
 """
 from __future__ import annotations
 
 import os
+import resource
 import time
 
 import numpy as np
@@ -42,6 +51,11 @@ def define_flags():
     flags.DEFINE_list("what", ["all"], f"Benchmarks to run: all or some of {sorted(BENCHMARKS)}.")
     flags.DEFINE_integer("repeats", 200, "Timed calls per measurement.")
     flags.DEFINE_integer("seed", 0, "Seed of the noise added to the rendered maps.")
+    flags.DEFINE_integer("model_repeats", 5, "model: timed calls per figure.")
+    flags.DEFINE_integer("model_base_features", 64, "model: DAU-Net base features.")
+    flags.DEFINE_integer("model_depth", 3, "model: DAU-Net resolution levels.")
+    flags.DEFINE_integer("model_height", 256, "model: input height.")
+    flags.DEFINE_integer("model_width", 320, "model: input width.")
 
 
 def _noisy_targets(keypoints_frame_px, spec, rng) -> np.ndarray:
@@ -64,17 +78,22 @@ def _noisy_targets(keypoints_frame_px, spec, rng) -> np.ndarray:
     return (maps + noise * (NOISE_STD / noise.std())).astype(np.float32)
 
 
-def _time(fn, repeats: int) -> dict[str, float]:
-    """Median, 90th-percentile and least wall time of ``fn()`` in ms, after 5 untimed calls
-    (the least is the closest to an idle machine's figure when others share the CPU)."""
-    for _ in range(5):
-        fn()
+def _wall_times(fn, repeats: int) -> np.ndarray:
+    """Wall time in seconds of each of ``repeats`` calls of ``fn()``."""
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    ms = np.asarray(times) * 1e3
+    return np.asarray(times)
+
+
+def _time(fn, repeats: int) -> dict[str, float]:
+    """Median, 90th-percentile and least wall time of ``fn()`` in ms, after 5 untimed calls
+    (the least is the closest to an idle machine's figure when others share the CPU)."""
+    for _ in range(5):
+        fn()
+    ms = _wall_times(fn, repeats) * 1e3
     return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)),
             "min_ms": float(ms.min())}
 
@@ -138,7 +157,114 @@ def bench_pipeline(repeats: int, seed: int) -> dict[str, float]:
     return result
 
 
-BENCHMARKS = {"pipeline": bench_pipeline, "postprocess": bench_postprocess}
+MODEL_PRECISIONS = ("float32", "mixed_bfloat16")
+# Forward plus backward (gradients of activations and of weights) of a convolution network:
+# about three forward passes of arithmetic, the usual estimate of a training step's FLOP.
+TRAIN_FLOP_FACTOR = 3
+
+
+def _time_calls(fn, repeats: int) -> dict[str, float]:
+    """First-call, median and least wall time of ``fn()`` in seconds (one untimed call after the
+    first, then ``repeats`` timed calls)."""
+    start = time.perf_counter()
+    fn()
+    first = time.perf_counter() - start
+    fn()
+    times = _wall_times(fn, repeats)
+    return {"first_s": first, "median_s": float(np.median(times)), "min_s": float(min(times))}
+
+
+def _model_step_fns(precision: str, base_features: int, depth: int, height: int, width: int,
+                    seed: int) -> dict:
+    """Callables of one precision: 3x3 convolution, inference b1 / b8, training step b5."""
+    import keras
+    import tensorflow as tf
+
+    from ssl_pose.model.dau_net import build_dau_net
+    from ssl_pose.model.layers import draw_rlrelu_slope, set_dropout_seed, set_rlrelu_slope
+    from ssl_pose.training.settings import TrainSettings
+    from ssl_pose.training.supervised import SupervisedTask
+
+    old = keras.mixed_precision.global_policy()
+    keras.mixed_precision.set_global_policy(precision)
+    try:
+        model = build_dau_net(base_features=base_features, depth=depth, num_outputs=9)
+        conv = keras.layers.Conv2D(64, 3, padding="same")
+        optimizer = keras.optimizers.Adam(1e-3, epsilon=1e-8)
+        optimizer.build(model.trainable_variables)
+    finally:
+        keras.mixed_precision.set_global_policy(old)
+    task = SupervisedTask(TrainSettings())
+    generator = tf.random.Generator.from_seed(seed)
+    rng = np.random.default_rng(seed)
+
+    def frames(batch, channels):
+        return tf.constant(rng.uniform(-1, 1, (batch, height, width, channels)), tf.float32)
+
+    conv_input, b1, b8 = frames(1, 64), frames(1, 3), frames(8, 3)
+    batch = {"image": frames(5, 3), "targets": frames(5, 9), "label_mask": tf.ones([5])}
+    infer = tf.function(lambda x: model(x, training=False), autograph=False)
+
+    @tf.function(autograph=False)
+    def train_step():
+        set_rlrelu_slope(model, draw_rlrelu_slope(generator))
+        set_dropout_seed(model, generator.make_seeds(1)[:, 0])
+        with tf.GradientTape() as tape:
+            terms, _ = task.compute_losses(model, batch, tf.constant(0, tf.int64),
+                                           generator.make_seeds(1)[:, 0])
+        grads = tape.gradient(terms["total"], model.trainable_variables)
+        optimizer.apply_gradients(zip(grads, model.trainable_variables))
+        return terms["total"]
+
+    return {
+        "conv 3x3 64->64 b1": (tf.function(conv, autograph=False), conv_input),
+        "inference b1": (infer, b1),
+        "inference b8": (infer, b8),
+        "training step b5": (train_step, None),
+    }, model
+
+
+def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3,
+                height: int = 256, width: int = 320,
+                precisions: tuple[str, ...] = MODEL_PRECISIONS) -> dict[str, dict[str, float]]:
+    """DAU-Net inference and training-step times in ``precisions`` (module docstring).
+
+    Returns ``{"<precision> <figure>": {"first_s", "median_s", "min_s", "gflop_s",
+    "ratio_to_conv"}}`` plus ``{"model": {"gflop_per_frame", "peak_rss_mb"}}``.
+    """
+    from ssl_pose.model.flops import forward_flops
+
+    conv_flop = 2 * height * width * 64 * 64 * 9 + height * width * 64
+    results: dict[str, dict[str, float]] = {}
+    gflop = None
+    print(f"model: DAU-Net-{base_features}-{depth} at {height} x {width}, {repeats} timed calls; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    for precision in precisions:
+        fns, model = _model_step_fns(precision, base_features, depth, height, width, seed)
+        if gflop is None:
+            gflop = forward_flops(model, height, width) / 1e9
+            print(f"  forward: {gflop:.4g} GFLOP per frame (convolutions)")
+        flop_per_call = {"conv 3x3 64->64 b1": conv_flop / 1e9, "inference b1": gflop,
+                         "inference b8": 8 * gflop,
+                         "training step b5": TRAIN_FLOP_FACTOR * 5 * gflop}
+        conv_rate = None
+        for name, (fn, arg) in fns.items():
+            figures = _time_calls((lambda f=fn, a=arg: f(a) if a is not None else f()), repeats)
+            figures["gflop_s"] = flop_per_call[name] / figures["median_s"]
+            conv_rate = conv_rate or figures["gflop_s"]
+            figures["ratio_to_conv"] = figures["gflop_s"] / conv_rate
+            results[f"{precision} {name}"] = figures
+            print(f"  {precision:14s} {name:20s} first {figures['first_s']:7.3f} s   median "
+                  f"{figures['median_s']:7.3f} s   min {figures['min_s']:7.3f} s   "
+                  f"{figures['gflop_s']:6.1f} GFLOP/s ({figures['ratio_to_conv']:.2f} x conv)")
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(f"  peak resident memory {peak_mb:.0f} MB; training GFLOP estimated as "
+          f"{TRAIN_FLOP_FACTOR} x forward")
+    results["model"] = {"gflop_per_frame": gflop, "peak_rss_mb": peak_mb}
+    return results
+
+
+BENCHMARKS = {"model": bench_model, "pipeline": bench_pipeline, "postprocess": bench_postprocess}
 
 
 def main(argv):
@@ -148,7 +274,11 @@ def main(argv):
     if unknown:
         raise app.UsageError(f"unknown benchmark(s) {unknown}; expected all or some of {sorted(BENCHMARKS)}")
     for name in names:
-        BENCHMARKS[name](repeats=FLAGS.repeats, seed=FLAGS.seed)
+        if name == "model":
+            bench_model(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
+                        FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width)
+        else:
+            BENCHMARKS[name](repeats=FLAGS.repeats, seed=FLAGS.seed)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,33 @@
+"""experiments.benchmark's model figures: timing protocol and the FLOP rates it derives."""
+import pytest
+
+from experiments import benchmark
+
+
+def test_time_calls_times_repeats_calls_after_a_first_and_an_untimed_one():
+    calls = []
+    figures = benchmark._time_calls(lambda: calls.append(1), repeats=4)
+    assert len(calls) == 1 + 1 + 4
+    assert set(figures) == {"first_s", "median_s", "min_s"}
+    assert 0 <= figures["min_s"] <= figures["median_s"]
+
+
+@pytest.mark.slow
+def test_model_figures_derive_gflop_rates_from_the_median_times(capsys):
+    height, width = 32, 40
+    results = benchmark.bench_model(repeats=1, seed=0, base_features=4, depth=3, height=height,
+                                    width=width, precisions=("float32",))
+    forward = results["model"]["gflop_per_frame"]
+    # A 3x3 convolution 64 -> 64 with bias: 2 FLOP per multiply-add plus one per bias add.
+    conv_gflop = (2 * height * width * 64 * 64 * 9 + height * width * 64) / 1e9
+    gflop_per_call = {"conv 3x3 64->64 b1": conv_gflop, "inference b1": forward,
+                      "inference b8": 8 * forward, "training step b5": 3 * 5 * forward}
+    conv = results["float32 conv 3x3 64->64 b1"]
+    for name, gflop in gflop_per_call.items():
+        figures = results[f"float32 {name}"]
+        assert figures["gflop_s"] == pytest.approx(gflop / figures["median_s"])
+        assert figures["ratio_to_conv"] == pytest.approx(figures["gflop_s"] / conv["gflop_s"])
+        assert figures["first_s"] > 0 and figures["min_s"] <= figures["median_s"]
+    assert results["model"]["peak_rss_mb"] > 0
+    printed = capsys.readouterr().out
+    assert "DAU-Net-4-3 at 32 x 40" in printed and "float32        training step b5" in printed
