@@ -31,7 +31,7 @@ import tensorflow as tf
 from absl import logging
 
 from ssl_pose import config, coords
-from ssl_pose.data import augment, images, pseudo_labels, targets
+from ssl_pose.data import augment, batches, images, pseudo_labels, targets
 from ssl_pose.data.records import FrameRecord
 
 STREAMS = ("labelled", "mixed", "pseudo")
@@ -65,16 +65,9 @@ class PipelineSettings:
     zero_pseudo_targets: bool = False
 
     def split_batch(self) -> tuple[int, int]:
-        """(labelled, other) sample counts of a mixed / pseudo batch; raises if either is 0."""
-        n_labelled = int(self.labelled_fraction * self.batch_size)
-        n_other = self.batch_size - n_labelled
-        if n_labelled < 1 or n_other < 1:
-            raise ValueError(
-                f"batch_size={self.batch_size} with labelled_fraction={self.labelled_fraction} "
-                f"gives {n_labelled} labelled + {n_other} unlabelled samples per batch; both "
-                "must be at least 1 (the paper uses batch 5 = 4 + 1)"
-            )
-        return n_labelled, n_other
+        """(labelled, other) sample counts of a mixed / pseudo batch (``batches.split_batch``);
+        raises if either is 0."""
+        return batches.split_batch(self.batch_size, self.labelled_fraction)
 
 
 @dataclasses.dataclass(frozen=True)
