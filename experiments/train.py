@@ -48,145 +48,42 @@ from absl import app, flags, logging
 
 from ssl_pose import config
 from ssl_pose.training import settings as S
+from ssl_pose.training import settings_flags
 
 FLAGS = flags.FLAGS
 
-def define_flags() -> None:
-    """Defines the command's flags; run() calls it, so importing the module defines none."""
-    if "zero_unlabelled_targets" in FLAGS:  # already defined in this process
+def define_flags(flag_values: flags.FlagValues = FLAGS) -> None:
+    """Defines the command's flags in ``flag_values`` (the global FLAGS when run as a command);
+    run() calls it, so importing the module defines none.
+
+    The training settings' flags (and --params_override) come from the TrainSettings fields
+    (``ssl_pose.training.settings_flags``); the ones below are the command's own.
+    """
+    if "zero_unlabelled_targets" in flag_values:  # already defined in this process
         return
-    # Data.
-    flags.DEFINE_enum("dataset", config.ENDOVIS, list(config.DATASETS), "Dataset to train on.")
-    flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default: the synthetic "
-                        "stand-in of --profile.")
-    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.")
-    flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without --data_root.")
-    flags.DEFINE_integer("input_height", None, "Network input height (default: the dataset's).")
-    flags.DEFINE_integer("input_width", None, "Network input width (default: the dataset's).")
-    flags.DEFINE_string("augment", None, "Augmentation policy (ssl_pose.data.augment; default: the "
-                        "dataset's paper policy; 'none' disables).")
-    flags.DEFINE_float("label_noise", 0.01, "Half-width of the uniform per-sample label noise.")
-    flags.DEFINE_float("labelled_fraction", 0.8, "Labelled share of semi-supervised batches.")
-    flags.DEFINE_list("joints", None, "Train on these joints only, e.g. Tip1,Tip2,Shaft (RMIT's "
-                      "3-point annotation, Tables 2 and 10); default: all.")
-    flags.DEFINE_bool("rmit_crops", False, "RMIT: train on the supplementary's ground-truth "
-                      "bounding-box crops (Table 2), 128 x 128 unless --input_height/width.")
-    # Method.
-    flags.DEFINE_string("method", "supervised", f"One of {', '.join(S.METHODS)}.")
-    flags.DEFINE_float("loss_scale_factor", 1.0, "Factor on the supervised loss (the original's "
-                       "batch / n_labelled is 1.25 for batch 5).")
-    flags.DEFINE_float("ema_decay", 0.95, "Mean teacher: EMA decay of the teacher weights.")
-    flags.DEFINE_float("consistency", 1.0, "Mean teacher: maximum consistency weight xi.")
-    flags.DEFINE_integer("rampup_steps", 20_000, "Mean teacher: sigmoid ramp-up length T.")
-    flags.DEFINE_float("vat_epsilon", 1.0, "VAT: perturbation norm epsilon.")
-    flags.DEFINE_float("vat_xi", 1e-6, "VAT: finite-difference step xi of "
-                       "--vat_power_method=original.")
-    flags.DEFINE_integer("vat_power_iterations", 1, "VAT: power iterations.")
-    flags.DEFINE_enum("vat_power_method", S.VATSettings.power_method, list(S.VAT_POWER_METHODS),
-                      "VAT: 'exact' (J^T J u by a jvp and a vjp, shared dropout masks) or "
-                      "'original' (finite difference with --vat_xi, own masks per pass).")
-    flags.DEFINE_string("pseudo_label_dir", None, "Pseudo-labelling: folder written by "
-                        "experiments.pseudo_label.")
-    flags.DEFINE_bool("zero_unlabelled_targets", False, "Pseudo-labelling as the original code "
-                      "did: every unlabelled frame with zero targets plus the label "
-                      "noise, no pseudo-label folder.")
-    # Model.
-    flags.DEFINE_integer("base_features", 64, "DAU-Net base features.")
-    flags.DEFINE_integer("depth", 3, "DAU-Net resolution levels.")
-    flags.DEFINE_float("dropout", None, "Dropout rate (default: 0.1 EndoVis, 0.3 RMIT).")
-    flags.DEFINE_enum("activation", "rlrelu", ["rlrelu", "lrelu", "relu"], "Activation.")
-    flags.DEFINE_bool("attention", True, "Attention gates (False: plain U-Net skips).")
-    flags.DEFINE_integer("dilation", 1, "Dilation rate of the main convolutions.")
-    flags.DEFINE_float("l2", 0.0, "L2 kernel regularisation weight.")
-    # Optimisation.
-    flags.DEFINE_integer("batch_size", 5, "Global batch size.")
-    flags.DEFINE_integer("iterations", 50_000, "Optimizer steps.")
-    flags.DEFINE_float("learning_rate", 1e-3, "Adam learning rate.")
-    flags.DEFINE_enum("lr_schedule", "constant", list(S.LR_SCHEDULES), "Learning-rate schedule.")
-    flags.DEFINE_integer("lr_decay_steps", None, "Cosine length / step interval of the decay.")
-    flags.DEFINE_float("lr_decay_rate", 0.1, "Step decay factor.")
-    flags.DEFINE_float("lr_final_fraction", 0.0, "Cosine: final learning rate / initial.")
-    flags.DEFINE_integer("warmup_steps", 0, "Linear learning-rate warm-up steps.")
-    flags.DEFINE_float("weight_average_decay", None, "EMA decay of an averaged copy of the weights "
-                       "used for evaluation and written to model_dir/averaged (off by default).")
-    flags.DEFINE_enum("precision", "float32", [*S.PRECISIONS, S.AUTO], "Keras dtype policy; "
-                      "mixed_float16 adds loss scaling; auto: mixed_float16 on a GPU, "
-                      "mixed_bfloat16 on a CPU with native bfloat16 (AMX / AVX512-BF16), "
-                      "else float32.")
-    flags.DEFINE_integer("seed", 0, "Seed of initialisation, input pipeline and training noise.")
-    flags.DEFINE_bool("deterministic", False, "Deterministic TF ops (reproducible, slower).")
-    # Run.
-    flags.DEFINE_string("model_dir", None, "Run directory (default runs/<dataset>-<method>).")
-    flags.DEFINE_integer("checkpoint_every", None, "Checkpoint interval (default 200, VAT 250).")
-    flags.DEFINE_integer("max_checkpoints", 3, "Recent checkpoints kept.")
-    flags.DEFINE_integer("eval_every", 0, "Evaluate --best_split every N steps (0: never; then "
-                         "training uses every labelled frame).")
-    flags.DEFINE_enum("best_split", S.LoopSettings.best_split, list(S.BEST_SPLITS),
-                      "Split of --eval_every / --best_metric: validation (held out of the "
-                      "training frames) or test (selection by test-set results, the original's "
-                      "practice; label results made so).")
-    flags.DEFINE_float("validation_fraction", S.DataSettings.validation_fraction,
-                       "Share of each training sequence's labelled frames held out as the "
-                       "validation split (a contiguous block at its start; ceil(fraction * n) "
-                       "frames) when --eval_every evaluates on it.")
-    flags.DEFINE_integer("eval_batch_size", 8, "Frames per evaluation batch.")
-    flags.DEFINE_string("best_metric", None, "Evaluation key selecting model_dir/best, e.g. map_mse "
-                        "or seen/f1 (see the evaluation log lines).")
-    flags.DEFINE_enum("best_mode", "max", ["max", "min"], "Whether larger --best_metric is better.")
-    flags.DEFINE_integer("summary_every", 100, "Scalar summary interval.")
-    flags.DEFINE_integer("image_summary_every", 1000, "Image summary interval.")
-    flags.DEFINE_integer("log_every", 100, "Console line interval when stdout is not a terminal.")
+    fv = {"flag_values": flag_values}
+    settings_flags.define_flags(flag_values)
+    flags.adopt_module_key_flags(settings_flags, **fv)
+    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder, if not under --data_root.",
+                        **fv)
+    flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without --data_root.",
+                        **fv)
+    flags.DEFINE_string("model_dir", None, "Run directory (default runs/<dataset>-<method>).", **fv)
+    flags.DEFINE_integer("eval_batch_size", 8, "Frames per evaluation batch.", **fv)
     flags.DEFINE_enum("distribute", "none", ["none", "mirrored", "multi_worker"],
-                      "tf.distribute strategy (README.md, 'Multi-GPU and multi-machine training').")
+                      "tf.distribute strategy (README.md, 'Multi-GPU and multi-machine training').",
+                      **fv)
 
 
 def settings_from_flags() -> S.TrainSettings:
-    """Resolved TrainSettings of the parsed flags; ValueError for inconsistent values."""
-    size = (FLAGS.input_height, FLAGS.input_width)
-    if (size[0] is None) != (size[1] is None):
-        raise ValueError("give both --input_height and --input_width, or neither")
-    settings = S.TrainSettings(
-        dataset=FLAGS.dataset, method=FLAGS.method,
-        model=S.ModelSettings(base_features=FLAGS.base_features, depth=FLAGS.depth,
-                              dropout=FLAGS.dropout, attention=FLAGS.attention,
-                              activation=FLAGS.activation, dilation=FLAGS.dilation, l2=FLAGS.l2),
-        optimizer=S.OptimizerSettings(
-            learning_rate=FLAGS.learning_rate, schedule=FLAGS.lr_schedule,
-            decay_steps=FLAGS.lr_decay_steps, decay_rate=FLAGS.lr_decay_rate,
-            final_fraction=FLAGS.lr_final_fraction, warmup_steps=FLAGS.warmup_steps,
-            weight_average_decay=FLAGS.weight_average_decay),
-        data=S.DataSettings(data_root=FLAGS.data_root,
-                            input_size=None if size[0] is None else size,
-                            augment=FLAGS.augment, label_noise=FLAGS.label_noise,
-                            labelled_fraction=FLAGS.labelled_fraction,
-                            joints=tuple(FLAGS.joints) if FLAGS.joints else None,
-                            rmit_crops=FLAGS.rmit_crops,
-                            validation_fraction=FLAGS.validation_fraction),
-        loop=S.LoopSettings(
-            iterations=FLAGS.iterations, batch_size=FLAGS.batch_size,
-            loss_scale_factor=FLAGS.loss_scale_factor, checkpoint_every=FLAGS.checkpoint_every,
-            max_checkpoints=FLAGS.max_checkpoints, eval_every=FLAGS.eval_every,
-            best_metric=FLAGS.best_metric, best_mode=FLAGS.best_mode,
-            best_split=FLAGS.best_split,
-            summary_every=FLAGS.summary_every, image_summary_every=FLAGS.image_summary_every,
-            log_every=FLAGS.log_every, seed=FLAGS.seed, deterministic=FLAGS.deterministic,
-            precision=FLAGS.precision),
-        mean_teacher=S.MeanTeacherSettings(ema_decay=FLAGS.ema_decay,
-                                           consistency=FLAGS.consistency,
-                                           rampup_steps=FLAGS.rampup_steps),
-        vat=S.VATSettings(epsilon=FLAGS.vat_epsilon, xi=FLAGS.vat_xi,
-                          power_iterations=FLAGS.vat_power_iterations,
-                          power_method=FLAGS.vat_power_method),
-        pseudo_label=S.PseudoLabelSettings(
-            folder=os.path.abspath(FLAGS.pseudo_label_dir) if FLAGS.pseudo_label_dir else None,
-            zero_unlabelled_targets=FLAGS.zero_unlabelled_targets),
-    )
-    settings = S.resolve(settings)
-    if settings.method == S.PSEUDO_LABEL and settings.pseudo_label.folder:
-        if not os.path.isdir(settings.pseudo_label.folder):
-            raise ValueError(f"--pseudo_label_dir={FLAGS.pseudo_label_dir!r} is not a folder; "
-                             "write one with `python -m experiments.pseudo_label`")
-    if FLAGS.best_metric and not FLAGS.eval_every:
+    """Resolved TrainSettings of the parsed flags and --params_override; ValueError for
+    inconsistent values."""
+    settings = S.resolve(settings_flags.settings_from_flags(FLAGS))
+    folder = settings.pseudo_label.folder
+    if settings.method == S.PSEUDO_LABEL and folder and not os.path.isdir(folder):
+        raise ValueError(f"pseudo_label.folder (--pseudo_label_dir) {folder!r} is not a folder; "
+                         "write one with `python -m experiments.pseudo_label`")
+    if settings.loop.best_metric and not settings.loop.eval_every:
         raise ValueError("--best_metric needs --eval_every > 0")
     return settings
 

@@ -11,11 +11,13 @@ values.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from typing import Any
 
 from ssl_pose import config
-from ssl_pose.hardware import AUTO, resolve_precision
+from ssl_pose.data.batches import split_batch
 from ssl_pose.data.records import check_validation_fraction
+from ssl_pose.hardware import AUTO, resolve_precision
 
 SUPERVISED = "supervised"
 MEAN_TEACHER = "mean_teacher"
@@ -35,7 +37,32 @@ LR_SCHEDULES = ("constant", "cosine", "step")
 BEST_MODES = ("max", "min")
 VALIDATION, TEST = "validation", "test"
 BEST_SPLITS = (VALIDATION, TEST)
+ACTIVATIONS = ("rlrelu", "lrelu", "relu")  # ssl_pose.model.layers.ACTIVATIONS, in flag order
 CROP_INPUT_SIZE = config.CROP_INPUT_SIZE
+
+
+def setting(default, flag: str | tuple[str, ...] | None = None, help: str = "", *,
+            choices: tuple | None = None, enum_flag: bool = True, minimum: float | None = None,
+            below: float | None = None, label: str | None = None, path: bool = False,
+            recorded: bool = False):
+    """A settings field whose metadata says how users set it (``ssl_pose.training.settings_flags``).
+
+    Args:
+      default: the field's default, the one source of it (flags and overrides read it here).
+      flag: the train command's flag name; a tuple of names for a fixed-length tuple field,
+        one flag per element (``data.input_size``: input_height, input_width); None: no flag.
+      help: the flag's help text.
+      choices: the valid values (checked by :func:`validate`); with ``enum_flag`` the flag is
+        an enum of them, else a free string checked later (``method``: its message lists them).
+      minimum, below: valid range ``minimum <= value < below`` (either may be None).
+      label: how error messages name the field (default: its name).
+      path: a folder path, made absolute when read from a flag or an override.
+      recorded: written by the train command itself; no flag and no override sets it.
+    """
+    metadata = {"flag": flag, "help": help, "choices": choices, "enum_flag": enum_flag,
+                "minimum": minimum, "below": below, "label": label, "path": path,
+                "recorded": recorded}
+    return dataclasses.field(default=default, metadata=metadata)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -45,13 +72,15 @@ class ModelSettings:
     ``dropout=None`` means the paper's rate for the dataset (``DatasetSpec.dropout``).
     """
 
-    base_features: int = 64
-    depth: int = 3
-    dropout: float | None = None
-    attention: bool = True
-    activation: str = "rlrelu"
-    dilation: int = 1
-    l2: float = 0.0
+    base_features: int = setting(64, "base_features", "DAU-Net base features.", minimum=1)
+    depth: int = setting(3, "depth", "DAU-Net resolution levels.", minimum=1)
+    dropout: float | None = setting(None, "dropout",
+                                    "Dropout rate (default: 0.1 EndoVis, 0.3 RMIT).",
+                                    minimum=0.0, below=1.0)
+    attention: bool = setting(True, "attention", "Attention gates (False: plain U-Net skips).")
+    activation: str = setting("rlrelu", "activation", "Activation.", choices=ACTIVATIONS)
+    dilation: int = setting(1, "dilation", "Dilation rate of the main convolutions.", minimum=1)
+    l2: float = setting(0.0, "l2", "L2 kernel regularisation weight.", minimum=0.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,18 +94,25 @@ class OptimizerSettings:
     ``step`` multiplies by ``decay_rate`` every ``decay_steps``. ``warmup_steps`` ramps linearly
     from 0. ``weight_average_decay`` (None = off, the paper) keeps an exponential moving average
     of all model weights that evaluation, the best checkpoint and the final export use.
+    ``beta_1``, ``beta_2`` and ``epsilon`` have no flag (``--params_override`` sets them).
     """
 
-    learning_rate: float = 1e-3
-    beta_1: float = 0.9
-    beta_2: float = 0.999
-    epsilon: float = 1e-8
-    schedule: str = "constant"
-    decay_steps: int | None = None
-    decay_rate: float = 0.1
-    final_fraction: float = 0.0
-    warmup_steps: int = 0
-    weight_average_decay: float | None = None
+    learning_rate: float = setting(1e-3, "learning_rate", "Adam learning rate.", minimum=0.0)
+    beta_1: float = setting(0.9, minimum=0.0, below=1.0)
+    beta_2: float = setting(0.999, minimum=0.0, below=1.0)
+    epsilon: float = setting(1e-8, minimum=0.0)
+    schedule: str = setting("constant", "lr_schedule", "Learning-rate schedule.",
+                            choices=LR_SCHEDULES, label="learning-rate schedule")
+    decay_steps: int | None = setting(None, "lr_decay_steps",
+                                      "Cosine length / step interval of the decay.", minimum=1)
+    decay_rate: float = setting(0.1, "lr_decay_rate", "Step decay factor.", minimum=0.0)
+    final_fraction: float = setting(0.0, "lr_final_fraction",
+                                    "Cosine: final learning rate / initial.", minimum=0.0)
+    warmup_steps: int = setting(0, "warmup_steps", "Linear learning-rate warm-up steps.",
+                                minimum=0)
+    weight_average_decay: float | None = setting(
+        None, "weight_average_decay", "EMA decay of an averaged copy of the weights used for "
+        "evaluation and written to model_dir/averaged (off by default).", minimum=0.0, below=1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,9 +124,12 @@ class MeanTeacherSettings:
     (paper xi in {1, 0.1}, T = 20,000).
     """
 
-    ema_decay: float = 0.95
-    consistency: float = 1.0
-    rampup_steps: int = 20_000
+    ema_decay: float = setting(0.95, "ema_decay", "Mean teacher: EMA decay of the teacher "
+                               "weights.", minimum=0.0, below=1.0, label="mean teacher ema_decay")
+    consistency: float = setting(1.0, "consistency", "Mean teacher: maximum consistency "
+                                 "weight xi.", minimum=0.0, label="mean teacher consistency")
+    rampup_steps: int = setting(20_000, "rampup_steps", "Mean teacher: sigmoid ramp-up length "
+                                "T.", minimum=0, label="mean teacher rampup_steps")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -101,10 +140,16 @@ class VATSettings:
     1e-6 as in the original code, each pass with its own dropout masks); ``xi`` is used by
     "original" only. See ``ssl_pose.training.vat``."""
 
-    epsilon: float = 1.0
-    xi: float = 1e-6
-    power_iterations: int = 1
-    power_method: str = VAT_EXACT
+    epsilon: float = setting(1.0, "vat_epsilon", "VAT: perturbation norm epsilon.", minimum=0.0,
+                             label="VAT epsilon")
+    xi: float = setting(1e-6, "vat_xi", "VAT: finite-difference step xi of "
+                        "--vat_power_method=original.", minimum=0.0, label="VAT xi")
+    power_iterations: int = setting(1, "vat_power_iterations", "VAT: power iterations.",
+                                    minimum=1, label="VAT power_iterations")
+    power_method: str = setting(
+        VAT_EXACT, "vat_power_method", "VAT: 'exact' (J^T J u by a jvp and a vjp, shared "
+        "dropout masks) or 'original' (finite difference with --vat_xi, own masks per pass).",
+        choices=VAT_POWER_METHODS, label="VAT power_method")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,8 +163,11 @@ class PseudoLabelSettings:
     Its published pseudo-labelling numbers are those of this setting.
     """
 
-    folder: str | None = None
-    zero_unlabelled_targets: bool = False
+    folder: str | None = setting(None, "pseudo_label_dir", "Pseudo-labelling: folder written by "
+                                 "experiments.pseudo_label.", path=True)
+    zero_unlabelled_targets: bool = setting(
+        False, "zero_unlabelled_targets", "Pseudo-labelling as the original code did: every "
+        "unlabelled frame with zero targets plus the label noise, no pseudo-label folder.")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,15 +188,29 @@ class DataSettings:
     out, recorded by the train command (0: none held out, training used every labelled frame).
     """
 
-    data_root: str | None = None
-    input_size: tuple[int, int] | None = None
-    augment: str | None = None
-    label_noise: float = 0.01
-    labelled_fraction: float = 0.8
-    joints: tuple[str, ...] | None = None
-    rmit_crops: bool = False
-    validation_fraction: float = 0.1
-    validation_frames: int = 0
+    data_root: str | None = setting(None, "data_root", "Dataset root (data/README.md); default: "
+                                    "the synthetic stand-in of --profile.")
+    input_size: tuple[int, int] | None = setting(
+        None, ("input_height", "input_width"),
+        ("Network input height (default: the dataset's).",
+         "Network input width (default: the dataset's)."), minimum=1)
+    augment: str | None = setting(None, "augment", "Augmentation policy (ssl_pose.data.augment; "
+                                  "default: the dataset's paper policy; 'none' disables).")
+    label_noise: float = setting(0.01, "label_noise",
+                                 "Half-width of the uniform per-sample label noise.", minimum=0.0)
+    labelled_fraction: float = setting(0.8, "labelled_fraction",
+                                       "Labelled share of semi-supervised batches.")
+    joints: tuple[str, ...] | None = setting(
+        None, "joints", "Train on these joints only, e.g. Tip1,Tip2,Shaft (RMIT's 3-point "
+        "annotation, Tables 2 and 10); default: all.")
+    rmit_crops: bool = setting(False, "rmit_crops", "RMIT: train on the supplementary's "
+                               "ground-truth bounding-box crops (Table 2), 128 x 128 unless "
+                               "--input_height/width.")
+    validation_fraction: float = setting(
+        0.1, "validation_fraction", "Share of each training sequence's labelled frames held out "
+        "as the validation split (a contiguous block at its start; ceil(fraction * n) frames) "
+        "when --eval_every evaluates on it.")
+    validation_frames: int = setting(0, minimum=0, recorded=True)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -168,29 +230,46 @@ class LoopSettings:
     replaces by the one this machine runs fastest (``ssl_pose.hardware.resolve_precision``).
     """
 
-    iterations: int = 50_000
-    batch_size: int = 5
-    loss_scale_factor: float = 1.0
-    checkpoint_every: int | None = None
-    max_checkpoints: int = 3
-    eval_every: int = 0
-    best_metric: str | None = None
-    best_mode: str = "max"
-    best_split: str = VALIDATION
-    summary_every: int = 100
-    image_summary_every: int = 1000
-    log_every: int = 100
-    seed: int = 0
-    deterministic: bool = False
-    precision: str = "float32"
+    iterations: int = setting(50_000, "iterations", "Optimizer steps.", minimum=1)
+    batch_size: int = setting(5, "batch_size", "Global batch size.", minimum=1)
+    loss_scale_factor: float = setting(1.0, "loss_scale_factor", "Factor on the supervised loss "
+                                       "(the original's batch / n_labelled is 1.25 for batch 5).")
+    checkpoint_every: int | None = setting(None, "checkpoint_every", "Checkpoint interval "
+                                           "(default 200, VAT 250).", minimum=1)
+    max_checkpoints: int = setting(3, "max_checkpoints", "Recent checkpoints kept.", minimum=1)
+    eval_every: int = setting(0, "eval_every", "Evaluate --best_split every N steps (0: never; "
+                              "then training uses every labelled frame).", minimum=0)
+    best_metric: str | None = setting(None, "best_metric", "Evaluation key selecting "
+                                      "model_dir/best, e.g. map_mse or seen/f1 (see the "
+                                      "evaluation log lines).")
+    best_mode: str = setting("max", "best_mode", "Whether larger --best_metric is better.",
+                             choices=BEST_MODES)
+    best_split: str = setting(
+        VALIDATION, "best_split", "Split of --eval_every / --best_metric: validation (held out "
+        "of the training frames) or test (selection by test-set results, the original's "
+        "practice; label results made so).", choices=BEST_SPLITS)
+    summary_every: int = setting(100, "summary_every", "Scalar summary interval.", minimum=1)
+    image_summary_every: int = setting(1000, "image_summary_every", "Image summary interval.",
+                                       minimum=1)
+    log_every: int = setting(100, "log_every", "Console line interval when stdout is not a "
+                             "terminal.", minimum=1)
+    seed: int = setting(0, "seed", "Seed of initialisation, input pipeline and training noise.")
+    deterministic: bool = setting(False, "deterministic",
+                                  "Deterministic TF ops (reproducible, slower).")
+    precision: str = setting(
+        "float32", "precision", "Keras dtype policy; mixed_float16 adds loss scaling; auto: "
+        "mixed_float16 on a GPU, mixed_bfloat16 on a CPU with native bfloat16 (AMX / "
+        "AVX512-BF16), else float32.", choices=(*PRECISIONS, AUTO))
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainSettings:
     """Everything one training run needs; :func:`resolve` fills the dataset-dependent fields."""
 
-    dataset: str = config.ENDOVIS
-    method: str = SUPERVISED
+    dataset: str = setting(config.ENDOVIS, "dataset", "Dataset to train on.",
+                           choices=config.DATASETS)
+    method: str = setting(SUPERVISED, "method", f"One of {', '.join(METHODS)}.",
+                          choices=METHODS, enum_flag=False)
     model: ModelSettings = ModelSettings()
     optimizer: OptimizerSettings = OptimizerSettings()
     data: DataSettings = DataSettings()
@@ -212,10 +291,11 @@ class TrainSettings:
 
     @property
     def labelled_per_batch(self) -> int:
-        """Labelled samples per (global) batch: ``int(fraction * batch)``, or all of it."""
+        """Labelled samples per (global) batch: ``int(fraction * batch)``, or all of it;
+        ValueError (``split_batch``) when a mixed batch cannot be split."""
         if not self.uses_unlabelled:
             return self.loop.batch_size
-        return int(self.data.labelled_fraction * self.loop.batch_size)
+        return split_batch(self.loop.batch_size, self.data.labelled_fraction)[0]
 
     @property
     def holds_out_validation(self) -> bool:
@@ -230,14 +310,128 @@ class TrainSettings:
         return dataclasses.asdict(self)
 
 
+@dataclasses.dataclass(frozen=True)
+class Leaf:
+    """One leaf field of TrainSettings: ``path`` "section.name" (or "name" at the top level),
+    ``section`` ("" at the top level), the dataclass field, its type hint, and its metadata
+    (:func:`setting`)."""
+
+    path: str
+    section: str
+    field: dataclasses.Field
+    hint: Any
+
+    @property
+    def name(self) -> str:
+        return self.field.name
+
+    @property
+    def meta(self):
+        return self.field.metadata
+
+    @property
+    def flags(self) -> tuple[str, ...]:
+        """The field's train flag names (none, one, or one per element)."""
+        flag = self.meta.get("flag")
+        return () if flag is None else (flag,) if isinstance(flag, str) else tuple(flag)
+
+    @property
+    def label(self) -> str:
+        return self.meta.get("label") or self.name
+
+
+def _hints(cls) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+SECTIONS: dict[str, type] = {name: hint for name, hint in _hints(TrainSettings).items()
+                             if dataclasses.is_dataclass(hint)}
+
+
+def leaves() -> tuple[Leaf, ...]:
+    """Every leaf field, the top-level ones first, then each section's in declaration order."""
+    out = [Leaf(f.name, "", f, _hints(TrainSettings)[f.name])
+           for f in dataclasses.fields(TrainSettings) if f.name not in SECTIONS]
+    for section, cls in SECTIONS.items():
+        hints = _hints(cls)
+        out += [Leaf(f"{section}.{f.name}", section, f, hints[f.name])
+                for f in dataclasses.fields(cls)]
+    return tuple(out)
+
+
+def leaf_value(settings: TrainSettings, leaf: Leaf):
+    """The value of ``leaf`` in ``settings``."""
+    holder = getattr(settings, leaf.section) if leaf.section else settings
+    return getattr(holder, leaf.name)
+
+
+def value_type(hint) -> tuple[Any, bool]:
+    """``(base type, optional)`` of a field's hint: ``int | None`` -> ``(int, True)``; tuple
+    hints stay as ``tuple[int, int]`` / ``tuple[str, ...]``."""
+    args = typing.get_args(hint)
+    if type(None) in args:
+        (base,) = [a for a in args if a is not type(None)]
+        return base, True
+    return hint, False
+
+
+def _type_error(leaf: Leaf, value) -> str | None:
+    """What is wrong with the type of ``value`` for ``leaf`` (None: nothing)."""
+    base, optional = value_type(leaf.hint)
+    if value is None:
+        return None if optional else "expected a value, not None"
+    if typing.get_origin(base) is tuple:
+        args = typing.get_args(base)
+        item = args[0]
+        if not isinstance(value, (tuple, list)) or (args[-1] is not Ellipsis
+                                                   and len(value) != len(args)):
+            size = "any number of" if args[-1] is Ellipsis else f"{len(args)}"
+            return f"expected a sequence of {size} {item.__name__} values"
+        bad = [v for v in value if _type_error_of(item, v)]
+        return f"expected {item.__name__} values, got {bad}" if bad else None
+    return _type_error_of(base, value)
+
+
+def _type_error_of(base: type, value) -> str | None:
+    if base is bool:
+        ok = isinstance(value, bool)
+    elif base is int:
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif base is float:
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, base)
+    return None if ok else f"expected {base.__name__}, got {type(value).__name__} {value!r}"
+
+
+def check_field(leaf: Leaf, value) -> None:
+    """ValueError naming the field (its path and flag) when ``value`` has the wrong type, is not
+    one of its choices, or is outside its range; None passes the choice and range checks."""
+    names = ", ".join([leaf.path] + [f"--{flag}" for flag in leaf.flags])
+    problem = _type_error(leaf, value)
+    if problem:
+        raise ValueError(f"{names}: {problem}")
+    if value is None:
+        return
+    choices = leaf.meta.get("choices")
+    if choices is not None and value not in choices:
+        raise ValueError(f"unknown {leaf.label} {value!r} ({names}); expected one of {choices}")
+    low, below = leaf.meta.get("minimum"), leaf.meta.get("below")
+    items = value if isinstance(value, (tuple, list)) else (value,)
+    if any((low is not None and item < low) or (below is not None and item >= below)
+           for item in items):
+        valid = (f"in [{low:g}, {below:g})" if low is not None and below is not None
+                 else f">= {low:g}" if low is not None else f"< {below:g}")
+        raise ValueError(f"{leaf.label} must be {valid} ({names}), got {value}")
+
+
 def resolve(settings: TrainSettings) -> TrainSettings:
     """Fill every None that means "the paper's value for this dataset", then validate.
 
     Raises ValueError (see :func:`validate`) for an unknown method / dataset or inconsistent
     values.
     """
-    if settings.method not in METHODS:
-        raise ValueError(f"unknown method {settings.method!r}; expected one of {METHODS}")
+    check_field(_LEAVES["method"], settings.method)
     spec = config.get_spec(settings.dataset)
     model = settings.model
     if model.dropout is None:
@@ -263,37 +457,17 @@ def resolve(settings: TrainSettings) -> TrainSettings:
 def validate(settings: TrainSettings) -> None:
     """Raise ValueError naming the offending value when ``settings`` cannot train.
 
-    Checks the method, dataset, precision, schedule, batch split (``int(fraction * batch) >= 1``
-    labelled and ``>= 1`` unlabelled sample when unlabelled data is used), pseudo-labelling's
-    data source, the best-checkpoint split and validation fraction (in (0, 1)), and positive
-    intervals. See README.md, "Training".
+    Checks every field against its type, choices and range (:func:`setting`, :func:`check_field`:
+    method, dataset, precision, schedule, intervals, decays...), the batch split
+    (:func:`ssl_pose.data.batches.split_batch`) when unlabelled data is used, the validation
+    fraction (in (0, 1)), Table 2's crops, the joints, and pseudo-labelling's data source.
+    See README.md, "Training".
     """
-    if settings.method not in METHODS:
-        raise ValueError(f"unknown method {settings.method!r}; expected one of {METHODS}")
-    config.get_spec(settings.dataset)
-    loop, opt = settings.loop, settings.optimizer
-    if loop.precision not in PRECISIONS:
-        raise ValueError(f"unknown precision {loop.precision!r}; expected one of {PRECISIONS}")
-    if opt.schedule not in LR_SCHEDULES:
-        raise ValueError(
-            f"unknown learning-rate schedule {opt.schedule!r}; expected one of {LR_SCHEDULES}"
-        )
-    if loop.best_mode not in BEST_MODES:
-        raise ValueError(f"best_mode must be one of {BEST_MODES}, got {loop.best_mode!r}")
-    if loop.best_split not in BEST_SPLITS:
-        raise ValueError(f"best_split must be one of {BEST_SPLITS}, got {loop.best_split!r}")
+    for leaf in _LEAVES.values():
+        check_field(leaf, leaf_value(settings, leaf))
     check_validation_fraction(settings.data.validation_fraction)
-    if loop.batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {loop.batch_size}")
     if settings.uses_unlabelled:
-        n_lab = settings.labelled_per_batch
-        if n_lab < 1 or loop.batch_size - n_lab < 1:
-            raise ValueError(
-                f"batch_size {loop.batch_size} is too small for method {settings.method!r}: "
-                f"a batch needs int({settings.data.labelled_fraction} * batch) = {n_lab} >= 1 "
-                f"labelled and {loop.batch_size - n_lab} >= 1 unlabelled samples "
-                "(use batch_size >= 2; the paper uses 5 = 4 + 1)"
-            )
+        split_batch(settings.loop.batch_size, settings.data.labelled_fraction)
     if settings.data.rmit_crops and (settings.dataset != config.RMIT or settings.uses_unlabelled):
         raise ValueError(
             "rmit_crops (Table 2's bounding-box crops) exists for dataset 'rmit' with method "
@@ -309,40 +483,12 @@ def validate(settings: TrainSettings) -> None:
                 "`python -m experiments.pseudo_label`), or zero_unlabelled_targets=True for "
                 "the original code's behaviour; see README.md, 'Pseudo-labelling'"
             )
-    for name in ("iterations", "checkpoint_every", "summary_every", "log_every",
-                 "image_summary_every", "max_checkpoints"):
-        value = getattr(loop, name)
-        if value is not None and value < 1:
-            raise ValueError(f"{name} must be >= 1, got {value}")
-    if loop.eval_every < 0:
-        raise ValueError(f"eval_every must be >= 0 (0 = off), got {loop.eval_every}")
-    mt = settings.mean_teacher
-    if not 0.0 <= mt.ema_decay < 1.0:
-        raise ValueError(f"mean teacher ema_decay must be in [0, 1), got {mt.ema_decay}")
-    if opt.weight_average_decay is not None and not 0.0 <= opt.weight_average_decay < 1.0:
-        raise ValueError(
-            f"weight_average_decay must be in [0, 1) or None, got {opt.weight_average_decay}"
-        )
-    if settings.vat.power_iterations < 1:
-        raise ValueError(f"VAT power_iterations must be >= 1, got {settings.vat.power_iterations}")
-    if settings.vat.power_method not in VAT_POWER_METHODS:
-        raise ValueError(f"unknown VAT power_method {settings.vat.power_method!r}; expected one "
-                         f"of {VAT_POWER_METHODS}")
 
 
 def from_dict(values: dict[str, Any]) -> TrainSettings:
     """Inverse of ``TrainSettings.to_dict`` (e.g. a run directory's settings.json)."""
-    nested = {
-        "model": ModelSettings,
-        "optimizer": OptimizerSettings,
-        "data": DataSettings,
-        "loop": LoopSettings,
-        "mean_teacher": MeanTeacherSettings,
-        "vat": VATSettings,
-        "pseudo_label": PseudoLabelSettings,
-    }
     kwargs = dict(values)
-    for key, cls in nested.items():
+    for key, cls in SECTIONS.items():
         if key in kwargs:
             kwargs[key] = cls(**kwargs[key])
     data = kwargs.get("data")
@@ -351,3 +497,6 @@ def from_dict(values: dict[str, Any]) -> TrainSettings:
             data, input_size=tuple(data.input_size) if data.input_size else None,
             joints=tuple(data.joints) if data.joints else None)
     return TrainSettings(**kwargs)
+
+
+_LEAVES: dict[str, Leaf] = {leaf.path: leaf for leaf in leaves()}
