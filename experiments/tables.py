@@ -161,7 +161,7 @@ def main(argv):
                        FLAGS.endovis_labels, sweep_scale=FLAGS.sweep_scale)
     from ssl_pose.reproduction import render
     from ssl_pose.reproduction.runs import CommandError, Runner
-    from ssl_pose.reproduction.tables import TableBuilder, TableUnavailable, get_table
+    from ssl_pose.reproduction.tables import TableBuilder, get_table
 
     builder = TableBuilder(Runner(FLAGS.results_dir, data, force=FLAGS.force))
     failures = []
@@ -172,7 +172,7 @@ def main(argv):
                 print(make_table1(data, FLAGS.results_dir), flush=True)
                 continue
             result = builder.build(get_table(number))
-        except (TableUnavailable, CommandError, ValueError, KeyError, OSError) as e:
+        except (CommandError, ValueError, KeyError, OSError) as e:
             failures.append(number)
             print(f"error: Table {number}: {e}", file=sys.stderr, flush=True)
             continue

@@ -4,7 +4,7 @@ smoke path end to end (train -> evaluate -> render) through the real commands.
 The end-to-end tests share one results folder for the session, so a run serves every table
 that needs it (as with ``--table=all``). By default the sweep tables (2, 4, 7, 8) are checked on
 two rows of Table 2 and the rows / columns whose runs other tables train anyway; ``SSL_POSE_FULL_TABLE_TESTS=1`` runs
-them whole. Tables whose commands or flags do not exist yet skip with the missing names.
+them whole.
 """
 import csv
 import dataclasses
@@ -217,15 +217,15 @@ def _smoke_data():
 
 
 def test_cache_key_is_stable_and_follows_every_setting(tmp_path):
-    base = runs.run("v", "endovis", dropout=0.3)
+    base = runs.run("v", "endovis", settings={"model.dropout": 0.3})
     a = runs.resolve(base, _smoke_data(), str(tmp_path))
-    assert a.key == runs.resolve(runs.run("v", "endovis", dropout=0.3), _smoke_data(),
+    assert a.key == runs.resolve(runs.run("v", "endovis", settings={"model.dropout": 0.3}), _smoke_data(),
                                  str(tmp_path)).key
     assert a.key.startswith("endovis-supervised-v-") and len(a.digest) == runs.HASH_LENGTH
     assert a.directory == os.path.join(str(tmp_path), "runs", a.key)
     changed = [
-        runs.resolve(runs.run("v", "endovis", dropout=0.1), _smoke_data(), str(tmp_path)),
-        runs.resolve(runs.run("v", "endovis", "vat", dropout=0.3), _smoke_data(), str(tmp_path)),
+        runs.resolve(runs.run("v", "endovis", settings={"model.dropout": 0.1}), _smoke_data(), str(tmp_path)),
+        runs.resolve(runs.run("v", "endovis", "vat", settings={"model.dropout": 0.3}), _smoke_data(), str(tmp_path)),
         runs.resolve(base, runs.DataConfig(profiles.get_profile("quick")), str(tmp_path)),
         runs.resolve(base, runs.DataConfig(profiles.get_profile("paper"), str(tmp_path)),
                      str(tmp_path)),
@@ -236,7 +236,7 @@ def test_cache_key_is_stable_and_follows_every_setting(tmp_path):
 
 def test_pseudo_label_key_follows_its_teacher(tmp_path):
     teacher = runs.run("t", "endovis")
-    other = runs.run("t", "endovis", dropout=0.2)
+    other = runs.run("t", "endovis", settings={"model.dropout": 0.2})
     pl = runs.resolve(runs.run("p", "endovis", "pseudo_label", teacher=teacher), _smoke_data(),
                       str(tmp_path))
     pl2 = runs.resolve(runs.run("p", "endovis", "pseudo_label", teacher=other), _smoke_data(),
@@ -255,12 +255,33 @@ def test_same_settings_under_another_name_reuse_the_folder(tmp_path):
     assert second.directory == first.directory
 
 
+# Train commands (and so cache keys) of two smoke runs as the runner gave them when runs
+# named train flags directly; settings given as typed field overrides must not change them.
+SMOKE_TRAIN_ARGV = {
+    "rmit-supervised-l2-ff735e097aa5": [
+        "--dataset=rmit", "--method=supervised", "--profile=smoke", "--base_features=4",
+        "--depth=3", "--input_height=32", "--input_width=32", "--iterations=3",
+        "--batch_size=5", "--precision=float32", "--checkpoint_every=3", "--rmit_crops=true",
+        "--activation=relu", "--attention=true", "--augment=rmit_heavy", "--dropout=0.0",
+        "--joints=Tip1,Tip2,Shaft", "--l2=0.0001", "--label_noise=0.0"],
+    "endovis-vat-eps0.1-7a67613b30ef": [
+        "--dataset=endovis", "--method=vat", "--profile=smoke", "--base_features=4",
+        "--depth=3", "--input_height=32", "--input_width=40", "--iterations=3",
+        "--batch_size=5", "--precision=float32", "--checkpoint_every=3", "--vat_epsilon=0.1"],
+}
+
+
+def test_table_runs_keep_their_train_commands_and_keys(tmp_path):
+    specs = (dict(tables.T2_VARIANTS)["U-Net + heavy augmentation + attention + L2 "
+                                      "regularization"], tables.VAT_EPS[0.1])
+    for spec, (key, argv) in zip(specs, SMOKE_TRAIN_ARGV.items()):
+        resolved = runs.resolve(spec, _smoke_data(), str(tmp_path))
+        assert resolved.key == key
+        assert runs.command_argv(runs.TRAIN_MODULE, resolved.train_flags, "py") == [
+            "py", "-m", "experiments.train", *argv, f"--model_dir={resolved.directory}"]
+
+
 # --- the runner with stand-in commands ---------------------------------------------------------
-
-# The commands' flags, plus those Tables 2 and 5 use once the commands define them.
-ALL_FLAGS = {m: runs.command_flags(m) | {"rmit_crops", "tv_boost"}
-             for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE, runs.PSEUDO_LABEL_MODULE)}
-
 
 def test_runner_caches_steps_and_force_retrains(tmp_path, fake_python):
     python, calls = fake_python
@@ -296,7 +317,7 @@ def test_runner_names_the_failing_command(tmp_path, fake_python, monkeypatch):
 def test_table_layout_from_metrics(tmp_path, fake_python):
     python, calls = fake_python
     builder = tables.TableBuilder(runs.Runner(str(tmp_path / "res"), _smoke_data(),
-                                              python=python), ALL_FLAGS)
+                                              python=python))
     result = builder.build(tables.get_table(9))
     assert [p.title for p in result.panels] == [tables.RULE_TITLES["paper"],
                                                 tables.RULE_TITLES["original"]]
@@ -336,7 +357,7 @@ def test_table_layout_from_metrics(tmp_path, fake_python):
 def test_sweep_and_rmit_layouts_from_metrics(tmp_path, fake_python):
     python, calls = fake_python
     builder = tables.TableBuilder(runs.Runner(str(tmp_path / "res"), _smoke_data(),
-                                              python=python), ALL_FLAGS)
+                                              python=python))
     table2 = builder.build(tables.get_table(2)).panels[0]
     assert [c.title for c in table2.columns] == [
         "Shaft", "Tip 1", "Tip 2", "Avr", "Shaft, TPs only", "Tip 1, TPs only",
@@ -361,12 +382,26 @@ def test_sweep_and_rmit_layouts_from_metrics(tmp_path, fake_python):
     assert table4.paper[(3, 0)] == (0.002288,)
 
 
-def test_missing_flags_make_the_table_unavailable(tmp_path):
-    flags = {m: runs.command_flags(m) for m in (runs.TRAIN_MODULE, runs.EVALUATE_MODULE)}
-    flags[runs.TRAIN_MODULE].discard("dilation")
-    builder = tables.TableBuilder(runs.Runner(str(tmp_path), _smoke_data()), flags)
-    with pytest.raises(tables.TableUnavailable, match="experiments.train` lacks --dilation"):
-        builder.check(tables.get_table(4))
+EVALUATE_FLAGS = """
+import json
+from absl import flags
+from experiments import evaluate
+
+evaluate.define_flags()
+print(json.dumps(sorted(flags.FLAGS)))
+"""
+
+
+@pytest.mark.slow
+def test_the_evaluate_command_defines_every_flag_the_tables_pass(tmp_path, run_script):
+    proc = run_script(EVALUATE_FLAGS)
+    defined = set(json.loads(proc.stdout.strip().splitlines()[-1]))
+    builder_flags = {"dataset", "checkpoint", "output_dir", "metric_rule", runs.PARSE_FLAG,
+                     "input_height", "input_width", runs.CROPS_FLAG, "joints", "profile",
+                     "data_root", "endovis_labels"}
+    table_flags = {name for n in range(2, 13) for name, _ in tables.get_table(n).eval_flags}
+    assert table_flags == {"tv_boost"}
+    assert builder_flags | table_flags <= defined, sorted((builder_flags | table_flags) - defined)
 
 
 # --- renderers --------------------------------------------------------------------------------
@@ -496,10 +531,7 @@ def _check_outputs(result, definition, directory):
 def test_table_end_to_end(number, e2e):
     results, builder = e2e
     definition = tables.get_table(number).subset(**SUBSETS.get(number, {}))
-    try:
-        result = builder.build(definition)
-    except tables.TableUnavailable as e:
-        pytest.skip(str(e))
+    result = builder.build(definition)
     doc = _check_outputs(result, definition, os.path.join(results, f"table{number}"))
     for record in doc["runs"]:
         folders = sorted(record["metrics"])
@@ -523,7 +555,7 @@ def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
     # Table 6 evaluates its run under two metric rules; the second asks for the training again
     # and gets the cache. The table that trained the run says so; a later table says reused.
     results, builder = e2e
-    fresh = tables.run("fresh-for-steps", tables.ENDOVIS, dropout=0.2)
+    fresh = tables.run("fresh-for-steps", tables.ENDOVIS, settings={"model.dropout": 0.2})
     table6 = tables.get_table(6)
     assert len(table6.evaluations()) == 2
     definition = dataclasses.replace(

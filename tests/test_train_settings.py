@@ -1,4 +1,5 @@
-"""Training settings: the fields' flags, --params_override, validation and settings.json."""
+"""Training settings: the fields' flags, --params_override, validation, settings.json, and the
+typed settings of the table runs and profiles."""
 import json
 import os
 
@@ -8,6 +9,7 @@ from absl import flags
 from experiments import train as train_command
 from ssl_pose.data import pipeline
 from ssl_pose.data.batches import split_batch
+from ssl_pose.reproduction import profiles, runs
 from ssl_pose.training import settings as S
 from ssl_pose.training import settings_flags
 
@@ -229,3 +231,34 @@ def test_an_existing_settings_json_reads_back_equal():
                             best_metric="map_mse", best_mode="min"))
     assert json.loads(json.dumps(settings.to_dict())) == values  # the same format written
     assert S.resolve(settings) == settings
+
+
+def test_run_settings_are_checked_when_the_run_is_defined():
+    spec = runs.run("v", "endovis", "vat", settings={"vat.epsilon": 0.1, "model.dropout": 0.3,
+                                                     "loop.precision": "float32"})
+    # Ordered by the train flag's name, as the cache keys of existing runs were made.
+    assert [path for path, _ in spec.settings] == ["model.dropout", "loop.precision",
+                                                   "vat.epsilon"]
+    assert spec.train_flags == {"dropout": 0.3, "precision": "float32", "vat_epsilon": 0.1}
+    with pytest.raises(ValueError, match=r"unknown setting 'vat.epsilom'; did you mean "
+                                         r"vat.epsilon"):
+        runs.run("v", "endovis", "vat", settings={"vat.epsilom": 0.1})
+    with pytest.raises(ValueError, match=r"model.dropout, --dropout: expected float, got str"):
+        runs.run("v", "endovis", settings={"model.dropout": "high"})
+    with pytest.raises(ValueError, match=r"setting 'optimizer.beta_1' has no train flag"):
+        runs.run("v", "endovis", settings={"optimizer.beta_1": 0.8})
+    with pytest.raises(ValueError, match=r"\['method'\] are set by the RunSpec's own"):
+        runs.run("v", "endovis", settings={"method": "vat"})
+
+
+def test_profile_settings_are_checked_when_the_profile_is_defined():
+    endovis = profiles.get_profile("smoke").dataset("endovis")
+    assert settings_flags.to_flags(endovis.overrides("DAU-Net-64-3")) == {
+        "base_features": 4, "depth": 3, "input_height": 32, "input_width": 40, "iterations": 3,
+        "batch_size": 5, "precision": "float32", "checkpoint_every": 3}
+    with pytest.raises(ValueError, match=r"unknown setting 'lr_schedule'; did you mean "
+                                         r"optimizer.schedule"):
+        profiles.DatasetProfile((32, 40), None, {"DAU-Net-64-3": 4}, 3, 3, 5, "float32",
+                                extra=(("lr_schedule", "cosine"),))
+    with pytest.raises(ValueError, match=r"unknown precision 'float64'"):
+        profiles.DatasetProfile((32, 40), None, {"DAU-Net-64-3": 4}, 3, 3, 5, "float64")

@@ -28,9 +28,11 @@
     tests can run every table's whole path (train -> evaluate -> render).
 
 A table names its model by the paper's name ("DAU-Net-64-3"); ``DatasetProfile.base_features``
-maps that name to the width actually trained at this profile. Everything here is a train
-flag value: ``DatasetProfile.train_flags`` is what every run of the dataset passes to
-``python -m experiments.train`` before the run's own flags.
+maps that name to the width actually trained at this profile. Everything here is a training
+setting: ``DatasetProfile.overrides`` are typed ``(settings path, value)`` pairs, checked against
+the TrainSettings fields when the profile is defined, and ``DatasetProfile.train_flags`` their
+train-command flags (``ssl_pose.training.settings_flags``), what every run of the dataset passes
+to ``python -m experiments.train`` before the run's own.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ import dataclasses
 
 from ssl_pose import config
 from ssl_pose.hardware import AUTO, resolve_precision
+from ssl_pose.training import settings_flags
 
 PAPER, QUICK, SMOKE = "paper", "quick", "smoke"
 MAIN, SWEEP = "main", "sweep"
@@ -61,8 +64,9 @@ class DatasetProfile:
         for the one this machine runs fastest (``ssl_pose.hardware``), resolved by
         ``train_flags`` so that a run's flags and cache key name the policy it trained with.
       checkpoint_every: checkpoint interval; None leaves the train command's default.
-      extra_flags: further train flags of every run at this profile, e.g. the learning-rate
-        schedule and weight averaging that short CPU runs need (the paper uses neither).
+      extra: further settings of every run at this profile, ``(settings path, value)`` pairs
+        (``settings_flags``), e.g. the learning-rate schedule and weight averaging that short
+        CPU runs need (the paper uses neither); checked when the profile is defined.
     """
 
     input_size: tuple[int, int]
@@ -73,7 +77,13 @@ class DatasetProfile:
     batch_size: int
     precision: str
     checkpoint_every: int | None = None
-    extra_flags: tuple[tuple[str, object], ...] = ()
+    extra: tuple[tuple[str, object], ...] = ()
+
+    def __post_init__(self):
+        """Checks every setting against its field (precision "auto" unresolved)."""
+        for model in self.base_features:
+            for crops in (False, True) if self.crop_size else (False,):
+                settings_flags.check_overrides(self._pairs(model, crops, self.precision))
 
     def model_name(self, model: str) -> str:
         """The name of what ``model`` becomes at this profile, e.g. "DAU-Net-16-4"."""
@@ -91,16 +101,23 @@ class DatasetProfile:
         """``precision`` with "auto" resolved for this machine."""
         return resolve_precision(self.precision)
 
-    def train_flags(self, model: str, crops: bool = False) -> dict[str, object]:
-        """Train-command flags of a run of ``model`` at this profile (``crops``: Table 2)."""
-        height, width = (self.crop_size, self.crop_size) if crops else self.input_size
-        flags = {"base_features": self.features(model), "depth": self.depth,
-                 "input_height": height, "input_width": width, "iterations": self.iterations,
-                 "batch_size": self.batch_size, "precision": self.resolved_precision}
+    def overrides(self, model: str, crops: bool = False) -> tuple[tuple[str, object], ...]:
+        """Settings ``(path, value)`` of a run of ``model`` at this profile (``crops``: Table 2),
+        the precision resolved for this machine."""
+        return self._pairs(model, crops, self.resolved_precision)
+
+    def _pairs(self, model: str, crops: bool, precision: str) -> tuple[tuple[str, object], ...]:
+        size = (self.crop_size, self.crop_size) if crops else self.input_size
+        pairs = [("model.base_features", self.features(model)), ("model.depth", self.depth),
+                 ("data.input_size", size), ("loop.iterations", self.iterations),
+                 ("loop.batch_size", self.batch_size), ("loop.precision", precision)]
         if self.checkpoint_every is not None:
-            flags["checkpoint_every"] = self.checkpoint_every
-        flags.update(self.extra_flags)
-        return flags
+            pairs.append(("loop.checkpoint_every", self.checkpoint_every))
+        return tuple(pairs) + self.extra
+
+    def train_flags(self, model: str, crops: bool = False) -> dict[str, object]:
+        """Train-command flags of :meth:`overrides`."""
+        return settings_flags.to_flags(self.overrides(model, crops))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,11 +156,11 @@ class Profile:
 
 
 _PAPER_FEATURES = {"DAU-Net-64-3": 64, "DAU-Net-32-3": 32}
-_QUICK_SCHEDULE = (("lr_schedule", "cosine"), ("lr_final_fraction", 0.05),
-                   ("weight_average_decay", 0.99))
+_QUICK_SCHEDULE = (("optimizer.schedule", "cosine"), ("optimizer.final_fraction", 0.05),
+                   ("optimizer.weight_average_decay", 0.99))
 # Deterministic TF ops, so that `make tableN` gives the README's numbers again on the same kind
 # of machine (their cost: README, "Quick-profile results").
-_REPRODUCIBLE = (("deterministic", True),)
+_REPRODUCIBLE = (("loop.deterministic", True),)
 
 # The values the lead tunes live here, one row per dataset and profile.
 _TABLE = {
@@ -161,7 +178,7 @@ _TABLE = {
                                        4, 3000, 5, AUTO, 500, _QUICK_SCHEDULE + _REPRODUCIBLE),
         config.RMIT: DatasetProfile((96, 128), 64, {"DAU-Net-64-3": 16, "DAU-Net-32-3": 8},
                                     4, 2500, 5, AUTO, 500,
-                                    _QUICK_SCHEDULE + _REPRODUCIBLE + (("dropout", 0.1),)),
+                                    _QUICK_SCHEDULE + _REPRODUCIBLE + (("model.dropout", 0.1),)),
     },
     SMOKE: {
         config.ENDOVIS: DatasetProfile((32, 40), None, {"DAU-Net-64-3": 4, "DAU-Net-32-3": 4},

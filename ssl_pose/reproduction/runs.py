@@ -1,7 +1,9 @@
 """Runs of the paper tables: a declarative spec, and a runner with a settings-hash cache.
 
 A :class:`RunSpec` says what one trained model of a table is, by what differs from the paper's
-defaults (dataset, method, paper model name, a few train flags). The :class:`Runner` turns it
+defaults (dataset, method, paper model name, a few training settings as typed ``(settings path,
+value)`` overrides, checked against the TrainSettings fields when the run is defined and turned
+into train flags by ``ssl_pose.training.settings_flags``). The :class:`Runner` turns it
 into exactly the commands a user would type, runs them as subprocesses with their output
 streamed through, and caches the result::
 
@@ -45,6 +47,7 @@ from ssl_pose import config
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.postprocess.settings import PostprocessSettings
 from ssl_pose.reproduction.profiles import MAIN, SCALES, Profile
+from ssl_pose.training import settings_flags
 
 TRAIN_MODULE = "experiments.train"
 EVALUATE_MODULE = "experiments.evaluate"
@@ -54,8 +57,11 @@ PSEUDO_LABEL_MARKER = "pseudo_labels_done.json"
 EVAL_MARKER = "eval_done.json"
 METRICS_FILE = "metrics.json"
 PSEUDO_LABEL_DIR = "pseudo_labels"
-PSEUDO_LABEL_DIR_FLAG = "pseudo_label_dir"  # train flag naming the pseudo-label folder
-CROPS_FLAG = "rmit_crops"  # train / evaluate flag selecting Table 2's bounding-box crops
+PSEUDO_LABEL_DIR_FLAG = settings_flags.flag_of("pseudo_label.folder")
+CROPS_FLAG = "rmit_crops"  # evaluate flag selecting Table 2's bounding-box crops
+# Settings a RunSpec gives through its own attributes or the runner through the data source.
+RUNNER_SETTINGS = ("dataset", "method", "data.data_root", "data.rmit_crops",
+                   "pseudo_label.folder")
 PARSE_FLAG = "parse"  # evaluate / pseudo-label flag: PostprocessSettings.parse
 HASH_LENGTH = 12
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -75,8 +81,8 @@ class RunSpec:
       method: "supervised", "mean_teacher", "vat" or "pseudo_label".
       model: the paper's model name ("DAU-Net-64-3", "DAU-Net-32-3"); the profile maps it to
         the width trained.
-      flags: train flags that differ from the train command's defaults, ``(name, value)``
-        pairs sorted by name.
+      settings: training settings that differ from the defaults, ``(settings path, value)``
+        pairs (``settings_flags``) sorted by their train flag's name; checked here.
       crops: train and evaluate on RMIT bounding-box crops (Table 2).
       teacher: pseudo-labelling only: the supervised run whose predictions become the labels.
       pseudo_label_flags: extra flags of the pseudo-label command, ``(name, value)`` pairs.
@@ -88,7 +94,7 @@ class RunSpec:
     dataset: str
     method: str = "supervised"
     model: str = "DAU-Net-64-3"
-    flags: tuple[tuple[str, Any], ...] = ()
+    settings: tuple[tuple[str, Any], ...] = ()
     crops: bool = False
     teacher: "RunSpec | None" = None
     pseudo_label_flags: tuple[tuple[str, Any], ...] = ()
@@ -104,13 +110,29 @@ class RunSpec:
                              f"is pseudo_label (method {self.method!r})")
         if self.crops and self.dataset != config.RMIT:
             raise ValueError(f"run {self.name!r}: bounding-box crops exist for RMIT only")
+        owned = sorted({path for path, _ in self.settings} & set(RUNNER_SETTINGS))
+        if owned:
+            raise ValueError(f"run {self.name!r}: {owned} are set by the RunSpec's own "
+                             "attributes or the data source, not its settings")
+        try:
+            settings_flags.to_flags(self.settings)
+        except ValueError as e:
+            raise ValueError(f"run {self.name!r}: {e}") from None
+
+    @property
+    def train_flags(self) -> dict[str, Any]:
+        """The train flags of ``settings``."""
+        return settings_flags.to_flags(self.settings)
 
 
 def run(name: str, dataset: str, method: str = "supervised", model: str = "DAU-Net-64-3", *,
-        crops: bool = False, teacher: RunSpec | None = None, pseudo_label_flags=None,
-        scale: str = MAIN, **flags) -> RunSpec:
-    """A RunSpec in one line: ``run("dropout", "rmit", model="DAU-Net-32-3", dropout=0.3)``."""
-    return RunSpec(name, dataset, method, model, tuple(sorted(flags.items())), crops, teacher,
+        settings: dict[str, Any] | None = None, crops: bool = False,
+        teacher: RunSpec | None = None, pseudo_label_flags=None, scale: str = MAIN) -> RunSpec:
+    """A RunSpec in one line:
+    ``run("dropout", "rmit", model="DAU-Net-32-3", settings={"model.dropout": 0.3})``."""
+    pairs = settings_flags.check_overrides((settings or {}).items())
+    ordered = tuple(sorted(pairs, key=lambda pair: settings_flags.flags_of(pair[0])))
+    return RunSpec(name, dataset, method, model, ordered, crops, teacher,
                    tuple(sorted((pseudo_label_flags or {}).items())), scale)
 
 
@@ -248,12 +270,12 @@ def resolve(spec: RunSpec, data: DataConfig, results_dir: str) -> ResolvedRun:
     """The concrete run of ``spec``: flags, settings, key and folder (nothing is run)."""
     dataset_profile = data.profile.dataset(spec.dataset, spec.scale)
     teacher = resolve(spec.teacher, data, results_dir) if spec.teacher is not None else None
-    flags: dict[str, Any] = {"dataset": spec.dataset, "method": spec.method}
+    flags = settings_flags.to_flags((("dataset", spec.dataset), ("method", spec.method)))
     flags.update(data.flags(spec.dataset))
     flags.update(dataset_profile.train_flags(spec.model, crops=spec.crops))
     if spec.crops:
-        flags[CROPS_FLAG] = True
-    flags.update(dict(spec.flags))
+        flags.update(settings_flags.to_flags((("data.rmit_crops", True),)))
+    flags.update(spec.train_flags)
     pl_flags = None
     settings = {
         "train_flags": {k: v for k, v in flags.items() if k not in ("data_root", "endovis_labels")},
@@ -303,38 +325,6 @@ def git_commit() -> str:
         return head.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         return "unknown"
-
-
-def command_flags(module: str) -> set[str]:
-    """Flag names an absl command module defines, read from its source without running it.
-
-    Every call ``flags.DEFINE_<kind>("name", ...)`` (or ``DEFINE_<kind>`` imported bare) with a
-    literal name counts; flags defined in other modules the command imports do not (the
-    commands here define their own). CommandError when the module cannot be found.
-    """
-    import ast
-    import importlib.util
-
-    try:
-        found = importlib.util.find_spec(module)
-    except (ImportError, ValueError):
-        found = None
-    if found is None or not found.origin or not os.path.isfile(found.origin):
-        raise CommandError(f"the command `python -m {module}` does not exist (no module "
-                           f"{module!r} is importable)")
-    with open(found.origin, encoding="utf-8") as f:
-        tree = ast.parse(f.read(), filename=found.origin)
-    names = set()
-    for node in ast.walk(tree):
-        if not isinstance(node, ast.Call) or not node.args:
-            continue
-        func = node.func
-        called = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
-        first = node.args[0]
-        if called.startswith("DEFINE_") and isinstance(first, ast.Constant) \
-                and isinstance(first.value, str):
-            names.add(first.value)
-    return names
 
 
 @dataclasses.dataclass
@@ -426,8 +416,8 @@ class Runner:
         flags.update(self.data.flags(spec.dataset))
         if spec.crops:
             flags[CROPS_FLAG] = True
-        if "joints" in dict(spec.flags):  # a run trained on a joint subset is evaluated on it
-            flags["joints"] = dict(spec.flags)["joints"]
+        if "data.joints" in dict(spec.settings):  # trained on a joint subset: evaluated on it
+            flags["joints"] = dict(spec.settings)["data.joints"]
         flags.update(dict(evaluation.flags))
         os.makedirs(out, exist_ok=True)
         trained = read_json(os.path.join(resolved.directory, TRAIN_MARKER)) or {}

@@ -52,9 +52,7 @@ from ssl_pose import config
 from ssl_pose.reproduction import paper_numbers as pn
 from ssl_pose.reproduction.profiles import MAIN, SWEEP
 from ssl_pose.reproduction.render import Column, Panel, TableResult
-from ssl_pose.reproduction.runs import (
-    CROPS_FLAG, EVALUATE_MODULE, PARSE_FLAG, PSEUDO_LABEL_MODULE, TRAIN_MODULE, CommandError,
-    EvalSpec, Runner, RunSpec, StepRecord, command_flags, git_commit, run)
+from ssl_pose.reproduction.runs import EvalSpec, Runner, RunSpec, StepRecord, git_commit, run
 
 ENDOVIS, RMIT = config.ENDOVIS, config.RMIT
 D64, D32 = "DAU-Net-64-3", "DAU-Net-32-3"
@@ -118,9 +116,8 @@ class TableDef:
     """A paper table: rows x columns of Axes, evaluated with each of ``rules`` under each of
     ``parses`` (``PostprocessSettings.parse``; one panel per pair, see ``evaluations``).
 
-    ``eval_flags``: extra evaluate flags of every evaluation; ``optional_eval_flags``: flags
-    used only when the evaluate command defines them, with ``optional_note`` printed when it
-    does not. ``notes``: printed under the table.
+    ``eval_flags``: extra evaluate flags of every evaluation (tests/test_tables.py checks that
+    the evaluate command defines them). ``notes``: printed under the table.
     """
 
     number: int
@@ -131,8 +128,6 @@ class TableDef:
     rules: tuple[str, ...] = ("paper",)
     parses: tuple[str, ...] = ("paper",)
     eval_flags: tuple[tuple[str, object], ...] = ()
-    optional_eval_flags: tuple[tuple[str, object], ...] = ()
-    optional_notes: tuple[str, str] = ("", "")
     notes: tuple[str, ...] = ()
 
     @property
@@ -208,49 +203,57 @@ SWEEP_PSEUDO_LABELLING = run("tv-confident", ENDOVIS, "pseudo_label", teacher=SW
 # original) needs it: its step xi = 1e-6 is below the resolution of bfloat16 / float16 inputs.
 # The default exact method also holds under mixed_bfloat16 (tests/test_vat.py); whether it
 # trains faster there has not been measured since (README, "Quick-profile results").
-VAT_EPS = {eps: run(f"eps{eps:g}", ENDOVIS, "vat", vat_epsilon=eps, precision="float32",
-                    scale=SWEEP)
+VAT_EPS = {eps: run(f"eps{eps:g}", ENDOVIS, "vat", scale=SWEEP,
+                    settings={"vat.epsilon": eps, "loop.precision": "float32"})
            for eps in (1.0, 0.1, 10.0)}
-MEAN_TEACHER_XI = {xi: run(f"xi{xi:g}", ENDOVIS, "mean_teacher", consistency=xi, scale=SWEEP)
+MEAN_TEACHER_XI = {xi: run(f"xi{xi:g}", ENDOVIS, "mean_teacher", scale=SWEEP,
+                           settings={"mean_teacher.consistency": xi})
                    for xi in (1.0, 0.1)}
 RMIT_64 = run("dau-net-64-3", RMIT, model=D64)
 THREE_POINTS = ("Tip1", "Tip2", "Shaft")  # RMIT's 3-point annotation (Tables 2 and 10)
-RMIT_32 = run("dau-net-32-3-3pt", RMIT, model=D32, joints=THREE_POINTS)
+RMIT_32 = run("dau-net-32-3-3pt", RMIT, model=D32, settings={"data.joints": THREE_POINTS})
 
 T2_L2 = 1e-4  # the paper does not give its L2 weight
-_T2 = dict(dataset=RMIT, model=D32, crops=True, joints=THREE_POINTS)
+_T2 = dict(dataset=RMIT, model=D32, crops=True)
+
+
+def _t2(name: str, augment: str, activation: str, dropout: float, label_noise: float,
+        attention: bool = True, l2: float | None = None) -> RunSpec:
+    """A Table 2 run: RMIT crops on the 3 points with these settings (``l2``: None leaves the
+    default)."""
+    settings = {"data.joints": THREE_POINTS, "data.augment": augment,
+                "model.activation": activation, "model.dropout": dropout,
+                "data.label_noise": label_noise, "model.attention": attention}
+    if l2 is not None:
+        settings["model.l2"] = l2
+    return run(name, **_T2, settings=settings)
+
+
 T2_VARIANTS = (  # (the paper's row name, its run); each line lists every setting it changes
-    ("U-Net + augmentation", run("unet-aug", **_T2, augment="geometric", attention=False,
-                                 activation="relu", dropout=0.0, label_noise=0.0)),
-    ("U-Net + augmentation + attention", run(
-        "attention", **_T2, augment="geometric", attention=True, activation="relu",
-        dropout=0.0, label_noise=0.0)),
-    ("U-Net + heavy augmentation + attention", run(
-        "heavy-aug", **_T2, augment="rmit_heavy", attention=True, activation="relu",
-        dropout=0.0, label_noise=0.0)),
-    ("U-Net + heavy augmentation + attention + L2 regularization", run(
-        "l2", **_T2, augment="rmit_heavy", attention=True, activation="relu", dropout=0.0,
-        label_noise=0.0, l2=T2_L2)),
-    ("U-Net + heavy augmentation + attention + dropout", run(
-        "dropout", **_T2, augment="rmit_heavy", attention=True, activation="relu", dropout=0.3,
-        label_noise=0.0)),
-    ("U-Net + heavy augmentation + attention + dropout + noisy labels", run(
-        "noisy-labels", **_T2, augment="rmit_heavy", attention=True, activation="relu",
-        dropout=0.3, label_noise=0.01)),
-    ("U-Net + heavy augmentation + attention + dropout + noisy labels + lrelu", run(
-        "lrelu", **_T2, augment="rmit_heavy", attention=True, activation="lrelu", dropout=0.3,
-        label_noise=0.01)),
-    ("U-Net + heavy augmentation + attention + dropout + noisy labels + rlrelu", run(
-        "rlrelu", **_T2, augment="rmit_heavy", attention=True, activation="rlrelu",
-        dropout=0.3, label_noise=0.01)),
+    ("U-Net + augmentation", _t2("unet-aug", "geometric", "relu", 0.0, 0.0, attention=False)),
+    ("U-Net + augmentation + attention", _t2("attention", "geometric", "relu", 0.0, 0.0)),
+    ("U-Net + heavy augmentation + attention", _t2("heavy-aug", "rmit_heavy", "relu", 0.0, 0.0)),
+    ("U-Net + heavy augmentation + attention + L2 regularization",
+     _t2("l2", "rmit_heavy", "relu", 0.0, 0.0, l2=T2_L2)),
+    ("U-Net + heavy augmentation + attention + dropout",
+     _t2("dropout", "rmit_heavy", "relu", 0.3, 0.0)),
+    ("U-Net + heavy augmentation + attention + dropout + noisy labels",
+     _t2("noisy-labels", "rmit_heavy", "relu", 0.3, 0.01)),
+    ("U-Net + heavy augmentation + attention + dropout + noisy labels + lrelu",
+     _t2("lrelu", "rmit_heavy", "lrelu", 0.3, 0.01)),
+    ("U-Net + heavy augmentation + attention + dropout + noisy labels + rlrelu",
+     _t2("rlrelu", "rmit_heavy", "rlrelu", 0.3, 0.01)),
 )
 _T4 = dict(dataset=ENDOVIS, scale=SWEEP)
 T4_VARIANTS = (  # the augmentation policies are ssl_pose/data/augment/policies.py's
-    ("30% dropout", run("dropout30", **_T4, dropout=0.3, augment="endovis_heavy")),
-    ("Dilated Conv", run("dilated", **_T4, dropout=0.3, augment="endovis_heavy", dilation=2)),
-    ("10% dropout", run("dropout10", **_T4, dropout=0.1, augment="endovis_no_random_swap")),
+    ("30% dropout", run("dropout30", **_T4, settings={"model.dropout": 0.3,
+                                                      "data.augment": "endovis_heavy"})),
+    ("Dilated Conv", run("dilated", **_T4, settings={
+        "model.dropout": 0.3, "data.augment": "endovis_heavy", "model.dilation": 2})),
+    ("10% dropout", run("dropout10", **_T4, settings={
+        "model.dropout": 0.1, "data.augment": "endovis_no_random_swap"})),
     ("Random Swap", SWEEP_SUPERVISED),
-    ("Elastic Disp.", run("elastic", **_T4, augment="endovis_elastic")),
+    ("Elastic Disp.", run("elastic", **_T4, settings={"data.augment": "endovis_elastic"})),
 )
 # Table 4's note: each row's settings and its policy's op lists, one choice per stage
 # (tests/test_tables.py checks them against T4_VARIANTS and the policies).
@@ -329,12 +332,9 @@ TABLES: dict[int, TableDef] = {t.number: t for t in (
         5, "EndoVis supervised baseline, seen and unseen instruments", "Keypoint",
         _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("seen", "unseen")),
         rules=("paper", "original"), parses=("paper", "extended"),
-        optional_eval_flags=_TABLE5_TV_FLAG,
-        optional_notes=(
-            "Post-processing without the TV-gated high-boost of the connection maps.",
-            "The evaluate command has no switch to turn the TV-gated high-boost off, so this "
-            "table uses the post-processing of Table 6."),
-        notes=(ORIGINAL_RULE_NOTE,)),
+        eval_flags=_TABLE5_TV_FLAG,
+        notes=(ORIGINAL_RULE_NOTE,
+               "Post-processing without the TV-gated high-boost of the connection maps.")),
     TableDef(
         6, "EndoVis supervised baseline, unseen instruments, TV-gated post-processing",
         "Keypoint", _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("unseen",)),
@@ -393,11 +393,6 @@ def get_table(number: int) -> TableDef:
     return TABLES[number]
 
 
-class TableUnavailable(RuntimeError):
-    """A command the table needs, or one of its flags, does not exist; the message names
-    them."""
-
-
 def _cell_coordinates(row: Axis, column: Axis) -> tuple:
     run_spec = row.run or column.run
     group = column.group or row.group
@@ -428,73 +423,21 @@ def metric_value(metrics_json: dict, group: str | None, joint: str | None, metri
 
 
 class TableBuilder:
-    """Computes TableResults of TableDefs with one Runner (runs are shared through its cache).
+    """Computes TableResults of TableDefs with one Runner (runs are shared through its cache)."""
 
-    ``command_flags`` (module -> set of flag names) is read from the commands once, on first
-    use; tests may pass it.
-    """
-
-    def __init__(self, runner: Runner, command_flags_by_module: dict | None = None):
+    def __init__(self, runner: Runner):
         self.runner = runner
-        self._flags = dict(command_flags_by_module or {})
-
-    def flags_of(self, module: str) -> set[str]:
-        """Flags ``module`` defines; TableUnavailable when the command does not exist."""
-        if module not in self._flags:
-            try:
-                self._flags[module] = command_flags(module)
-            except CommandError as e:
-                raise TableUnavailable(str(e)) from None
-        return self._flags[module]
-
-    def _eval_flags(self, table: TableDef) -> tuple[tuple, list[str]]:
-        flags, notes = list(table.eval_flags), []
-        supported = self.flags_of(EVALUATE_MODULE)
-        if table.optional_eval_flags:
-            usable = all(name in supported for name, _ in table.optional_eval_flags)
-            if usable:
-                flags += list(table.optional_eval_flags)
-            notes.append(table.optional_notes[0 if usable else 1])
-        return tuple(flags), [n for n in notes if n]
-
-    def check(self, table: TableDef) -> None:
-        """TableUnavailable naming every flag the table's commands would need but lack."""
-        needed = {TRAIN_MODULE: set(),
-                  EVALUATE_MODULE: {"metric_rule", "output_dir", PARSE_FLAG},
-                  PSEUDO_LABEL_MODULE: set()}
-        for spec in table.runs():
-            resolved = self.runner.resolve(spec)
-            chain = [resolved] + ([resolved.teacher] if resolved.teacher else [])
-            for r in chain:
-                needed[TRAIN_MODULE] |= set(r.train_flags)
-                if r.pseudo_label_flags:
-                    needed[PSEUDO_LABEL_MODULE] |= set(r.pseudo_label_flags)
-            if spec.crops:
-                needed[EVALUATE_MODULE].add(CROPS_FLAG)
-        needed[EVALUATE_MODULE] |= {name for name, _ in table.eval_flags}
-        missing = []
-        for module, names in needed.items():
-            if names:
-                lacking = sorted(names - self.flags_of(module))
-                if lacking:
-                    missing.append(f"`python -m {module}` lacks "
-                                   + ", ".join(f"--{n}" for n in lacking))
-        if missing:
-            raise TableUnavailable(f"Table {table.number} cannot be made: "
-                                   + "; ".join(missing))
 
     def build(self, table: TableDef) -> TableResult:
         """Trains / evaluates what the table needs (cached) and lays out its panels."""
         self.runner.data.check({s.dataset for s in table.runs()})
-        self.check(table)
-        eval_flags, extra_notes = self._eval_flags(table)
         since = {key: len(records) for key, records in self.runner.steps.items()}
         paper = table.paper
         joints = table.joints()
         metrics_by_run: dict[tuple, dict] = {}
         panels = []
         for rule, parse in table.evaluations():
-            evaluation = EvalSpec(rule, eval_flags, parse)
+            evaluation = EvalSpec(rule, table.eval_flags, parse)
             ours, published = {}, {}
             columns = []
             for j, col in enumerate(table.columns):
@@ -518,7 +461,7 @@ class TableBuilder:
                                 tuple(r.title for r in table.rows), tuple(columns), ours,
                                 published))
         return TableResult(table.number, table.title, self._header(table),
-                           panels, list(table.notes) + table.parse_notes() + extra_notes,
+                           panels, list(table.notes) + table.parse_notes(),
                            self._run_records(table, metrics_by_run, since))
 
     def _header(self, table: TableDef) -> list[str]:
@@ -571,7 +514,7 @@ class TableBuilder:
                 "key": resolved.key, "directory": resolved.directory,
                 "name": spec.name, "dataset": spec.dataset, "method": spec.method,
                 "model": spec.model, "trained_as": resolved.model_name,
-                "flags": dict(spec.flags), "crops": spec.crops,
+                "flags": spec.train_flags, "crops": spec.crops,
                 "teacher": resolved.teacher.key if resolved.teacher else None,
                 "settings": resolved.settings, "train_flags": resolved.train_flags,
                 "git_commit": commit, "steps": steps, "teacher_steps": teacher_steps,
