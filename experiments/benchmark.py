@@ -115,13 +115,17 @@ def bench_pipeline(repeats: int, seed: int) -> dict[str, float]:
     """
     from ssl_pose import config
     from ssl_pose.data import pipeline, sources
+    from ssl_pose.training.settings import DataSettings, LoopSettings
 
     spec = config.ENDOVIS_SPEC
     source = sources.resolve_source(spec.name, profile="quick")
     records, _ = sources.load_split(source, "train")
     table = pipeline.make_frame_table([r for r in records if r.labelled], spec, spec.input_size,
                                       "labelled training frames")
-    settings = pipeline.PipelineSettings(spec.input_size, batch_size=5, augment_policy="endovis",
+    settings = pipeline.PipelineSettings(spec.input_size, batch_size=LoopSettings.batch_size,
+                                         augment_policy="endovis",
+                                         label_noise=DataSettings.label_noise,
+                                         labelled_fraction=DataSettings.labelled_fraction,
                                          seed=seed)
     batches = iter(pipeline.build_train_dataset("labelled", spec, table, settings))
     for _ in range(10):

@@ -12,6 +12,12 @@ SPEC = config.ENDOVIS_SPEC
 SIZE = (32, 40)
 
 
+def _settings(**values) -> pipeline.PipelineSettings:
+    """Pipeline settings at SIZE with the paper's batch (5 = 4 + 1) and label noise 0.01."""
+    return pipeline.PipelineSettings(
+        SIZE, **{"batch_size": 5, "label_noise": 0.01, "labelled_fraction": 0.8, **values})
+
+
 @pytest.fixture(scope="module")
 def train_records(smoke_endovis_root):
     source = sources.resolve_source("endovis", data_root=smoke_endovis_root)
@@ -34,7 +40,7 @@ def _take(ds, n):
 @pytest.mark.slow
 def test_resumed_stream_yields_the_same_batches_as_an_uninterrupted_one(tables):
     labelled, unlabelled = tables
-    settings = pipeline.PipelineSettings(SIZE, augment_policy="endovis", seed=3)
+    settings = _settings(augment_policy="endovis", seed=3)
     full = _take(pipeline.build_train_dataset("mixed", SPEC, labelled, settings,
                                               unlabelled=unlabelled), 4)
     resumed = _take(pipeline.build_train_dataset("mixed", SPEC, labelled, settings, start_step=2,
@@ -50,7 +56,7 @@ def test_resumed_stream_yields_the_same_batches_as_an_uninterrupted_one(tables):
 
 def test_mixed_batch_is_four_labelled_then_one_unlabelled_with_zero_targets(tables):
     labelled, unlabelled = tables
-    settings = pipeline.PipelineSettings(SIZE, augment_policy="none")
+    settings = _settings(augment_policy="none")
     batch = _take(pipeline.build_train_dataset("mixed", SPEC, labelled, settings,
                                                unlabelled=unlabelled), 1)[0]
     assert batch["image"].shape == (5, 32, 40, 3)
@@ -63,7 +69,7 @@ def test_mixed_batch_is_four_labelled_then_one_unlabelled_with_zero_targets(tabl
 
 def test_label_noise_is_one_uniform_value_per_sample(tables):
     labelled, _ = tables
-    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.01)
+    settings = _settings(augment_policy="none", label_noise=0.01)
     clean = dataclasses.replace(settings, label_noise=0.0)
     noisy = _take(pipeline.build_train_dataset("labelled", SPEC, labelled, settings), 1)[0]
     exact = _take(pipeline.build_train_dataset("labelled", SPEC, labelled, clean), 1)[0]
@@ -74,7 +80,7 @@ def test_label_noise_is_one_uniform_value_per_sample(tables):
 
 def test_targets_follow_the_record_keypoints(tables):
     labelled, _ = tables
-    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.0)
+    settings = _settings(augment_policy="none", label_noise=0.0)
     ds = pipeline.build_eval_dataset(SPEC, labelled, SIZE, batch_size=len(labelled))
     batch = next(iter(ds))
     np.testing.assert_array_equal(batch["index"].numpy(), np.arange(len(labelled)))
@@ -108,7 +114,7 @@ def test_pseudo_stream_reads_the_soft_targets_of_a_pseudo_label_folder(tables, t
                                                  record.frame_index, record.image_path,
                                                  2000.0, name))
     pseudo_labels.write_index(str(tmp_path), entries, SIZE + (9,), SIZE, {})
-    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.0)
+    settings = _settings(augment_policy="none", label_noise=0.0)
     batches = _take(pipeline.build_train_dataset("pseudo", SPEC, labelled, settings,
                                                  pseudo_folder=str(tmp_path)), 2)
     values = sorted(float(b["targets"][4].mean()) for b in batches)
@@ -129,8 +135,7 @@ def test_pseudo_stream_reads_the_soft_targets_of_a_pseudo_label_folder(tables, t
 
 def test_original_zero_targets_carry_the_per_sample_label_noise(tables):
     labelled, unlabelled = tables
-    settings = pipeline.PipelineSettings(SIZE, augment_policy="none", label_noise=0.01,
-                                         zero_pseudo_targets=True)
+    settings = _settings(augment_policy="none", label_noise=0.01, zero_pseudo_targets=True)
     batches = _take(pipeline.build_train_dataset("pseudo", SPEC, labelled, settings,
                                                  unlabelled=unlabelled), 4)
     offsets = []
@@ -149,13 +154,13 @@ def test_original_zero_targets_carry_the_per_sample_label_noise(tables):
 def test_bad_stream_settings_are_refused_before_work(tables):
     labelled, _ = tables
     with pytest.raises(ValueError, match="batch_size=1 .* 0 labelled \\+ 1 unlabelled"):
-        pipeline.PipelineSettings(SIZE, batch_size=1).split_batch()
+        _settings(batch_size=1).split_batch()
     with pytest.raises(ValueError, match="unknown stream 'both'"):
-        pipeline.build_train_dataset("both", SPEC, labelled, pipeline.PipelineSettings(SIZE))
+        pipeline.build_train_dataset("both", SPEC, labelled, _settings())
     with pytest.raises(ValueError, match="needs pseudo_folder"):
-        pipeline.build_train_dataset("pseudo", SPEC, labelled, pipeline.PipelineSettings(SIZE))
+        pipeline.build_train_dataset("pseudo", SPEC, labelled, _settings())
     with pytest.raises(FileNotFoundError, match="not a pseudo-label folder"):
-        pipeline.build_train_dataset("pseudo", SPEC, labelled, pipeline.PipelineSettings(SIZE),
+        pipeline.build_train_dataset("pseudo", SPEC, labelled, _settings(),
                                      pseudo_folder="/nonexistent/pseudo")
 
 

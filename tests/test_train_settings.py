@@ -163,7 +163,8 @@ def test_batch_split_rule():
         S.resolve(S.TrainSettings(method="vat", loop=S.LoopSettings(batch_size=2),
                                   data=S.DataSettings(labelled_fraction=0.4)))
     with pytest.raises(ValueError) as from_pipeline:
-        pipeline.PipelineSettings((32, 40), batch_size=2, labelled_fraction=0.4).split_batch()
+        pipeline.PipelineSettings((32, 40), batch_size=2, label_noise=0.01,
+                                  labelled_fraction=0.4).split_batch()
     assert str(from_settings.value) == str(from_pipeline.value)
     assert "= 0 labelled + 2 unlabelled" in str(from_settings.value)
     # Supervised batches are all labelled: no split, batch 1 is fine.
@@ -262,3 +263,9 @@ def test_profile_settings_are_checked_when_the_profile_is_defined():
                                 extra=(("lr_schedule", "cosine"),))
     with pytest.raises(ValueError, match=r"unknown precision 'float64'"):
         profiles.DatasetProfile((32, 40), None, {"DAU-Net-64-3": 4}, 3, 3, 5, "float64")
+
+
+def test_activation_choices_are_the_models():
+    from ssl_pose.model import layers
+
+    assert sorted(S.ACTIVATIONS) == sorted(layers.ACTIVATIONS)

@@ -42,12 +42,16 @@ _LABELLED, _UNLABELLED = 0, 1  # stream ids, part of each sample's random seed
 class PipelineSettings:
     """Parameters of the input pipelines.
 
+    ``batch_size``, ``label_noise`` and ``labelled_fraction`` have no defaults here: the
+    paper's are those of ``ssl_pose.training.settings`` (``training.data.pipeline_settings``
+    passes a run's).
+
     Attributes:
       input_size: network input (height, width).
-      batch_size: samples per batch (paper: 5).
+      batch_size: samples per batch.
       augment_policy: name of an ``ssl_pose.data.augment`` policy; "none" for evaluation.
-      label_noise: half-width of the per-sample uniform label noise (paper: 0.01); 0 disables.
-      labelled_fraction: share of labelled samples in mixed / pseudo batches (paper: 0.8).
+      label_noise: half-width of the per-sample uniform label noise; 0 disables.
+      labelled_fraction: share of labelled samples in mixed / pseudo batches.
       seed: base seed of every random choice in the pipeline.
       parallel_calls: parallelism of the per-sample map (``tf.data.AUTOTUNE`` by default).
       zero_pseudo_targets: the original's pseudo-labelling behaviour (docs/method.md section 6):
@@ -56,10 +60,10 @@ class PipelineSettings:
     """
 
     input_size: tuple[int, int]
-    batch_size: int = 5
+    batch_size: int = dataclasses.field(kw_only=True)
     augment_policy: str = "none"
-    label_noise: float = 0.01
-    labelled_fraction: float = 0.8
+    label_noise: float = dataclasses.field(kw_only=True)
+    labelled_fraction: float = dataclasses.field(kw_only=True)
     seed: int = 0
     parallel_calls: int = tf.data.AUTOTUNE
     zero_pseudo_targets: bool = False
