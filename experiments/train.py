@@ -6,6 +6,7 @@ r"""Train DAU-Net supervised or with one of the paper's semi-supervised methods.
     python -m experiments.train --dataset=endovis --method=pseudo_label \
         --pseudo_label_dir=runs/sup/pseudo ...
     python -m experiments.train --flagfile=runs/sup/flags.txt
+    python -m experiments.train --method=vat --params_override=vat.epsilon=0.1,loop.iterations=200
 
 Methods (docs/method.md section 6; README.md, "Training"): supervised (labelled frames only);
 mean_teacher and vat (batches of int(0.8 * batch) labelled + the rest unlabelled frames);
@@ -15,8 +16,10 @@ the original code did).
 
 Defaults are the paper's: Adam 1e-3 constant, 50,000 iterations, batch 5, DAU-Net-64-3, the
 dataset's input size, dropout and augmentation policy (flags left unset mean "the paper's value
-for --dataset"). Without --data_root the synthetic stand-in (--profile) is used, and the run is
-labelled SYNTHETIC.
+for --dataset"). The settings flags are the TrainSettings fields' (ssl_pose/training/settings.py
+holds each one's flag, default and valid values); --params_override=section.field=value,... sets
+fields by name, and a field given both by its flag and by an override is an error. Without
+--data_root the synthetic stand-in (--profile) is used, and the run is labelled SYNTHETIC.
 
 The run directory (--model_dir) receives settings.json (every resolved setting),
 model_config.json, checkpoints every --checkpoint_every steps and on SIGINT / SIGTERM, and
@@ -51,6 +54,7 @@ from ssl_pose.training import settings as S
 from ssl_pose.training import settings_flags
 
 FLAGS = flags.FLAGS
+
 
 def define_flags(flag_values: flags.FlagValues = FLAGS) -> None:
     """Defines the command's flags in ``flag_values`` (the global FLAGS when run as a command);

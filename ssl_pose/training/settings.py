@@ -7,6 +7,12 @@ checkpoints every 200 iterations (250 for VAT), label noise U(-0.01, 0.01), drop
 (EndoVis) / 30% (RMIT). Fields whose paper value depends on the dataset are ``None`` here and
 filled in by :func:`resolve`, so a run directory's ``settings.json`` always records concrete
 values.
+
+Each leaf field is declared with :func:`setting`: its default (the only place it is written),
+the train command's flag name, help text, choices and range. :func:`validate` checks every
+field against them; ``ssl_pose.training.settings_flags`` turns them into the train command's
+flags and ``--params_override``. A field is named by its path, "section.field" (``vat.epsilon``)
+or "field" at the top level (``method``); :func:`leaves` lists them.
 """
 from __future__ import annotations
 
