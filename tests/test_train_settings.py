@@ -122,6 +122,9 @@ def test_params_override_sets_typed_fields():
     assert settings.data.joints == ("Tip1", "Shaft") and settings.model.dropout is None
     assert settings.data.input_size == (64, 80) and settings.loop.deterministic is True
     assert settings.optimizer.beta_1 == 0.8  # a field without a flag
+    # "None" unsets an optional field; "none" is the augmentation policy of that name.
+    assert settings_flags.parse_overrides("data.augment=none,loop.best_metric=None") == (
+        ("data.augment", "none"), ("loop.best_metric", None))
 
 
 @pytest.mark.parametrize("text, message", [

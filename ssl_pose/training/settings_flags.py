@@ -29,7 +29,7 @@ from absl import flags
 from ssl_pose.training import settings as S
 
 PARAMS_OVERRIDE = "params_override"
-NONE_TEXTS = ("None", "none", "null")
+NONE_TEXT = "None"  # not "none": that is an augmentation policy (data.augment=none)
 BOOL_TEXTS = {"true": True, "false": False, "1": True, "0": False}
 
 
@@ -184,7 +184,7 @@ def _parse_item(base: type, text: str, path: str):
 def parse_value(leaf: S.Leaf, text: str):
     """The typed value of an override's text for ``leaf`` (not yet range-checked)."""
     base, optional = S.value_type(leaf.hint)
-    if optional and text in NONE_TEXTS:
+    if optional and text == NONE_TEXT:
         return None
     args = getattr(base, "__args__", None)
     if args is None:
