@@ -1,7 +1,8 @@
 """Evaluation: output maps of a test split -> parsed instruments -> metrics and a TV report.
 
 ``evaluate`` consumes batches of raw output maps (from a network, or the rendered ground-truth
-maps in oracle mode) in record order, post-processes every frame, and returns an
+maps in oracle mode; ``ssl_pose.predictor.Predictor`` makes them) in record order,
+post-processes every frame (``parse_maps``), and returns an
 ``EvaluationResult`` holding the per-group metrics under one rule, the map MSE of Tables 4 and
 7, and one ``FrameResult`` per frame (parsed instruments in original-frame pixels, TV and the
 frame's error) for the predictions file and the TV report.
@@ -16,7 +17,7 @@ import numpy as np
 from scipy import optimize
 
 from ssl_pose import config, confidence, metrics
-from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed, postprocess
+from ssl_pose.postprocess import PostprocessSettings, parse_frame
 from ssl_pose.data.records import FrameRecord
 
 
@@ -38,6 +39,42 @@ class EvalSettings:
     postprocess: PostprocessSettings = PostprocessSettings()
     scale_postprocess_sizes: bool = True
     tv_boost: bool = True
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class ParsedFrame:
+    """The parse of one frame's output maps (``parse_maps``).
+
+    ``instruments``: float64 ``(n, J, 2)`` (x, y) original-frame pixels, NaN for joints not
+    found, best first; ``scores``: ``(n,)``; ``limb_pairs``: the multi parse's
+    ``MultiParse.limb_pairs_xy`` (the ``original`` metric rule's fallback), None for the
+    single parse.
+    """
+
+    instruments: np.ndarray
+    scores: np.ndarray
+    limb_pairs: list | None
+
+
+def parse_maps(maps: np.ndarray, tv: float, spec: config.DatasetSpec,
+               post: PostprocessSettings, tv_boost: bool, input_size,
+               window=None) -> ParsedFrame:
+    """Parses one frame's raw ``(H, W, C)`` output maps at ``input_size`` into frame pixels.
+
+    ``post``: the settings at ``input_size`` (``scaled_postprocess``); ``tv``: the maps' total
+    variation, which gates the connection-map high-boost when ``tv_boost`` (the multi parse
+    only); ``window``: the (x0, y0, x1, y1) frame-pixel crop the maps cover, None for the
+    whole frame (``spec.frame_size``).
+    """
+    frame_size, offset = spec.frame_size, np.zeros(2)
+    if window is not None:
+        x0, y0, x1, y1 = window
+        frame_size, offset = (y1 - y0, x1 - x0), np.array([x0, y0], np.float64)
+    instruments, pairs = parse_frame(maps, float(tv) if tv_boost else None, spec, post,
+                                     input_size, frame_size)
+    keypoints = (np.stack([x.keypoints for x in instruments]) + offset if instruments
+                 else np.zeros((0, spec.num_joints, 2)))
+    return ParsedFrame(keypoints, np.array([x.score for x in instruments]), pairs)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -162,21 +199,12 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
         tvs = confidence.total_variation_np(maps)
         for i, row in enumerate(np.asarray(index)):
             record = records[int(row)]
-            frame_size, offset = spec.frame_size, np.zeros(2)
-            if windows is not None:
-                x0, y0, x1, y1 = windows[int(row)]
-                frame_size, offset = (y1 - y0, x1 - x0), np.array([x0, y0], np.float64)
-            if spec.num_limbs and spec.max_instruments > 1:
-                gate = float(tvs[i]) if settings.tv_boost else None
-                parse = parse_multi_detailed(maps[i], gate, spec, post, input_size, frame_size)
-                instruments, fallbacks[int(row)] = parse.instruments, parse.limb_pairs_xy
-            else:
-                instruments = postprocess(maps[i][..., : spec.num_joints], spec, post,
-                                          input_size=input_size, frame_size=frame_size)
-            pred = np.stack([x.keypoints for x in instruments]) + offset if instruments else \
-                np.zeros((0, spec.num_joints, 2))
-            error, missed = frame_error(pred, record.keypoints)
-            by_index[int(row)] = FrameResult(record, pred, np.array([x.score for x in instruments]),
+            window = None if windows is None else windows[int(row)]
+            parsed = parse_maps(maps[i], tvs[i], spec, post, settings.tv_boost, input_size, window)
+            if parsed.limb_pairs is not None:
+                fallbacks[int(row)] = parsed.limb_pairs
+            error, missed = frame_error(parsed.instruments, record.keypoints)
+            by_index[int(row)] = FrameResult(record, parsed.instruments, parsed.scores,
                                              float(tvs[i]), error, missed)
         if target_maps is not None:
             sq_sum += float(metrics.frame_map_mse(maps, target_maps).sum())

@@ -90,16 +90,16 @@ def test_bad_flags_fail_before_work_with_the_reason(evaluate, tmp_path):
 
 def test_tv_gating_switch_hands_the_parser_the_tv_or_none(monkeypatch):
     """Table 5 parses without the TV-gated high-boost (tv None), Table 6 with the frame's TV."""
-    from ssl_pose import evaluation
+    from ssl_pose import evaluation, postprocess
 
     seen = []
-    real = evaluation.parse_multi_detailed
+    real = postprocess.parse_multi_detailed
 
     def spy(maps, tv, *args):
         seen.append(tv)
         return real(maps, tv, *args)
 
-    monkeypatch.setattr(evaluation, "parse_multi_detailed", spy)
+    monkeypatch.setattr(postprocess, "parse_multi_detailed", spy)
     spec = config.ENDOVIS_SPEC
     maps = np.zeros((1, 64, 80, 9), np.float32)
     maps[0, 10, 10, :5] = 1.0  # TV = 5 channels x 4 unit steps
