@@ -357,13 +357,14 @@ def _networks(sides, full_spec, spec):
     """(predict functions, output channels, input size, where the size came from) of both
     sides, every check done; UsageError naming the side otherwise."""
     from ssl_pose.model import check_input_size
+    from ssl_pose.predictor import output_channels
 
     loaded = [_load(s) for s in sides]
     channels = []
     for side, (model, _, _) in zip(sides, loaded):
         try:
-            channels.append(evaluate.output_channels(full_spec, spec, int(model.output_shape[-1])))
-        except app.UsageError as e:
+            channels.append(output_channels(full_spec, spec, int(model.output_shape[-1])))
+        except ValueError as e:
             raise app.UsageError(f"--{side.flag} (side {side.name}): {e}") from None
     input_size, size_from = _input_size(sides, [r for _, _, r in loaded], spec)
     for side, (_, depth, _) in zip(sides, loaded):

@@ -13,6 +13,8 @@ tables shaped like the paper's (EndoVis: Table 5, precision / recall / F1 / RMSE
 unseen instruments; RMIT: Table 3, precision / recall / RMSE). Writes ``metrics.json``,
 ``metrics.csv`` and ``tv_report.csv`` (per-frame TV with the frame's error) into
 --output_dir, and prints the mean error per TV quartile (low TV = low confidence).
+The network (or oracle), its post-processing and the evaluation are an
+``ssl_pose.predictor.Predictor``'s; this command resolves the flags and writes the files.
 
 The post-processing is the paper's, with its kernel sizes, NMS window and TV band moved from
 the dataset's paper input size to the evaluated one (``evaluation.scaled_postprocess``);
@@ -139,66 +141,32 @@ def _validation_fraction(run) -> float:
     return DataSettings.validation_fraction
 
 
-def _build_model(spec):
-    """(predict function on (B, H, W, 3) float arrays, description, depth, output maps)."""
-    import tensorflow as tf
-
-    from ssl_pose.model import build_dau_net, load_original_checkpoint
-    from ssl_pose.run_dir import load_model, model_depth
+def _predictor(spec, input_size, settings):
+    """The ``Predictor`` of --checkpoint, --original_checkpoint or --oracle, and its
+    description; UsageError when the model does not suit ``spec`` or ``input_size``."""
+    from ssl_pose.model import build_dau_net, check_input_size, load_original_checkpoint
     from ssl_pose.model.original_checkpoint import infer_original_config
+    from ssl_pose.predictor import Predictor
 
-    if FLAGS.checkpoint:
-        model, prefix = load_model(FLAGS.checkpoint)
-        depth = model_depth(FLAGS.checkpoint)
-        described = f"checkpoint {prefix}"
-    else:
+    if FLAGS.oracle:
+        described = "oracle (rendered ground-truth maps" + (
+            f" + N(0, {FLAGS.oracle_noise}^2) noise)" if FLAGS.oracle_noise else ")")
+        return Predictor.oracle(spec, input_size, settings, FLAGS.batch_size,
+                                FLAGS.oracle_noise, FLAGS.seed), described
+    try:
+        if FLAGS.checkpoint:
+            predictor = Predictor.from_run_dir(FLAGS.checkpoint, spec, input_size, settings,
+                                               FLAGS.batch_size)
+            return predictor, f"checkpoint {predictor.checkpoint}"
         cfg = infer_original_config(FLAGS.original_checkpoint)
-        depth = cfg["depth"]
         model = build_dau_net(**cfg)
         report = load_original_checkpoint(model, FLAGS.original_checkpoint, FLAGS.original_ema)
         logging.info("%s", report.summary())
-        described = f"original checkpoint {FLAGS.original_checkpoint}"
-
-    @tf.function(reduce_retracing=True)
-    def predict(images):
-        return tf.cast(model(images, training=False), tf.float32)
-
-    return predict, described, depth, int(model.output_shape[-1])
-
-
-def output_channels(full_spec, spec, num_outputs: int) -> list[int]:
-    """Channels of a network with ``num_outputs`` maps that hold ``spec``'s maps.
-
-    A network trained on all of ``full_spec``'s maps gives the channels of ``spec``'s joints
-    (``spec = config.with_joints(full_spec, ...)``); one trained on ``spec`` itself gives all.
-    """
-    if num_outputs == spec.num_maps:
-        return list(range(spec.num_maps))
-    if num_outputs == full_spec.num_maps and not spec.limbs:
-        return [full_spec.joint_index(n) for n in spec.joint_names]
-    raise app.UsageError(f"the model has {num_outputs} output maps; {spec.name} with joints "
-                         f"{spec.joint_names} needs {spec.num_maps} (or {full_spec.num_maps})")
-
-
-def _batches(spec, table, input_size, predict, channels):
-    """Yield (index, maps, targets) numpy batches from the network or the oracle.
-
-    ``channels``: the network output channels holding ``spec``'s maps, in order."""
-    import numpy as np
-
-    from ssl_pose.data import pipeline
-
-    if predict is None:
-        rng = np.random.default_rng(FLAGS.seed)
-        for batch in pipeline.build_target_dataset(spec, table, input_size, FLAGS.batch_size):
-            target = batch["targets"].numpy()
-            maps = target + rng.normal(0, FLAGS.oracle_noise, target.shape).astype(np.float32) \
-                if FLAGS.oracle_noise else target
-            yield batch["index"].numpy(), maps, target
-        return
-    for batch in pipeline.build_eval_dataset(spec, table, input_size, FLAGS.batch_size):
-        maps = predict(batch["image"]).numpy()[..., channels]
-        yield batch["index"].numpy(), maps, batch["targets"].numpy()
+        check_input_size(input_size[0], input_size[1], cfg["depth"])
+        return (Predictor(model, spec, input_size, settings, FLAGS.batch_size),
+                f"original checkpoint {FLAGS.original_checkpoint}")
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
 
 
 def format_table(result, spec) -> str:
@@ -335,19 +303,14 @@ def main(argv):
     records, summary = sources.load_split(source, FLAGS.split)
     records = select_joints([r for r in records if r.labelled], full_spec, spec)
     print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from {source.description}")
-    predict, depth, channels = None, None, None
-    described = "oracle (rendered ground-truth maps" + (
-        f" + N(0, {FLAGS.oracle_noise}^2) noise)" if FLAGS.oracle_noise else ")")
-    if not FLAGS.oracle:
-        predict, described, depth, num_outputs = _build_model(spec)
-        channels = output_channels(full_spec, spec, num_outputs)
     input_size = (FLAGS.input_height, FLAGS.input_width)
     if None in input_size:
         input_size = run.input_size if run is not None else spec.input_size
-    if depth is not None:
-        from ssl_pose.model import check_input_size
+    from ssl_pose.postprocess import PostprocessSettings
 
-        check_input_size(input_size[0], input_size[1], depth)
+    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost,
+                                       postprocess=PostprocessSettings(parse=FLAGS.parse))
+    predictor, described = _predictor(spec, input_size, settings)
     crop = pipeline.CropSettings() if FLAGS.rmit_crops else None
     table = pipeline.make_frame_table(records, spec, input_size, f"{FLAGS.split} frames",
                                       scan=not FLAGS.oracle, crop=crop)
@@ -358,14 +321,7 @@ def main(argv):
         done[0] += n
         progress.update(done[0], {})
 
-    from ssl_pose.postprocess import PostprocessSettings
-
-    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost,
-                                       postprocess=PostprocessSettings(parse=FLAGS.parse))
-    result = evaluation.evaluate(_batches(spec, table, input_size, predict, channels),
-                                 list(table.records), spec, input_size, settings,
-                                 skipped=len(table.skipped), on_batch=on_batch,
-                                 windows=table.windows)
+    result = predictor.evaluate(table, on_batch=on_batch)
     progress.close()
     print(f"\n{spec.name} {FLAGS.split}, {described}, rule '{result.rule}', "
           f"{'SYNTHETIC data' if source.synthetic else 'real labels'}:")
