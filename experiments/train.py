@@ -106,51 +106,6 @@ def make_strategy(name: str):
     return tf.distribute.get_strategy()
 
 
-class PeriodicEvaluation:
-    """``(model, step) -> metrics`` over the labelled frames of ``settings.loop.best_split`` of
-    ``source``: ``map_mse`` (Tables 4 / 7) and ``<group>/<metric>`` of the joint average ("Avr")
-    under the paper's rule.
-
-    ``records``: the evaluated frames (readable ones), in evaluation order. ``metric_names``:
-    the keys a call returns. The groups are the test-sequence groups of the paper's tables
-    that hold a frame of the split; validation frames come from training sequences, so their
-    groups are "seen" and "all" (same frames), never "unseen".
-    """
-
-    def __init__(self, settings: S.TrainSettings, source, batch_size: int):
-        from ssl_pose import metrics
-        from ssl_pose.data import pipeline, sources
-        from ssl_pose.data.records import select_joints
-
-        self.split = settings.loop.best_split
-        self.spec, self.size = settings.spec, tuple(settings.data.input_size)
-        records, _ = sources.load_split(source, self.split)
-        records = select_joints([r for r in records if r.labelled],
-                                config.get_spec(settings.dataset), self.spec)
-        crop = pipeline.CropSettings() if settings.data.rmit_crops else None
-        self.table = pipeline.make_frame_table(records, self.spec, self.size,
-                                               f"labelled {self.split} frames", crop=crop)
-        self.records = self.table.records
-        self.data = pipeline.build_eval_dataset(self.spec, self.table, self.size, batch_size)
-        groups = [name for name, members in metrics.sequence_groups(self.spec).items()
-                  if any(r.sequence in members for r in self.records)]
-        self.metric_names = ["map_mse"] + [f"{g}/{m}" for g in groups
-                                           for m in metrics.METRIC_NAMES]
-
-    def __call__(self, model, step) -> dict:
-        from ssl_pose import evaluation
-
-        batches = ((b["index"].numpy(), model(b["image"], training=False).numpy(),
-                    b["targets"].numpy()) for b in self.data)
-        result = evaluation.evaluate(batches, list(self.records), self.spec, self.size,
-                                     skipped=len(self.table.skipped))
-        metrics = {"map_mse": result.map_mse}
-        for group, rows in result.groups.items():
-            for name, value in rows["Avr"].items():
-                metrics[f"{group}/{name}"] = value
-        return metrics
-
-
 def held_out_line(records) -> str:
     """The log line naming how many labelled training frames were held out, per sequence."""
     counts = collections.Counter(r.sequence for r in records)
@@ -173,6 +128,7 @@ def main(argv):
     from ssl_pose.model import check_input_size
     from ssl_pose.training import checkpointing, loop
     from ssl_pose.training.data import training_dataset_fn
+    from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
 
     model_dir = FLAGS.model_dir or os.path.join("runs", f"{settings.dataset}-{settings.method}")
     try:

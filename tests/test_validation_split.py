@@ -9,7 +9,6 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments.train import PeriodicEvaluation
 from ssl_pose import config
 from ssl_pose.data import layout, pipeline, sources
 from ssl_pose.data.augment.policies import RANDOM_SWAP, Policy
@@ -18,6 +17,7 @@ from ssl_pose.model import build_dau_net
 from ssl_pose.training import model_config
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn
+from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
 
 SPEC = config.ENDOVIS_SPEC
 SIZE = (32, 40)

@@ -1,10 +1,10 @@
 """Training: one custom loop (``loop``) and four methods that differ only in their loss.
 
 ``settings`` holds the hyperparameters (paper defaults), ``task`` the method interface,
-``supervised`` / ``mean_teacher`` / ``vat`` / ``pseudo_label`` the methods (the last also holds
-the pseudo labels' TV confidence rule), ``data`` the input stream of each method, ``schedules``
-the ramp-up and learning rates, ``ema`` weight averages, ``checkpointing`` resumable and best
-checkpoints, ``progress`` and ``summaries`` what a run reports.
+``supervised`` / ``mean_teacher`` / ``vat`` / ``pseudo_label`` the methods, ``data`` the input
+stream of each method, ``schedules`` the ramp-up and learning rates, ``ema`` weight averages,
+``checkpointing`` resumable and best checkpoints, ``periodic_evaluation`` the metrics of
+``LoopSettings.eval_every``, ``progress`` and ``summaries`` what a run reports.
 """
 from ssl_pose.training.loop import (
     NonFiniteLossError,
