@@ -20,6 +20,9 @@ Kept predictions (all raw output maps, float16, at input resolution) and ``pseud
 are written to --output in the format of ``ssl_pose.data.pseudo_labels`` (data/README.md,
 "Pseudo-label folders"). Prints how many frames were kept and the TV distribution of all and of
 the kept frames.
+
+The prediction, the rule and the folder are ``ssl_pose.pseudo_labelling.write_pseudo_labels``
+with an ``ssl_pose.predictor.Predictor``; this command resolves the flags and prints.
 """
 from __future__ import annotations
 
@@ -35,6 +38,7 @@ def define_flags() -> None:
     if "single_threshold" in FLAGS:  # already defined in this process
         return
     from ssl_pose.postprocess.settings import PARSES, PostprocessSettings
+    from ssl_pose.pseudo_labelling import RULES, ConfidenceRule
 
     flags.DEFINE_string("checkpoint", None, "Supervised model: run directory or checkpoint prefix.")
     flags.DEFINE_string("output", None, "Pseudo-label folder to write.")
@@ -51,18 +55,19 @@ def define_flags() -> None:
     flags.DEFINE_integer("input_height", None, "Network input height (default: the run's).")
     flags.DEFINE_integer("input_width", None, "Network input width (default: the run's).")
     flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
-    flags.DEFINE_enum("rule", "paper", ["paper", "original"], "Confidence rule.")
+    flags.DEFINE_enum("rule", ConfidenceRule.rule, list(RULES), "Confidence rule.")
     flags.DEFINE_enum("parse", PostprocessSettings.parse, list(PARSES), "Parse that counts the "
                       "instruments of an EndoVis prediction (evaluate's --parse).")
     # The TV thresholds are stated at the dataset's paper size (EndoVis 256 x 320, RMIT 288 x 384).
-    flags.DEFINE_float("multi_threshold", 1000.0, "TV threshold of multi-instrument frames at "
-                       "the paper size (the 'original' rule: its TV > threshold branch).")
-    flags.DEFINE_float("single_threshold", 400.0, "TV threshold of single-instrument frames at "
-                       "the paper size (paper rule).")
-    flags.DEFINE_float("band_low", 400.0, "'original' rule: lower end of its TV band at the paper "
-                       "size.")
-    flags.DEFINE_float("band_high", 700.0, "'original' rule: upper end of its TV band at the "
-                       "paper size.")
+    flags.DEFINE_float("multi_threshold", ConfidenceRule.multi_threshold, "TV threshold of "
+                       "multi-instrument frames at the paper size (the 'original' rule: its "
+                       "TV > threshold branch).")
+    flags.DEFINE_float("single_threshold", ConfidenceRule.single_threshold, "TV threshold "
+                       "of single-instrument frames at the paper size (paper rule).")
+    flags.DEFINE_float("band_low", ConfidenceRule.band[0], "'original' rule: lower end of "
+                       "its TV band at the paper size.")
+    flags.DEFINE_float("band_high", ConfidenceRule.band[1], "'original' rule: upper end of "
+                       "its TV band at the paper size.")
 
 
 def distribution(values) -> str:
@@ -95,22 +100,22 @@ def main(argv):
     _check_flags()
     logging.set_verbosity(logging.WARNING)
     from ssl_pose import config, confidence, evaluation
-    from ssl_pose.data import pipeline, pseudo_labels, sources
-    from ssl_pose.model import check_input_size
-    from ssl_pose.postprocess import PostprocessSettings, parse_multi_detailed
+    from ssl_pose.data import pipeline, sources
+    from ssl_pose.postprocess import PostprocessSettings
+    from ssl_pose.predictor import Predictor
+    from ssl_pose.pseudo_labelling import ConfidenceRule, write_pseudo_labels
+    from ssl_pose.run_dir import run_dataset
     from ssl_pose.training.progress import Progress
-    from ssl_pose.training.pseudo_label import ConfidenceRule
-    from ssl_pose.run_dir import load_model, model_depth, recorded_run, run_dataset
 
     try:
-        run = recorded_run(FLAGS.checkpoint)
         spec = config.get_spec(run_dataset(FLAGS.checkpoint, FLAGS.dataset, config.ENDOVIS))
         rule = ConfidenceRule(FLAGS.rule, FLAGS.multi_threshold, FLAGS.single_threshold,
                               (FLAGS.band_low, FLAGS.band_high), confidence.paper_output_size(spec))
-        model, prefix = load_model(FLAGS.checkpoint)
         size = ((FLAGS.input_height, FLAGS.input_width) if FLAGS.input_height is not None
-                else run.input_size if run is not None else spec.input_size)
-        check_input_size(size[0], size[1], model_depth(FLAGS.checkpoint))
+                else None)
+        settings = evaluation.EvalSettings(postprocess=PostprocessSettings(parse=FLAGS.parse))
+        predictor = Predictor.from_run_dir(FLAGS.checkpoint, spec, size, settings,
+                                           FLAGS.batch_size)
         source = sources.resolve_source(spec.name, FLAGS.data_root, FLAGS.endovis_labels,
                                         FLAGS.profile)
         if source.root is None:
@@ -120,64 +125,30 @@ def main(argv):
         unlabelled = [r for r in records if not r.labelled]
         if not unlabelled:
             raise ValueError(f"{source.description} has no unlabelled training frames")
+        size = predictor.input_size
         table = pipeline.make_frame_table(unlabelled, spec, size, "unlabelled training frames")
     except (ValueError, FileNotFoundError) as e:
         raise app.UsageError(str(e)) from None
-    if model.output_shape[-1] != spec.num_maps:
-        raise app.UsageError(f"{FLAGS.checkpoint}: the model outputs {model.output_shape[-1]} "
-                             f"maps, {spec.name} needs {spec.num_maps}")
     scaled = rule.scaled(size)
-    post = evaluation.scaled_postprocess(PostprocessSettings(parse=FLAGS.parse), spec, size, True)
-    multi = spec.num_limbs > 0 and spec.max_instruments > 1
     print(f"pseudo-labelling {len(table)} unlabelled {spec.name} training frames from "
-          f"{source.description} with {prefix} at {size[0]}x{size[1]}; rule '{rule.rule}', "
-          f"parse '{post.parse}', "
+          f"{source.description} with {predictor.checkpoint} at {size[0]}x{size[1]}; rule "
+          f"'{rule.rule}', parse '{FLAGS.parse}', "
           f"thresholds at this size: multi {scaled.multi_threshold:.1f}, single "
           f"{scaled.single_threshold:.1f}, band {scaled.band[0]:.1f}..{scaled.band[1]:.1f}")
-
-    os.makedirs(FLAGS.output, exist_ok=True)
-    kept, all_tv = [], []
     progress = Progress(len(table), log_every=max(len(table) // 10, 1))
-    done = 0
-    for batch in pipeline.build_eval_dataset(spec, table, size, FLAGS.batch_size,
-                                             with_targets=False):
-        maps = model(batch["image"], training=False).numpy()
-        tvs = confidence.total_variation_np(maps)
-        for row, frame_maps, tv in zip(batch["index"].numpy(), maps, tvs):
-            record = table.records[int(row)]
-            n = (len(parse_multi_detailed(frame_maps, float(tv), spec, post, size).instruments)
-                 if multi else 1)
-            all_tv.append(float(tv))
-            if not scaled.is_confident(float(tv), n):
-                continue
-            name = pseudo_labels.map_file_name(record.split, record.sequence, record.frame_index)
-            path = os.path.join(FLAGS.output, name)
-            os.makedirs(os.path.dirname(path), exist_ok=True)
-            with open(path, "wb") as f:
-                f.write(pseudo_labels.encode_maps(frame_maps))
-            kept.append(pseudo_labels.PseudoLabel(
-                spec.name, record.split, record.sequence, record.frame_index,
-                record.image_path, float(tv), name))
-        done += len(maps)
-        progress.update(done, {"kept": len(kept)})
+    done = [0]
+
+    def on_batch(frames, kept):
+        done[0] += frames
+        progress.update(done[0], {"kept": kept})
+
+    result = write_pseudo_labels(predictor, table, rule, FLAGS.output, source, on_batch)
     progress.close()
-    settings = {
-        "checkpoint": prefix, "rule": rule.rule, "reference_size": list(rule.reference_size),
-        "thresholds": {"multi": rule.multi_threshold, "single": rule.single_threshold,
-                       "band": list(rule.band)},
-        "scaled_thresholds": {"multi": scaled.multi_threshold,
-                              "single": scaled.single_threshold, "band": list(scaled.band)},
-        "instrument_count": (f"post-processing parse '{post.parse}'" if multi
-                             else "single-instrument dataset"),
-        "data": source.description, "synthetic": source.synthetic,
-        "frames_predicted": len(all_tv), "frames_kept": len(kept),
-    }
-    pseudo_labels.write_index(FLAGS.output, kept, (size[0], size[1], spec.num_maps), size,
-                              settings)
+    kept, all_tv = result.kept, result.tv
     print(f"kept {len(kept)} of {len(all_tv)} frames ({100 * len(kept) / len(all_tv):.1f}%)")
     print(f"TV of all frames:  {distribution(all_tv)}")
     print(f"TV of kept frames: {distribution([k.tv for k in kept])}")
-    print(f"wrote {os.path.join(FLAGS.output, pseudo_labels.INDEX_NAME)}")
+    print(f"wrote {result.index}")
     return 0
 
 

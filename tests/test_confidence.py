@@ -8,7 +8,7 @@ import tensorflow as tf
 from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC
 from ssl_pose.confidence import (
     paper_output_size, scale_tv_threshold, total_variation, total_variation_np)
-from ssl_pose.training.pseudo_label import ConfidenceRule
+from ssl_pose.pseudo_labelling import ConfidenceRule
 
 # One 3x3 image, two channels. Channel 0: vertical |3|+|4|+|5| + |-2|+|-4|+|-6| = 24,
 # horizontal (1+1) + (2+2) + (0+0) = 6, so 30; channel 1 is constant (0).

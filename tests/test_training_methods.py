@@ -16,7 +16,7 @@ from ssl_pose.run_dir import restore_weights
 from ssl_pose.training import model_config, train
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn
-from ssl_pose.training.pseudo_label import ConfidenceRule
+from ssl_pose.pseudo_labelling import ConfidenceRule
 from ssl_pose.training.schedules import sigmoid_rampup
 from ssl_pose.training.mean_teacher import MeanTeacherTask
 from ssl_pose.training.supervised import SupervisedTask
