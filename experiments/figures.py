@@ -159,19 +159,6 @@ def network_inputs(records, spec, input_size, what):
     return table, images
 
 
-def parsed_frames(model, table, images, spec, input_size):
-    """``evaluation.FrameResult`` of each frame: the model's parse with the paper's
-    post-processing (the settings of the run's eval-paper evaluation)."""
-    import numpy as np
-
-    from ssl_pose import evaluation
-
-    maps = np.asarray(model(images, training=False), np.float32)[..., : spec.num_maps]
-    result = evaluation.evaluate([(np.arange(len(images)), maps, None)], list(table.records),
-                                 spec, input_size, evaluation.EvalSettings(rule="paper"))
-    return result.frames
-
-
 def _sequence_note(record, spec) -> str:
     unseen = record.sequence in spec.unseen_test_sequences
     return f"seq {record.sequence}{' (unseen)' if unseen else ''} #{record.frame_index}"
@@ -265,16 +252,19 @@ def labels_figure(rmit_records, endovis_records, title):
     return figures.title_bar(viz.contact_sheet(tiles, 2, captions, TILE_WIDTH * 4 // 3), title)
 
 
-def predictions_figure(model, records, spec, input_size, count, title):
-    """Predicted skeletons on test frames, the labels as crosses."""
+def predictions_figure(predictor, records, count, title):
+    """Predicted skeletons on test frames, the labels as crosses: the predictor's parse
+    (the paper's post-processing, the settings of the run's eval-paper evaluation)."""
     from ssl_pose import figures, metrics, viz
+    from ssl_pose.data import pipeline
 
+    spec = predictor.spec
     groups = metrics.sequence_groups(spec)
     groups.pop("all")
     chosen = pick_frames(records, count, groups)
-    table, images = network_inputs(chosen, spec, input_size, "prediction frames")
+    table = pipeline.make_frame_table(chosen, spec, predictor.input_size, "prediction frames")
     tiles, captions = [], []
-    for frame in parsed_frames(model, table, images, spec, input_size):
+    for frame in predictor.evaluate(table).frames:
         tiles.append(figures.prediction_overlay(read_rgb(frame.record.image_path),
                                                 frame.instruments, frame.record.keypoints, spec))
         error = "no match" if frame.error_px != frame.error_px else f"{frame.error_px:.1f} px"
@@ -314,9 +304,9 @@ def main(argv):
     data = _check_flags()
     output_dir = FLAGS.output_dir or os.path.join(FLAGS.results_dir, "figures")
 
-    from ssl_pose import figures
+    from ssl_pose import evaluation, figures
     from ssl_pose.data import sources
-    from ssl_pose.run_dir import load_model
+    from ssl_pose.predictor import Predictor
     from ssl_pose.reproduction.runs import CommandError, Runner
     from ssl_pose.reproduction.tables import ENDOVIS_SUPERVISED, RMIT_64
 
@@ -329,25 +319,28 @@ def main(argv):
         return 1
     os.makedirs(output_dir, exist_ok=True)
     where = "SYNTHETIC data" if data.synthetic else "real data"
-    splits, models, titles, panels = {}, {}, {}, []
+    splits, predictors, titles, panels = {}, {}, {}, []
     for dataset, (resolved, report) in runs.items():
         source = sources.resolve_source(
             dataset, data.root(dataset),
             data.endovis_labels if dataset == config.ENDOVIS else None,
             profile=data.profile.synthetic_profile or "quick")
         splits[dataset] = {s: sources.load_split(source, s)[0] for s in ("train", "test")}
-        models[dataset] = load_model(resolved.directory)[0]
+        predictors[dataset] = Predictor.from_run_dir(
+            resolved.directory, config.get_spec(dataset), resolved.input_size,
+            evaluation.EvalSettings(rule="paper"))
         titles[dataset] = (f"{dataset}: {resolved.model_name} (profile {data.profile.name}, "
                            f"{where})")
         panels.append(tv_panel(read_tv_report(report), config.get_spec(dataset),
                                titles[dataset]))
-    endovis, rmit = config.ENDOVIS_SPEC, config.RMIT_SPEC
+    endovis = config.ENDOVIS_SPEC
     attention_frames = pick_frames(splits["endovis"]["test"], ATTENTION_FRAMES,
                                    {"seen": endovis.seen_test_sequences,
                                     "unseen": endovis.unseen_test_sequences})
     outputs = {
         "fig4_attention.png": lambda: attention_figure(
-            models["endovis"], attention_frames, endovis, runs["endovis"][0].input_size,
+            predictors["endovis"].model, attention_frames, endovis,
+            predictors["endovis"].input_size,
             f"Fig. 4 analogue: attention gates, {titles['endovis']}"),
         "fig6_random_swap.png": lambda: swap_figure(
             splits["endovis"]["train"], endovis, FLAGS.seed,
@@ -356,12 +349,11 @@ def main(argv):
             splits["rmit"]["train"], splits["endovis"]["train"],
             f"Fig. 7 analogue: training labels ({where})"),
         "fig_predictions_endovis.png": lambda: predictions_figure(
-            models["endovis"], splits["endovis"]["test"], endovis,
-            runs["endovis"][0].input_size, FLAGS.frames,
+            predictors["endovis"], splits["endovis"]["test"], FLAGS.frames,
             f"Predictions (discs) and labels (crosses), {titles['endovis']}"),
         "fig_predictions_rmit.png": lambda: predictions_figure(
-            models["rmit"], splits["rmit"]["test"], rmit, runs["rmit"][0].input_size,
-            FLAGS.frames, f"Predictions (discs) and labels (crosses), {titles['rmit']}"),
+            predictors["rmit"], splits["rmit"]["test"], FLAGS.frames,
+            f"Predictions (discs) and labels (crosses), {titles['rmit']}"),
         "fig_tv_vs_error.png": lambda: figures.tv_error_plot(panels),
     }
     for name, draw in outputs.items():
