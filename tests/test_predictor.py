@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from ssl_pose import config, evaluation, run_dir
+from ssl_pose import config, run_dir
 from ssl_pose.data import pipeline, pseudo_labels, sources
 from ssl_pose.data.records import FrameRecord
 from ssl_pose.model import build_dau_net
