@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Callable, Iterator
 
+import keras
 import numpy as np
 import tensorflow as tf
 
@@ -60,12 +61,20 @@ class Prediction:
     frames: list
 
 
+def _inference_fn(model):
+    """``images -> model(images, training=False)``: traced once per input shape for a Keras
+    model (eager Keras calls cost a Python dispatch per layer), the plain call otherwise."""
+    if not isinstance(model, keras.Model):
+        return lambda images: model(images, training=False)
+    return tf.function(lambda images: model(images, training=False), reduce_retracing=True)
+
+
 class Predictor:
     """Predictions of one network, or of the oracle, on one dataset at one input size.
 
     Args:
       model: a Keras model mapping float32 ``(B, H, W, 3)`` inputs in [-1, 1] to raw maps,
-        called eagerly with ``training=False``; None for the oracle.
+        called with ``training=False`` (traced, for a ``keras.Model``); None for the oracle.
       spec: the DatasetSpec predicted (possibly ``config.with_joints`` of the dataset's): a
         model trained on the whole dataset gives the channels of its joints
         (``output_channels``).
@@ -97,6 +106,7 @@ class Predictor:
         self.input_size = (int(size[0]), int(size[1]))
         self.batch_size, self.oracle_noise, self.seed = batch_size, oracle_noise, seed
         self.checkpoint = checkpoint
+        self._forward = None if model is None else _inference_fn(model)
         self.channels = None if model is None else output_channels(
             config.get_spec(spec.name), spec, int(model.output_shape[-1]))
 
@@ -151,7 +161,7 @@ class Predictor:
         if len(shape) != 4 or shape[1:] != self.input_size + (3,):
             raise ValueError(f"images must be (batch, {self.input_size[0]}, "
                              f"{self.input_size[1]}, 3) network inputs, got shape {shape}")
-        maps = tf.cast(self.model(images, training=False), tf.float32).numpy()
+        maps = tf.cast(self._forward(images), tf.float32).numpy()
         return maps[..., self.channels]
 
     def parse(self, maps: np.ndarray, tvs: np.ndarray, windows=None) -> list:

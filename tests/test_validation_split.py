@@ -11,6 +11,7 @@ import pytest
 
 from ssl_pose import config
 from ssl_pose.data import layout, pipeline, sources
+from ssl_pose.data.augment import policies
 from ssl_pose.data.augment.policies import RANDOM_SWAP, Policy
 from ssl_pose.data.records import FrameRecord, split_validation, validation_size
 from ssl_pose.model import build_dau_net
@@ -171,11 +172,13 @@ def test_mixed_stream_keeps_the_unlabelled_frames(marked_root, reference_images)
 
 
 @pytest.mark.slow
-def test_random_swap_partners_are_never_validation_frames(marked_root):
+def test_random_swap_partners_are_never_validation_frames(marked_root, monkeypatch):
     """Every sample random-swapped: no image holds a white (validation) column, while the same
     stream without the hold-out does (so the check can see a validation partner)."""
     swap_every_sample = Policy("swap_every_sample", ((RANDOM_SWAP,),))
-    settings = tiny_settings(augment=swap_every_sample)
+    # Settings name their policy (settings.json records the name): register this one.
+    monkeypatch.setitem(policies.POLICIES, swap_every_sample.name, swap_every_sample)
+    settings = tiny_settings(augment=swap_every_sample.name)
     held_out = training_dataset_fn(settings, marked_source(marked_root, FRACTION))[0]
     images = [img for b in held_out(0).take(12) for img in b["image"].numpy()]
     assert white_columns(images) == 0
