@@ -1,8 +1,9 @@
 """Training: one custom loop (``loop``) and four methods that differ only in their loss.
 
 ``settings`` holds the hyperparameters (paper defaults), ``task`` the method interface,
-``supervised`` / ``mean_teacher`` / ``vat`` / ``pseudo_label`` the methods (the last also holds
-the pseudo labels' TV confidence rule), ``data`` the input stream of each method, ``schedules``
+``supervised`` / ``mean_teacher`` / ``vat`` / ``pseudo_label``
+the methods (the last also holds the pseudo labels' TV confidence rule), ``actions`` the
+loop's periodic work, ``data`` the input stream of each method, ``schedules``
 the ramp-up and learning rates, ``ema`` weight averages, ``checkpointing`` resumable and best
 checkpoints, ``progress`` and ``summaries`` what a run reports.
 """

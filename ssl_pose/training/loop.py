@@ -13,11 +13,14 @@ One optimizer step (``train_step``, a ``tf.function``):
    ``optimizer.apply_gradients`` (which all-reduces them by summation);
 3. the method's post-step update (mean teacher's EMA), the weight average if enabled, step + 1.
 
-Around it (eagerly): non-finite loss detection, progress, then the periodic actions
-(``ssl_pose.training.actions``: summaries, images, evaluation with a best checkpoint,
-checkpoints, in that order), clean stop on SIGINT / SIGTERM, and resumption from the
-latest checkpoint in ``model_dir`` (the input position comes from the step alone:
-``dataset_fn(start_step)`` must yield the batch of global step ``start_step + k`` as element k).
+A :class:`Trainer` (after TF Model Garden's ``base_trainer``) builds the run's state (model,
+optimizer, task, checkpoint, weight average), restores the latest checkpoint in ``model_dir``
+and owns ``train_step``. Around the step (eagerly): non-finite loss detection, progress, then
+the periodic actions (``ssl_pose.training.actions``, in this order: summaries, images,
+evaluation with a best checkpoint, checkpoints, the report of a SIGINT / SIGTERM, which stops
+the loop cleanly, and the weight average's export at the end of training). Resumption needs
+no input state: ``dataset_fn(start_step)`` must yield the batch of global step
+``start_step + k`` as element k.
 Dropout, label noise and augmentation belong to training only: evaluation calls the model with
 ``training=False``.
 """
@@ -27,8 +30,6 @@ import contextlib
 import dataclasses
 import math
 import os
-import signal
-import threading
 from typing import Callable
 
 import keras
@@ -41,12 +42,22 @@ from ssl_pose.model import (
     set_rlrelu_slope,
 )
 from ssl_pose.model.layers import draw_rlrelu_slope
-from ssl_pose.run_dir import AVERAGED_DIR, save_model_config, write_settings
+from ssl_pose.run_dir import save_model_config, write_settings
 from ssl_pose.training import checkpointing
-from ssl_pose.training.actions import PeriodicAction, StepOutcome, run_due
+from ssl_pose.training.actions import (
+    Evaluate,
+    ExportWeightAverage,
+    ImageSummaries,
+    PeriodicAction,
+    SaveCheckpoint,
+    ScalarSummaries,
+    SignalStop,
+    StepOutcome,
+    run_due,
+)
 from ssl_pose.training.ema import WeightEMA
-from ssl_pose.training.progress import Progress, format_losses
-from ssl_pose.training.schedules import current_learning_rate, learning_rate_schedule
+from ssl_pose.training.progress import Progress
+from ssl_pose.training.schedules import learning_rate_schedule
 from ssl_pose.training.settings import TrainSettings, resolve
 from ssl_pose.training.summaries import TrainingSummaries
 from ssl_pose.training.task import TOTAL, Task
@@ -109,27 +120,6 @@ def is_chief(strategy: tf.distribute.Strategy) -> bool:
         return True
     has_chief = "chief" in resolver.cluster_spec().as_dict()
     return resolver.task_type == "worker" and resolver.task_id == 0 and not has_chief
-
-
-@contextlib.contextmanager
-def _stop_on_signals(flag: dict):
-    """Within the block, SIGINT / SIGTERM set ``flag['signal']`` instead of killing the
-    process (the loop then checkpoints and returns); a second SIGINT interrupts at once."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        if flag.get("signal") is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        flag["signal"] = signal.Signals(signum).name
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 @contextlib.contextmanager
@@ -229,152 +219,185 @@ def _op_determinism(enabled: bool):
             tf_config.disable_op_determinism()
 
 
-def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config, model_fn,
-           stop_at_step, progress_stream) -> TrainResult:
-    loop = settings.loop
-    keras.utils.set_random_seed(loop.seed)
-    model_fn = model_fn or (lambda: build_dau_net(**config))
+def _write_run_files(model_dir: str, settings: TrainSettings, config: dict) -> None:
+    """``model_dir``'s ``model_config.json`` and ``settings.json`` (the folder made if needed)."""
+    os.makedirs(model_dir, exist_ok=True)
+    save_model_config(model_dir, config)
+    write_settings(model_dir, settings.to_dict())
 
-    if chief:
-        os.makedirs(model_dir, exist_ok=True)
-        save_model_config(model_dir, config)
-        write_settings(model_dir, settings.to_dict())
 
-    task = make_task(settings)
-    with _precision_policy(loop.precision), strategy.scope():
-        model = model_fn()
-        optimizer = _make_optimizer(settings)
-        optimizer.build(model.trainable_variables)
-        task.build(model, model_fn)
-        step_var = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
-        average = (WeightEMA(model, settings.optimizer.weight_average_decay, name="average")
-                   if settings.optimizer.weight_average_decay is not None else None)
-    generator = tf.random.Generator.from_seed(loop.seed)
-    slope_models = task.slope_models(model)
-    items = dict(model=model, optimizer=optimizer, step=step_var, rng=generator,
-                 seed_states=_seed_states(slope_models),
-                 dropout_seed=dropout_seed_variables(model), **task.checkpoint_items())
-    if average is not None:
-        items["weight_average"] = average.shadow
-    saver = checkpointing.CheckpointSaver(model_dir, tf.train.Checkpoint(**items),
-                                          loop.max_checkpoints, is_chief=chief)
-    saver.restore_latest()
-    start = int(step_var.numpy())
-    best = (checkpointing.BestCheckpoint(model_dir, model, config, loop.best_metric,
-                                         loop.best_mode, is_chief=chief)
-            if loop.best_metric and evaluate_fn is not None else None)
-    summaries = TrainingSummaries(model_dir, model, settings.spec, enabled=chief)
+class Trainer:
+    """One run's training state and its optimizer step (after TF Model Garden's
+    ``base_trainer``).
 
-    @tf.function(autograph=False)
-    def train_step(batch):
-        step = step_var.read_value()
-        slope = draw_rlrelu_slope(generator)
-        for m in slope_models:
+    Construction seeds Python, NumPy and TF's global RNGs with ``loop.seed``, writes the run
+    files (chief only), then builds, in this order (which fixes every initial value): the task,
+    and, in the strategy's scope under the precision policy, the student, the optimizer, the
+    task's state, the step counter and the weight average (``average``, None when off); then
+    the loop's ``tf.random.Generator`` and the checkpoint of all of them, and restores the
+    latest checkpoint of ``model_dir``.
+
+    Attributes the loop and its actions use: ``model`` (the student), ``optimizer``, ``task``,
+    ``average``, ``saver`` (the training checkpoint's CheckpointSaver), ``strategy``, ``chief``,
+    ``model_dir``, ``config`` (the model's ``build_dau_net`` arguments), ``start`` (the step
+    restored, 0 for a new run) and ``train_step(batch)``, the ``tf.function`` of one optimizer
+    step on a distributed global batch, returning its loss terms.
+    """
+
+    def __init__(self, settings: TrainSettings, model_dir: str, strategy, chief: bool,
+                 config: dict, model_fn: Callable | None):
+        loop = settings.loop
+        keras.utils.set_random_seed(loop.seed)
+        if chief:
+            _write_run_files(model_dir, settings, config)
+        self.strategy, self.chief = strategy, chief
+        self.model_dir, self.config = model_dir, config
+        self.task = make_task(settings)
+        with _precision_policy(loop.precision), strategy.scope():
+            self._build(settings, model_fn or (lambda: build_dau_net(**config)))
+        self.generator = tf.random.Generator.from_seed(loop.seed)
+        self.slope_models = self.task.slope_models(self.model)
+        self.saver = checkpointing.CheckpointSaver(model_dir, self._checkpoint(),
+                                                   loop.max_checkpoints, is_chief=chief)
+        self.saver.restore_latest()
+        self.start = int(self.step.numpy())
+        self.train_step = tf.function(self._train_step, autograph=False)
+
+    def _build(self, settings: TrainSettings, model_fn: Callable) -> None:
+        """The variables: student, optimizer, task state, step counter, weight average."""
+        self.model = model_fn()
+        self.optimizer = _make_optimizer(settings)
+        self.optimizer.build(self.model.trainable_variables)
+        self.task.build(self.model, model_fn)
+        self.step = tf.Variable(0, dtype=tf.int64, trainable=False, name="step")
+        decay = settings.optimizer.weight_average_decay
+        self.average = (WeightEMA(self.model, decay, name="average")
+                        if decay is not None else None)
+
+    def _checkpoint(self) -> tf.train.Checkpoint:
+        """Everything an exact resume needs: weights, optimizer, step, the loop's generator,
+        dropout seed states, the task's state and the weight average."""
+        items = dict(model=self.model, optimizer=self.optimizer, step=self.step,
+                     rng=self.generator, seed_states=_seed_states(self.slope_models),
+                     dropout_seed=dropout_seed_variables(self.model),
+                     **self.task.checkpoint_items())
+        if self.average is not None:
+            items["weight_average"] = self.average.shadow
+        return tf.train.Checkpoint(**items)
+
+    def _train_step(self, batch) -> dict:
+        """One optimizer step on the distributed global ``batch`` (module docstring); returns
+        the loss terms summed over replicas (float32 scalars)."""
+        step = self.step.read_value()
+        slope = draw_rlrelu_slope(self.generator)
+        for m in self.slope_models:
             set_rlrelu_slope(m, slope)
-        set_dropout_seed(model, generator.make_seeds(1)[:, 0])
-        seeds = generator.make_seeds(1)[:, 0]
-        terms = strategy.run(_replica_step, args=(batch, step, seeds))
-        totals = {k: strategy.reduce(tf.distribute.ReduceOp.SUM, v, axis=None)
+        set_dropout_seed(self.model, self.generator.make_seeds(1)[:, 0])
+        seeds = self.generator.make_seeds(1)[:, 0]
+        terms = self.strategy.run(self._replica_step, args=(batch, step, seeds))
+        totals = {k: self.strategy.reduce(tf.distribute.ReduceOp.SUM, v, axis=None)
                   for k, v in terms.items()}
-        task.after_optimizer_step()
-        if average is not None:
-            average.update()
-        step_var.assign_add(1)
+        self.task.after_optimizer_step()
+        if self.average is not None:
+            self.average.update()
+        self.step.assign_add(1)
         return totals
 
-    def _replica_step(batch, step, seeds):
+    def _replica_step(self, batch, step, seeds) -> dict:
+        """One replica's loss terms (with ``l2``, the Keras regularisation losses, when the
+        model has any), gradients and ``apply_gradients``."""
         ctx = tf.distribute.get_replica_context()
         seed = tf.random.experimental.stateless_fold_in(seeds, ctx.replica_id_in_sync_group)
-        variables = model.trainable_variables
+        variables = self.model.trainable_variables
         with tf.GradientTape() as tape:
-            terms, _ = task.compute_losses(model, batch, step, seed)
+            terms, _ = self.task.compute_losses(self.model, batch, step, seed)
             terms = dict(terms)
             total = terms[TOTAL]
-            if model.losses:
-                l2 = tf.add_n([tf.cast(x, tf.float32) for x in model.losses])
+            if self.model.losses:
+                l2 = tf.add_n([tf.cast(x, tf.float32) for x in self.model.losses])
                 terms["l2"] = l2 / ctx.num_replicas_in_sync
                 total = total + terms["l2"]
             terms[TOTAL] = total
-            scaled = optimizer.scale_loss(total) if hasattr(optimizer, "scale_loss") else total
+            scaled = (self.optimizer.scale_loss(total) if hasattr(self.optimizer, "scale_loss")
+                      else total)
         grads = tape.gradient(scaled, variables)
-        optimizer.apply_gradients(zip(grads, variables))
+        self.optimizer.apply_gradients(zip(grads, variables))
         return terms
 
+
+def _periodic_actions(settings: TrainSettings, trainer: Trainer, summaries: TrainingSummaries,
+                      progress: Progress, stop: SignalStop, evaluate_fn: Callable | None,
+                      best: checkpointing.BestCheckpoint | None) -> list[PeriodicAction]:
+    """The actions after each step, in the order they run (``ssl_pose.training.actions``):
+    evaluation only with an ``evaluate_fn``, the weight average's export only when one is kept
+    and this process is the chief."""
+    loop = settings.loop
+    actions = [
+        PeriodicAction("summaries", loop.summary_every,
+                       ScalarSummaries(summaries, trainer.optimizer, trainer.task)),
+        PeriodicAction("images", loop.image_summary_every, ImageSummaries(summaries))]
+    if evaluate_fn is not None:
+        actions.append(PeriodicAction("evaluation", loop.eval_every, Evaluate(
+            evaluate_fn, trainer.model, trainer.average, best, summaries, progress)))
+    actions += [
+        PeriodicAction("checkpoint", loop.checkpoint_every, SaveCheckpoint(trainer.saver),
+                       at_last=True),
+        PeriodicAction("signal stop", 0, stop, at_last=True)]
+    if trainer.average is not None and trainer.chief:
+        actions.append(PeriodicAction("weight average", 0, ExportWeightAverage(
+            trainer.model_dir, trainer.model, trainer.average, trainer.config, loop.iterations),
+            at_last=True))
+    return actions
+
+
+def _run_steps(trainer: Trainer, dataset_fn, end: int, iterations: int,
+               actions: list[PeriodicAction], progress: Progress, stop: SignalStop) -> list:
+    """Trains from ``trainer.start`` to step ``end`` (or to the step that sees a stop signal),
+    running the due ``actions`` after each step; returns the loss terms of every step."""
+    strategy = trainer.strategy
+    iterator = iter(strategy.experimental_distribute_dataset(dataset_fn(trainer.start)))
+    history = []
+    step = trainer.start
+    with stop.listening():
+        while step < end:
+            try:
+                batch = next(iterator)
+            except StopIteration:
+                raise RuntimeError(
+                    f"the training dataset ended after step {step}, before "
+                    f"iterations={iterations}; dataset_fn must repeat") from None
+            values = {k: float(v) for k, v in trainer.train_step(batch).items()}
+            step += 1
+            _check_finite(step, values, trainer.saver)
+            history.append(values)
+            progress.update(step, values)
+            outcome = StepOutcome(step, values, strategy.experimental_local_results(batch)[0],
+                                  last=step == end or stop.received is not None)
+            run_due(actions, outcome)
+            if outcome.last:
+                break
+    return history
+
+
+def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config, model_fn,
+           stop_at_step, progress_stream) -> TrainResult:
+    loop = settings.loop
+    trainer = Trainer(settings, model_dir, strategy, chief, config, model_fn)
+    best = (checkpointing.BestCheckpoint(model_dir, trainer.model, config, loop.best_metric,
+                                         loop.best_mode, is_chief=chief)
+            if loop.best_metric and evaluate_fn is not None else None)
+    summaries = TrainingSummaries(model_dir, trainer.model, settings.spec, enabled=chief)
+    progress = Progress(loop.iterations, trainer.start, progress_stream, loop.log_every)
+    stop = SignalStop(progress)
+    actions = _periodic_actions(settings, trainer, summaries, progress, stop, evaluate_fn, best)
     end = loop.iterations if stop_at_step is None else min(loop.iterations, stop_at_step)
     history = []
-    status = COMPLETED if start >= loop.iterations else INTERRUPTED
-    progress = Progress(loop.iterations, start, progress_stream, loop.log_every)
-
-    def write_summaries(outcome: StepOutcome) -> None:
-        scalars = {f"loss/{k}": v for k, v in outcome.values.items()}
-        scalars["learning_rate"] = current_learning_rate(optimizer)
-        scalars.update({f"method/{k}": float(v)
-                        for k, v in task.scalars(outcome.step - 1).items()})
-        summaries.scalars(outcome.step, scalars)
-        summaries.batch_scalars(outcome.step, outcome.batch)
-
-    def evaluate(outcome: StepOutcome) -> None:
-        if average is not None:
-            average.swap()
-        try:
-            metrics = {k: float(v) for k, v in evaluate_fn(model, outcome.step).items()}
-            if best is not None:
-                best.update(outcome.step, metrics)
-        finally:
-            if average is not None:
-                average.swap()
-        summaries.scalars(outcome.step, {f"eval/{k}": v for k, v in metrics.items()})
-        progress.message(f"step {outcome.step} evaluation: {format_losses(metrics)}")
-
-    actions = [
-        PeriodicAction("summaries", loop.summary_every, write_summaries),
-        PeriodicAction("images", loop.image_summary_every,
-                       lambda o: summaries.images(o.step, o.batch)),
-        PeriodicAction("evaluation", loop.eval_every if evaluate_fn is not None else 0, evaluate),
-        PeriodicAction("checkpoint", loop.checkpoint_every, lambda o: saver.save(o.step),
-                       at_last=True),
-    ]
-    step = start
-    flag: dict = {}
-    if start < end:
-        dataset = strategy.experimental_distribute_dataset(dataset_fn(start))
-        iterator = iter(dataset)
-        with _stop_on_signals(flag):
-            while step < end:
-                try:
-                    batch = next(iterator)
-                except StopIteration:
-                    raise RuntimeError(
-                        f"the training dataset ended after step {step}, before "
-                        f"iterations={loop.iterations}; dataset_fn must repeat") from None
-                values = {k: float(v) for k, v in train_step(batch).items()}
-                step += 1
-                _check_finite(step, values, saver)
-                history.append(values)
-                progress.update(step, values)
-                run_due(actions, StepOutcome(step, values,
-                                             strategy.experimental_local_results(batch)[0],
-                                             last=step == end or bool(flag)))
-                if flag:
-                    progress.message(f"{flag['signal']} received: checkpoint written at step "
-                                     f"{step}; run again with the same model_dir to resume")
-                    break
+    if trainer.start < end:
+        history = _run_steps(trainer, dataset_fn, end, loop.iterations, actions, progress, stop)
         progress.close()
-        status = COMPLETED if step >= loop.iterations else INTERRUPTED
-        if status == COMPLETED and average is not None and chief:
-            _save_average(model_dir, model, average, config, step)
     summaries.flush()
+    step = trainer.start + len(history)
     best_info = ({"metric": best.metric, "value": best.best_value, "step": best.best_step}
                  if best is not None else None)
-    return TrainResult(status, step, start, history, saver.latest, best_info)
-
-
-def _save_average(model_dir: str, model, average: WeightEMA, config: dict, step: int) -> None:
-    """Write the weight average as ``model_dir/averaged`` (loadable with ``load_model``)."""
-    directory = os.path.join(model_dir, AVERAGED_DIR)
-    average.swap()
-    try:
-        checkpointing.CheckpointSaver(directory, tf.train.Checkpoint(model=model), 1).save(step)
-    finally:
-        average.swap()
-    save_model_config(directory, config)
+    return TrainResult(COMPLETED if step >= loop.iterations else INTERRUPTED, step,
+                       trainer.start, history, trainer.saver.latest, best_info)
