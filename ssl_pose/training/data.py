@@ -17,10 +17,10 @@ import tensorflow as tf
 from ssl_pose import config
 from ssl_pose.data import pipeline, pseudo_labels, sources
 from ssl_pose.data.records import select_joints
-from ssl_pose.training.settings import MEAN_TEACHER, PSEUDO_LABEL, VAT, TrainSettings
+from ssl_pose.training.methods import REGISTRY
+from ssl_pose.training.settings import TrainSettings
 
-STREAM_OF_METHOD = {"supervised": "labelled", MEAN_TEACHER: "mixed", VAT: "mixed",
-                    PSEUDO_LABEL: "pseudo"}
+STREAM_OF_METHOD = {name: method.stream for name, method in REGISTRY.items()}
 
 
 def pipeline_settings(settings: TrainSettings) -> pipeline.PipelineSettings:

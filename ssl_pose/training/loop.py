@@ -56,11 +56,12 @@ from ssl_pose.training.actions import (
     run_due,
 )
 from ssl_pose.training.ema import WeightEMA
+from ssl_pose.training.methods import make_task
 from ssl_pose.training.progress import Progress
 from ssl_pose.training.schedules import learning_rate_schedule
 from ssl_pose.training.settings import TrainSettings, resolve
 from ssl_pose.training.summaries import TrainingSummaries
-from ssl_pose.training.task import TOTAL, Task
+from ssl_pose.training.task import TOTAL
 
 
 COMPLETED = "completed"
@@ -97,18 +98,6 @@ def model_config(settings: TrainSettings) -> dict:
         "attention": m.attention, "activation": m.activation, "dilation": m.dilation,
         "l2": float(m.l2),
     }
-
-
-def make_task(settings: TrainSettings) -> Task:
-    """The Task of ``settings.method``."""
-    from ssl_pose.training.mean_teacher import MeanTeacherTask
-    from ssl_pose.training.pseudo_label import PseudoLabelTask
-    from ssl_pose.training.supervised import SupervisedTask
-    from ssl_pose.training.vat import VATTask
-
-    tasks = {"supervised": SupervisedTask, "mean_teacher": MeanTeacherTask, "vat": VATTask,
-             "pseudo_label": PseudoLabelTask}
-    return tasks[settings.method](settings)
 
 
 def is_chief(strategy: tf.distribute.Strategy) -> bool:

@@ -16,18 +16,19 @@ from __future__ import annotations
 
 import tensorflow as tf
 
+from ssl_pose.training import methods
 from ssl_pose.training.ema import WeightEMA
 from ssl_pose.training.schedules import sigmoid_rampup
 from ssl_pose.training.task import TOTAL, Task, batch_mean, per_sample_mse
 
 
 class MeanTeacherTask(Task):
-    name = "mean_teacher"
+    method = methods.get(methods.MEAN_TEACHER)
 
     def build(self, model, model_fn):
         self.teacher = model_fn()
         self.teacher.trainable = False
-        self.ema = WeightEMA(model, self.settings.mean_teacher.ema_decay, target=self.teacher)
+        self.ema = WeightEMA(model, self.method_settings.ema_decay, target=self.teacher)
 
     def checkpoint_items(self):
         return {"teacher": self.teacher}
@@ -36,7 +37,7 @@ class MeanTeacherTask(Task):
         return [model, self.teacher]
 
     def rampup(self, step) -> tf.Tensor:
-        return sigmoid_rampup(step, self.settings.mean_teacher.rampup_steps)
+        return sigmoid_rampup(step, self.method_settings.rampup_steps)
 
     def compute_losses(self, model, batch, step, seed):
         predictions = tf.cast(model(batch["image"], training=True), tf.float32)
@@ -44,14 +45,14 @@ class MeanTeacherTask(Task):
             tf.cast(self.teacher(batch["image"], training=True), tf.float32))
         supervised = self.supervised_loss(predictions, batch)
         consistency = batch_mean(per_sample_mse(teacher, predictions))
-        weight = self.rampup(step) * self.settings.mean_teacher.consistency
+        weight = self.rampup(step) * self.method_settings.consistency
         total = supervised + weight * consistency
         terms = {"supervised": supervised, "consistency": consistency, TOTAL: total}
         return terms, predictions
 
     def scalars(self, step):
         return {"rampup_weight": self.rampup(step),
-                "consistency_weight": self.rampup(step) * self.settings.mean_teacher.consistency}
+                "consistency_weight": self.rampup(step) * self.method_settings.consistency}
 
     def after_optimizer_step(self):
         self.ema.update()

@@ -33,6 +33,7 @@ from __future__ import annotations
 import dataclasses
 
 from ssl_pose import config, confidence
+from ssl_pose.training import methods
 from ssl_pose.training.supervised import SupervisedTask
 
 RULES = ("paper", "original")
@@ -76,4 +77,4 @@ class ConfidenceRule:
 class PseudoLabelTask(SupervisedTask):
     """Supervised loss over every ``label_mask = 1`` sample: labelled and pseudo-labelled."""
 
-    name = "pseudo_label"
+    method = methods.get(methods.PSEUDO_LABEL)

@@ -16,15 +16,16 @@ from typing import Any
 from ssl_pose import config
 from ssl_pose.hardware import AUTO, resolve_precision
 from ssl_pose.data.records import check_validation_fraction
-
-SUPERVISED = "supervised"
-MEAN_TEACHER = "mean_teacher"
-VAT = "vat"
-PSEUDO_LABEL = "pseudo_label"
-METHODS = (SUPERVISED, MEAN_TEACHER, VAT, PSEUDO_LABEL)
-# Methods whose batches hold int(labelled_fraction * batch) labelled samples + the rest
-# unlabelled (mean teacher, VAT) or pseudo-labelled (pseudo-labelling).
-SEMI_SUPERVISED_METHODS = (MEAN_TEACHER, VAT, PSEUDO_LABEL)
+# The method names, and those whose batches hold int(labelled_fraction * batch) labelled
+# samples + the rest unlabelled or pseudo-labelled, from the registry (which imports nothing).
+from ssl_pose.training.methods import (  # noqa: F401 (re-exported: S.MEAN_TEACHER)
+    MEAN_TEACHER,
+    METHODS,
+    PSEUDO_LABEL,
+    SEMI_SUPERVISED_METHODS,
+    SUPERVISED,
+    VAT,
+)
 
 VAT_EXACT = "exact"
 VAT_ORIGINAL = "original"

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import tensorflow as tf
 
+from ssl_pose.training.methods import Method
 from ssl_pose.training.settings import TrainSettings
 
 TOTAL = "total"
@@ -58,12 +59,22 @@ class Task:
     scope, before the checkpoint is restored; then per step, inside the train step's
     ``tf.function``: ``compute_losses`` (replica context, under the gradient tape), the
     optimizer step, ``after_optimizer_step`` (cross-replica context).
+
+    ``method``: the subclass's registry row (``ssl_pose.training.methods``: name, input
+    stream, settings section, whether it uses unlabelled data); None on this base class.
     """
 
-    name = "task"
+    method: Method | None = None
 
     def __init__(self, settings: TrainSettings):
         self.settings = settings
+
+    @property
+    def method_settings(self):
+        """The method's own settings: the ``TrainSettings`` field ``method.settings_section``
+        (None for a method without a section)."""
+        section = self.method.settings_section
+        return None if section is None else getattr(self.settings, section)
 
     def build(self, model, model_fn) -> None:
         """Create method state. ``model_fn()`` builds a fresh model of the student's architecture

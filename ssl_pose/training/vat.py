@@ -51,6 +51,7 @@ from __future__ import annotations
 import tensorflow as tf
 
 from ssl_pose.model import set_dropout_seed
+from ssl_pose.training import methods
 from ssl_pose.training.settings import VAT_EXACT, VAT_ORIGINAL, VAT_POWER_METHODS
 from ssl_pose.training.task import TOTAL, Task, batch_mean, per_sample_mse
 
@@ -151,12 +152,12 @@ def vat_loss(model, images, clean, seed, xi: float, epsilon: float,
 
 
 class VATTask(Task):
-    name = "vat"
+    method = methods.get(methods.VAT)
 
     def compute_losses(self, model, batch, step, seed):
         predictions = tf.cast(model(batch["image"], training=True), tf.float32)
         supervised = self.supervised_loss(predictions, batch)
-        s = self.settings.vat
+        s = self.method_settings
         loss_vat = vat_loss(model, batch["image"], predictions, seed, s.xi, s.epsilon,
                             s.power_iterations, s.power_method)
         total = supervised + loss_vat
