@@ -17,10 +17,11 @@ zero targets did: the zero targets are therefore not exactly zero.
 """
 from __future__ import annotations
 
+from ssl_pose.training import methods
 from ssl_pose.training.supervised import SupervisedTask
 
 
 class PseudoLabelTask(SupervisedTask):
     """Supervised loss over every ``label_mask = 1`` sample: labelled and pseudo-labelled."""
 
-    name = "pseudo_label"
+    method = methods.get(methods.PSEUDO_LABEL)
