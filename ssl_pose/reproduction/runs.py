@@ -3,7 +3,7 @@
 A :class:`RunSpec` says what one trained model of a table is, by what differs from the paper's
 defaults (dataset, method, paper model name, a few train flags). The :class:`Runner` turns it
 into exactly the commands a user would type, runs them as subprocesses with their output
-streamed through, and caches the result::
+streamed through (or, asked to, in this interpreter: ``in_process``), and caches the result::
 
     python -m experiments.pseudo_label --checkpoint=<teacher dir> --output=<dir>/pseudo_labels ...
     python -m experiments.train --dataset=... --method=... --model_dir=<dir> ...
@@ -357,15 +357,23 @@ class Runner:
         finished one with the same settings exists.
       python: interpreter of the child commands (default: this one).
       env: environment of the child commands (default: this process's).
+      in_process: run each command's ``main`` in this interpreter (``in_process``) instead of
+        a child process, sparing a TensorFlow import per step; ``python`` and ``env`` then do
+        not apply (ValueError when given). The step markers and records are the same.
     """
 
     def __init__(self, results_dir: str, data: DataConfig, force: bool = False,
-                 python: str = sys.executable, env: dict | None = None):
+                 python: str = sys.executable, env: dict | None = None,
+                 in_process: bool = False):
+        if in_process and (python != sys.executable or env is not None):
+            raise ValueError(f"Runner(in_process=True) runs the commands in this interpreter: "
+                             f"python={python!r} and env={env!r} do not apply")
         self.results_dir = os.path.abspath(results_dir)
         self.data = data
         self.force = force
         self.python = python
         self.env = env
+        self.in_process = in_process
         self._refreshed: set[str] = set()
         self.steps: dict[str, list[StepRecord]] = {}
 
@@ -382,7 +390,7 @@ class Runner:
             return
         print(f"[run] {name} of {run_key}:\n  {command}", flush=True)
         start = time.monotonic()
-        code = subprocess.call(argv, env=self.env, cwd=REPO_ROOT)
+        code = self._execute(argv)
         elapsed = time.monotonic() - start
         if code != 0:
             raise CommandError(f"{name} of run {run_key} failed with exit code {code} (its "
@@ -390,6 +398,16 @@ class Runner:
         write_json(marker, {"settings": settings, "command": command, "wall_time_s": elapsed,
                              "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
         self.steps.setdefault(run_key, []).append(StepRecord(name, command, False, elapsed))
+
+    def _execute(self, argv: list[str]) -> int:
+        """Runs ``argv`` (``command_argv``'s ``[python, -m, module, flags...]``) in a child
+        process, or in this one with ``in_process``; returns its exit status."""
+        if not self.in_process:
+            return subprocess.call(argv, env=self.env, cwd=REPO_ROOT)
+        from ssl_pose.reproduction import in_process
+
+        module = argv[2]
+        return in_process.run_command(module, argv[3:], command_flags(module))
 
     def _refresh(self, resolved: ResolvedRun) -> None:
         """With ``force``, delete the run folder the first time this Runner meets the run."""
