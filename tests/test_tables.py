@@ -2,7 +2,9 @@
 smoke path end to end (train -> evaluate -> render) through the real commands.
 
 The end-to-end tests share one results folder for the session, so a run serves every table
-that needs it (as with ``--table=all``). By default the sweep tables (2, 4, 7, 8) are checked on
+that needs it (as with ``--table=all``); their runner runs the commands in this interpreter
+(``Runner(in_process=True)``), except in the test of a run trained then reused, which runs them
+in child processes as ``python -m experiments.tables`` does. By default the sweep tables (2, 4, 7, 8) are checked on
 two rows of Table 2 and the rows / columns whose runs other tables train anyway; ``SSL_POSE_FULL_TABLE_TESTS=1`` runs
 them whole. Tables whose commands or flags do not exist yet skip with the missing names.
 """
@@ -443,11 +445,12 @@ SUBSETS = {} if FULL else {
 
 @pytest.fixture(scope="module")
 def e2e(synthetic_data_dir, tmp_path_factory):
-    """One results folder and builder for every end-to-end test (runs are shared)."""
+    """One results folder and an in-process builder for every end-to-end test (runs are
+    shared)."""
     old = os.environ.get("SSL_POSE_DATA_DIR")
     os.environ["SSL_POSE_DATA_DIR"] = synthetic_data_dir
     results = str(tmp_path_factory.mktemp("results"))
-    builder = tables.TableBuilder(runs.Runner(results, _smoke_data()))
+    builder = tables.TableBuilder(runs.Runner(results, _smoke_data(), in_process=True))
     yield results, builder
     if old is None:
         os.environ.pop("SSL_POSE_DATA_DIR", None)
@@ -522,7 +525,9 @@ def test_three_point_tables_train_on_the_three_points(tmp_path):
 def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
     # Table 6 evaluates its run under two metric rules; the second asks for the training again
     # and gets the cache. The table that trained the run says so; a later table says reused.
-    results, builder = e2e
+    # The commands run in child processes, the runner's default.
+    results, _ = e2e
+    builder = tables.TableBuilder(runs.Runner(results, _smoke_data()))
     fresh = tables.run("fresh-for-steps", tables.ENDOVIS, dropout=0.2)
     table6 = tables.get_table(6)
     assert len(table6.evaluations()) == 2
