@@ -51,9 +51,8 @@ def command(tmp_path, monkeypatch):
 def test_each_call_parses_its_own_flags_and_leaves_the_others_as_they_were(command):
     was_parsed = FLAGS.is_parsed()
     outside = FLAGS["inproc_shared"]
-    assert in_process.run_command(command, ["--inproc_shared=given", "--inproc_status=4"],
-                                  NAMES) == 4
-    assert in_process.run_command(command, [], NAMES) == 0  # defaults again, not the last call's
+    assert in_process.run_command(command, ["--inproc_shared=given", "--inproc_status=4"]) == 4
+    assert in_process.run_command(command, []) == 0  # defaults again, not the last call's
     assert sys.modules[command].seen == [([command], "given", 4),
                                          ([command], "command default", 0)]
     assert FLAGS["inproc_shared"] is outside and outside.value == "outside"
@@ -70,27 +69,27 @@ def test_each_call_parses_its_own_flags_and_leaves_the_others_as_they_were(comma
                               "'inproc_bogus'"),
 ])
 def test_exit_status_and_message_are_a_child_processs(command, capsys, args, status, stderr):
-    assert in_process.run_command(command, args, NAMES) == status
+    assert in_process.run_command(command, args) == status
     assert stderr in capsys.readouterr().err
     assert FLAGS["inproc_shared"].value == "outside" and "inproc_end" not in FLAGS
 
 
 def test_extra_arguments_reach_main(command):
-    in_process.run_command(command, ["extra"], NAMES)
+    in_process.run_command(command, ["extra"])
     assert sys.modules[command].seen == [([command, "extra"], "command default", 0)]
 
 
 def test_the_runner_runs_its_steps_in_process_when_asked(tmp_path, monkeypatch):
     calls = []
     monkeypatch.setattr(in_process, "run_command",
-                        lambda module, args, names: calls.append((module, args, names)) or 5)
+                        lambda module, args: calls.append((module, args)) or 5)
     runner = runs.Runner(str(tmp_path), runs.DataConfig(profiles.get_profile("smoke")),
                          in_process=True)
     spec = runs.run("v", "endovis")
     with pytest.raises(runs.CommandError, match="training of run .* failed with exit code 5"):
         runner.train(spec)
-    ((module, args, names),) = calls
-    assert module == runs.TRAIN_MODULE and names == runs.command_flags(runs.TRAIN_MODULE)
+    ((module, args),) = calls
+    assert module == runs.TRAIN_MODULE
     assert f"--model_dir={runner.resolve(spec).directory}" in args
     assert args == runs.command_argv(runs.TRAIN_MODULE, runner.resolve(spec).train_flags)[3:]
 
@@ -101,3 +100,21 @@ def test_an_in_process_runner_takes_no_interpreter_or_environment(tmp_path):
         runs.Runner(str(tmp_path), data, python="/bin/py", in_process=True)
     with pytest.raises(ValueError, match=r"env=\{'A': '1'\} do not apply"):
         runs.Runner(str(tmp_path), data, env={"A": "1"}, in_process=True)
+
+
+def test_the_train_command_beside_the_tables_commands_flags_of_the_same_names(capsys):
+    from experiments import tables as tables_command
+
+    before = set(FLAGS)
+    tables_command.define_flags()  # --profile, --data_root, --endovis_labels: train's too
+    profile = FLAGS["profile"]
+    try:
+        assert in_process.run_command(runs.TRAIN_MODULE, ["--profile=smoke",
+                                                          "--dataset=kitti"]) == 1
+        assert "FATAL Flags parsing error: flag --dataset=kitti: value should be one of" \
+            in capsys.readouterr().err
+        assert FLAGS["profile"] is profile and profile.value == "quick"
+        assert "dataset" not in FLAGS and "results_dir" in FLAGS
+    finally:
+        for name in set(FLAGS) - before:
+            delattr(FLAGS, name)

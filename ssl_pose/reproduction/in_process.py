@@ -4,10 +4,11 @@ command (the tests of the paper tables; ``runs.Runner(in_process=True)``).
 
 The commands define their flags in absl's global ``FLAGS`` (``define_flags()``), and the
 train, evaluate and pseudo-label commands share flag names (``--dataset``, ``--data_root``,
-...). For one call, :func:`run_command` therefore sets aside the flags already in ``FLAGS``
-under the names the command defines (another command's, or an earlier call's), lets the
-command define its own (at their defaults), parses ``ARGS`` into them, runs its ``main``, then
-removes them and puts the set-aside flags back, values included. ``FLAGS`` is left parsed or
+...). For one call, :func:`run_command` therefore learns the names the command defines (its
+``define_flags()`` run once on an empty ``FLAGS``), sets aside the flags already in ``FLAGS``
+under those names (another command's, or an earlier call's), lets the command define its own
+(at their defaults), parses ``ARGS`` into them, runs its ``main``, then removes them and puts
+the set-aside flags back, values included. ``FLAGS`` is left parsed or
 unparsed as it was (unparsing resets every flag to its default, as ``FLAGS.unparse_flags``
 does), and absl's logging verbosity, which the commands lower, is restored.
 
@@ -32,14 +33,13 @@ from absl import app, flags, logging
 FLAGS = flags.FLAGS
 
 
-def run_command(module: str, args: Sequence[str], flag_names: set[str]) -> int:
+def run_command(module: str, args: Sequence[str]) -> int:
     """Runs ``python -m <module> <args>`` in this process; returns its exit status.
 
-    ``module`` is a command module with ``define_flags()`` and ``main(argv)``; ``flag_names``
-    the names of the flags its ``define_flags()`` defines (``runs.command_flags``).
+    ``module`` is a command module with ``define_flags()`` and ``main(argv)``.
     """
     command = importlib.import_module(module)
-    with _flags_of_one_call(command.define_flags, flag_names):
+    with _flags_of_one_call(command.define_flags):
         try:
             return _exit_status(command.main(FLAGS([module, *args])))
         except SystemExit as e:
@@ -64,13 +64,26 @@ def _exit_status(code) -> int:
     return 1
 
 
+def _names_defined_by(define) -> set[str]:
+    """The names of the flags ``define()`` defines: it runs on an empty ``FLAGS``, whose
+    state (absl keeps all of it in the object's ``__dict__``) is put back after."""
+    state = dict(FLAGS.__dict__)
+    FLAGS.__dict__.update(flags.FlagValues().__dict__)
+    try:
+        define()
+        return set(FLAGS)
+    finally:
+        FLAGS.__dict__.clear()
+        FLAGS.__dict__.update(state)
+
+
 @contextlib.contextmanager
-def _flags_of_one_call(define, flag_names: set[str]):
+def _flags_of_one_call(define):
     """Within the block, ``FLAGS`` holds the flags ``define()`` defines instead of those
-    already there under ``flag_names``; afterwards it is as before (module docstring)."""
+    already there under their names; afterwards it is as before (module docstring)."""
     was_parsed = FLAGS.is_parsed()
     verbosity = logging.get_verbosity()
-    set_aside = [_take_flag(name) for name in sorted(flag_names) if name in FLAGS]
+    set_aside = [_take_flag(name) for name in sorted(_names_defined_by(define)) if name in FLAGS]
     before = set(FLAGS)
     try:
         define()

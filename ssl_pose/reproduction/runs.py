@@ -396,8 +396,7 @@ class Runner:
             return subprocess.call(argv, env=self.env, cwd=REPO_ROOT)
         from ssl_pose.reproduction import in_process
 
-        module = argv[2]
-        return in_process.run_command(module, argv[3:], command_flags(module))
+        return in_process.run_command(argv[2], argv[3:])
 
     def _refresh(self, resolved: ResolvedRun) -> None:
         """With ``force``, delete the run folder the first time this Runner meets the run."""
