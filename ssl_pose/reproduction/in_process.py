@@ -8,17 +8,18 @@ train, evaluate and pseudo-label commands share flag names (``--dataset``, ``--d
 ``define_flags()`` run once on an empty ``FLAGS``), sets aside the flags already in ``FLAGS``
 under those names (another command's, or an earlier call's), lets the command define its own
 (at their defaults), parses ``ARGS`` into them, runs its ``main``, then removes them and puts
-the set-aside flags back, values included. ``FLAGS`` is left parsed or
-unparsed as it was (unparsing resets every flag to its default, as ``FLAGS.unparse_flags``
-does), and absl's logging verbosity, which the commands lower, is restored.
+the set-aside flags back, values included. ``FLAGS`` is left parsed or unparsed as it was
+(unparsing resets every flag to its default, as ``FLAGS.unparse_flags`` does), and absl's
+logging verbosity, which the commands lower, is restored.
 
 The exit status is the one ``python -m`` would give: what ``main`` returns (None: 0), a
 ``SystemExit``'s code, and 1 after a flag-parsing or usage error (the message on stderr,
 without the usage text ``absl.app.run`` prints before it) or any other exception (its
 traceback on stderr, as an uncaught exception prints it). The command's output goes to this
 process's stdout / stderr. Differences from a child process: the current folder is not changed
-to the repository root (the table runner passes absolute paths) and the environment is this
-process's.
+to the repository root (the table runner passes absolute paths), the environment is this
+process's, and what a command changes of the process beyond the flags stays changed (the train
+command leaves Python's, NumPy's and TensorFlow's global random generators seeded).
 """
 from __future__ import annotations
 
