@@ -18,8 +18,8 @@ postprocess: maps -> instruments for one frame, on realistic stand-ins of networ
 pipeline: images per second of the labelled EndoVis training stream (see ``bench_pipeline``).
 
 model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mixed_bfloat16:
-  inference at batch 1 and 8, and one supervised training step at batch 5 (slope draw, forward
-  with dropout, MSE, backward, Adam), each with its first call (tracing included), median and
+  inference at batch 1 and 8, and one step of the training loop's supervised Trainer at batch 5
+  (slope draw, forward with dropout, MSE, backward, Adam), each with its first call (tracing included), median and
   least time; the forward GFLOP per frame (``ssl_pose.model.flops``), the GFLOP/s each figure
   implies, and its ratio to the GFLOP/s of a single 3 x 3 convolution (64 -> 64 channels, same
   size and precision) timed in the same run, the rate this CPU attains; and the process's peak
@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import os
 import resource
+import tempfile
 import time
 
 import numpy as np
@@ -179,53 +180,62 @@ def _time_calls(fn, repeats: int) -> dict[str, float]:
 
 
 def _model_step_fns(precision: str, base_features: int, depth: int, height: int, width: int,
-                    seed: int) -> dict:
-    """Callables of one precision: 3x3 convolution, inference b1 / b8, training step b5."""
+                    seed: int, run_dir: str) -> dict:
+    """Callables of one precision: 3x3 convolution, inference b1 / b8, and the training loop's
+    own supervised step (``ssl_pose.training.loop.Trainer``, run files in ``run_dir``) at b5."""
     import keras
     import tensorflow as tf
 
-    from ssl_pose.model.dau_net import build_dau_net
-    from ssl_pose.model.layers import draw_rlrelu_slope, set_dropout_seed, set_rlrelu_slope
-    from ssl_pose.training.settings import TrainSettings
-    from ssl_pose.training.supervised import SupervisedTask
+    from ssl_pose.training import loop
+    from ssl_pose.training import settings as S
 
+    settings = S.resolve(S.TrainSettings(
+        model=S.ModelSettings(base_features=base_features, depth=depth),
+        data=S.DataSettings(input_size=(height, width)),
+        loop=S.LoopSettings(batch_size=5, seed=seed, precision=precision)))
+    trainer = loop.Trainer(settings, run_dir, tf.distribute.get_strategy(), chief=True,
+                           config=loop.model_config(settings), model_fn=None)
     old = keras.mixed_precision.global_policy()
     keras.mixed_precision.set_global_policy(precision)
     try:
-        model = build_dau_net(base_features=base_features, depth=depth, num_outputs=9)
         conv = keras.layers.Conv2D(64, 3, padding="same")
-        optimizer = keras.optimizers.Adam(1e-3, epsilon=1e-8)
-        optimizer.build(model.trainable_variables)
     finally:
         keras.mixed_precision.set_global_policy(old)
-    task = SupervisedTask(TrainSettings())
-    generator = tf.random.Generator.from_seed(seed)
     rng = np.random.default_rng(seed)
 
     def frames(batch, channels):
         return tf.constant(rng.uniform(-1, 1, (batch, height, width, channels)), tf.float32)
 
     conv_input, b1, b8 = frames(1, 64), frames(1, 3), frames(8, 3)
-    batch = {"image": frames(5, 3), "targets": frames(5, 9), "label_mask": tf.ones([5])}
+    batch = {"image": frames(5, 3), "targets": frames(5, settings.spec.num_maps),
+             "label_mask": tf.ones([5])}
+    model = trainer.model
     infer = tf.function(lambda x: model(x, training=False), autograph=False)
-
-    @tf.function(autograph=False)
-    def train_step():
-        set_rlrelu_slope(model, draw_rlrelu_slope(generator))
-        set_dropout_seed(model, generator.make_seeds(1)[:, 0])
-        with tf.GradientTape() as tape:
-            terms, _ = task.compute_losses(model, batch, tf.constant(0, tf.int64),
-                                           generator.make_seeds(1)[:, 0])
-        grads = tape.gradient(terms["total"], model.trainable_variables)
-        optimizer.apply_gradients(zip(grads, model.trainable_variables))
-        return terms["total"]
-
     return {
         "conv 3x3 64->64 b1": (tf.function(conv, autograph=False), conv_input),
         "inference b1": (infer, b1),
         "inference b8": (infer, b8),
-        "training step b5": (train_step, None),
+        "training step b5": (trainer.train_step, batch),
     }, model
+
+
+def _time_model_calls(precision: str, fns: dict, gflop: float, conv_flop: float,
+                      repeats: int) -> dict[str, dict[str, float]]:
+    """Times each ``name -> (fn, argument)`` of ``fns`` and prints its line: seconds, the
+    GFLOP/s its FLOP imply and the ratio to the convolution's rate (the first entry)."""
+    flop_per_call = {"conv 3x3 64->64 b1": conv_flop / 1e9, "inference b1": gflop,
+                     "inference b8": 8 * gflop, "training step b5": TRAIN_FLOP_FACTOR * 5 * gflop}
+    results, conv_rate = {}, None
+    for name, (fn, arg) in fns.items():
+        figures = _time_calls(lambda f=fn, a=arg: f(a), repeats)
+        figures["gflop_s"] = flop_per_call[name] / figures["median_s"]
+        conv_rate = conv_rate or figures["gflop_s"]
+        figures["ratio_to_conv"] = figures["gflop_s"] / conv_rate
+        results[f"{precision} {name}"] = figures
+        print(f"  {precision:14s} {name:20s} first {figures['first_s']:7.3f} s   median "
+              f"{figures['median_s']:7.3f} s   min {figures['min_s']:7.3f} s   "
+              f"{figures['gflop_s']:6.1f} GFLOP/s ({figures['ratio_to_conv']:.2f} x conv)")
+    return results
 
 
 def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3,
@@ -244,23 +254,13 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
     print(f"model: DAU-Net-{base_features}-{depth} at {height} x {width}, {repeats} timed calls; "
           f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     for precision in precisions:
-        fns, model = _model_step_fns(precision, base_features, depth, height, width, seed)
-        if gflop is None:
-            gflop = forward_flops(model, height, width) / 1e9
-            print(f"  forward: {gflop:.4g} GFLOP per frame (convolutions)")
-        flop_per_call = {"conv 3x3 64->64 b1": conv_flop / 1e9, "inference b1": gflop,
-                         "inference b8": 8 * gflop,
-                         "training step b5": TRAIN_FLOP_FACTOR * 5 * gflop}
-        conv_rate = None
-        for name, (fn, arg) in fns.items():
-            figures = _time_calls((lambda f=fn, a=arg: f(a) if a is not None else f()), repeats)
-            figures["gflop_s"] = flop_per_call[name] / figures["median_s"]
-            conv_rate = conv_rate or figures["gflop_s"]
-            figures["ratio_to_conv"] = figures["gflop_s"] / conv_rate
-            results[f"{precision} {name}"] = figures
-            print(f"  {precision:14s} {name:20s} first {figures['first_s']:7.3f} s   median "
-                  f"{figures['median_s']:7.3f} s   min {figures['min_s']:7.3f} s   "
-                  f"{figures['gflop_s']:6.1f} GFLOP/s ({figures['ratio_to_conv']:.2f} x conv)")
+        with tempfile.TemporaryDirectory(prefix="ssl-pose-bench-") as run_dir:
+            fns, model = _model_step_fns(precision, base_features, depth, height, width, seed,
+                                         run_dir)
+            if gflop is None:
+                gflop = forward_flops(model, height, width) / 1e9
+                print(f"  forward: {gflop:.4g} GFLOP per frame (convolutions)")
+            results.update(_time_model_calls(precision, fns, gflop, conv_flop, repeats))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak resident memory {peak_mb:.0f} MB; training GFLOP estimated as "
           f"{TRAIN_FLOP_FACTOR} x forward")
