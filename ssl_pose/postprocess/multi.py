@@ -134,8 +134,9 @@ def _thresholded_maxima(blurred: np.ndarray, kernel: np.ndarray, thresholds: np.
     """Flat indices (increasing) of the pixels of ``(H, W, J)`` ``blurred`` equal to their
     channel's maximum filter by ``kernel`` and at or above their channel's threshold."""
     local_max = cv2.dilate(blurred, kernel).reshape(blurred.shape)
-    flat = np.flatnonzero(blurred == local_max)
-    return flat[blurred.reshape(-1)[flat] >= thresholds[flat % blurred.shape[-1]]]
+    # Thresholded first: the sub-threshold background (zeros of rendered targets) equals its
+    # own maximum filter, and indexing all of it would cost more than the filter.
+    return np.flatnonzero((blurred >= thresholds) & (blurred == local_max))
 
 
 def _window_max(blurred: np.ndarray, flat: np.ndarray, window: int) -> np.ndarray:
