@@ -37,12 +37,18 @@ $(STAMP): setup.py
 	@echo $(DEVICE) > $(VENV)/.device
 	@touch $(STAMP)
 
+# The tests run in TEST_WORKERS processes (pytest-xdist; the tests of one module in one of them,
+# so a module's fixtures are built once). 2 is the CI machine's core count; TEST_WORKERS=0 runs
+# them all in this process.
+TEST_WORKERS ?= 2
+PYTEST = $(PY) -m pytest tests --strict-markers -n $(TEST_WORKERS) --dist loadscope
+
 test: $(STAMP)
-	$(PY) -m pytest tests --strict-markers --durations=15
+	$(PYTEST) --durations=15
 
 # The tests not marked slow (tests/conftest.py says what slow means).
 test-fast: $(STAMP)
-	$(PY) -m pytest tests --strict-markers -m "not slow" --durations=10
+	$(PYTEST) -m "not slow" --durations=10
 
 bench: $(STAMP)
 	$(PY) -m experiments.benchmark

@@ -39,5 +39,5 @@ setup(
         "absl-py>=2.1,<3",
         "matplotlib>=3.8,<4",
     ],
-    extras_require={"test": ["pytest>=8,<9"]},
+    extras_require={"test": ["pytest>=8,<9", "pytest-xdist>=3.5,<4"]},
 )

@@ -5,17 +5,28 @@ Tests marked ``slow`` take seconds rather than a fraction of one: they run comma
 processes, train a model, go end to end (a whole command in-process, a whole real test split)
 or trace large TensorFlow graphs; ``pytest -m "not slow"`` (``make test-fast``) leaves them
 out.
+
+``make test`` runs the suite in parallel worker processes (pytest-xdist, ``-n``, tests of one
+module in one worker). The session fixtures that build data or train a model build it once
+for all the workers (``_built_once``), and each worker runs TensorFlow, and the commands it
+starts, on one intra-op thread (``TF_NUM_INTRAOP_THREADS``) unless the environment sets one:
+the workers, not the threads of one op, share the cores.
 """
 import collections
+import contextlib
+import fcntl
 import io
 import json
 import os
+import shutil
 import subprocess
 import sys
 
 import pytest
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+if os.environ.get("PYTEST_XDIST_WORKER"):  # set before TensorFlow is imported; inherited
+    os.environ.setdefault("TF_NUM_INTRAOP_THREADS", "1")
 
 ENDOVIS_LABELS_ENV = "SSL_POSE_ENDOVIS_LABELS"
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -158,17 +169,50 @@ def endovis_labels_dir():
     return path
 
 
+def _built_once(tmp_path_factory, name, build):
+    """The folder ``name`` that ``build(folder)`` fills, built once per test run: in the
+    session's temporary folder, or under pytest-xdist in the folder the workers share, where
+    the first worker to ask builds it under a file lock and the others wait and reuse it.
+    Returns the folder's path (str)."""
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent
+    folder = base / name
+    with open(base / f"{name}.lock", "w") as lock, _locked(lock):
+        if not (base / f"{name}.built").exists():
+            shutil.rmtree(folder, ignore_errors=True)  # an earlier worker's failed build
+            folder.mkdir()
+            build(str(folder))
+            (base / f"{name}.built").touch()
+    return str(folder)
+
+
+@contextlib.contextmanager
+def _locked(file):
+    fcntl.flock(file, fcntl.LOCK_EX)
+    try:
+        yield
+    finally:
+        fcntl.flock(file, fcntl.LOCK_UN)
+
+
 @pytest.fixture(scope="session")
 def synthetic_data_dir(tmp_path_factory):
-    """A data folder holding the smoke-profile synthetic stand-in of both datasets.
+    """A data folder holding the smoke-profile synthetic stand-in of both datasets, built once
+    per test run (``_built_once``).
 
     Laid out as ``$SSL_POSE_DATA_DIR`` expects (``synthetic/<dataset>-smoke``), so commands run
     with ``SSL_POSE_DATA_DIR`` set to it find the data without generating it again.
     """
+    return _built_once(tmp_path_factory, "data", _make_smoke_data)
+
+
+def _make_smoke_data(base):
+    """Generates the smoke stand-in of both datasets under ``base`` (``SSL_POSE_DATA_DIR``
+    layout)."""
     from ssl_pose.data import layout
     from ssl_pose.data.synthetic import ensure_synthetic
 
-    base = tmp_path_factory.mktemp("data")
     old = os.environ.get("SSL_POSE_DATA_DIR")
     os.environ["SSL_POSE_DATA_DIR"] = str(base)
     try:
@@ -179,7 +223,6 @@ def synthetic_data_dir(tmp_path_factory):
             del os.environ["SSL_POSE_DATA_DIR"]
         else:
             os.environ["SSL_POSE_DATA_DIR"] = old
-    return str(base)
 
 
 @pytest.fixture(scope="session")
@@ -218,7 +261,8 @@ def _train_tiny_run(dataset, data_root, model_dir):
 
 @pytest.fixture(scope="session")
 def tiny_endovis_run(smoke_endovis_root, tmp_path_factory):
-    """A run directory of the smoke profile's EndoVis network, trained once per session on
-    the EndoVis smoke stand-in (``_train_tiny_run``). Shared: read it, write nothing into it."""
-    return _train_tiny_run("endovis", smoke_endovis_root,
-                           str(tmp_path_factory.mktemp("tiny_endovis_run")))
+    """A run directory of the smoke profile's EndoVis network, trained once per test run
+    (``_built_once``) on the EndoVis smoke stand-in (``_train_tiny_run``). Shared: read it,
+    write nothing into it."""
+    return _built_once(tmp_path_factory, "tiny_endovis_run",
+                       lambda folder: _train_tiny_run("endovis", smoke_endovis_root, folder))
