@@ -3,10 +3,11 @@ smoke path end to end (train -> evaluate -> render) through the real commands.
 
 The end-to-end tests share one results folder for the session, so a run serves every table
 that needs it (as with ``--table=all``); their runner runs the commands in this interpreter
-(``Runner(in_process=True)``), except in the test of a run trained then reused, which runs them
-in child processes as ``python -m experiments.tables`` does. By default the sweep tables (2, 4, 7, 8) are checked on
-two rows of Table 2 and the rows / columns whose runs other tables train anyway; ``SSL_POSE_FULL_TABLE_TESTS=1`` runs
-them whole.
+(``Runner(in_process=True)``). The runner's child processes, as ``python -m experiments.tables``
+starts them, are checked with the stand-in interpreter (``fake_python``): their command lines,
+exit statuses and outputs. By default the sweep tables (2, 4, 7, 8) are checked on two rows of
+Table 2 and the rows / columns whose runs other tables train anyway;
+``SSL_POSE_FULL_TABLE_TESTS=1`` runs them whole.
 """
 import csv
 import dataclasses
@@ -557,9 +558,7 @@ def test_three_point_tables_train_on_the_three_points(tmp_path):
 def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
     # Table 6 evaluates its run under two metric rules; the second asks for the training again
     # and gets the cache. The table that trained the run says so; a later table says reused.
-    # The commands run in child processes, the runner's default.
-    results, _ = e2e
-    builder = tables.TableBuilder(runs.Runner(results, _smoke_data()))
+    _, builder = e2e
     fresh = tables.run("fresh-for-steps", tables.ENDOVIS, settings={"model.dropout": 0.2})
     table6 = tables.get_table(6)
     assert len(table6.evaluations()) == 2
