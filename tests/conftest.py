@@ -151,6 +151,20 @@ def fake_python(tmp_path, monkeypatch):
     return FakePython(str(wrapper), calls)
 
 
+@pytest.fixture(autouse=True)
+def _flags_defined_by_a_test_removed_after():
+    """The absl flags a test defines (a command's, run in this process) leave the
+    process-wide ``FLAGS`` after it, so that a later test can define another command's flags
+    of the same names (``--data_root`` is the tables', the figures' and evaluate's), whatever
+    order the tests run in."""
+    from absl import flags
+
+    before = set(flags.FLAGS)
+    yield
+    for name in set(flags.FLAGS) - before:
+        delattr(flags.FLAGS, name)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def _frame_cache_in_tmp(tmp_path_factory):
     """Keep the resized-frame cache of the whole session (and its subprocesses) in a temporary

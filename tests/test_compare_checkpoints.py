@@ -88,16 +88,6 @@ def _compare(run_command, args, smoke_root, expect_ok=True):
                        expect_ok=expect_ok)
 
 
-@pytest.fixture(autouse=True)
-def _command_flags_removed_after():
-    """The command's flags (experiments.evaluate's and its own) leave the process-wide absl
-    FLAGS after each test, so that other commands run in-process later can define theirs."""
-    before = set(flags.FLAGS)
-    yield
-    for name in set(flags.FLAGS) - before:
-        delattr(flags.FLAGS, name)
-
-
 def _compare_in_process(args, smoke_root):
     """Runs the command's main in this process (for the checks that fail before any work)."""
     from experiments import compare_checkpoints
