@@ -337,14 +337,14 @@ def test_table_layout_from_metrics(tmp_path, fake_python):
     assert pl_train["pseudo_label_dir"].endswith("pseudo_labels")
     table5 = builder.build(tables.get_table(5))
     assert table5.panels[1].ours[(0, 0)] == pytest.approx((25.0,))  # original rule: 0.25
-    assert any("without the TV-gated" in n for n in table5.notes)
     # Table 5 under both parses: the same trained model evaluated twice more.
     assert [p.title for p in table5.panels] == [
         f"{tables.RULE_TITLES[rule]}; parse: {parse}"
         for parse in ("paper", "extended") for rule in ("paper", "original")]
-    assert any(n.startswith("EndoVis instruments are formed by the paper's parse")
-               for n in table5.notes)
-    assert any("'parse: extended' panels" in n for n in table5.notes)
+    # The table's own note, what each parse is, then what its evaluate flag changes.
+    assert [n[:40] for n in table5.notes] == [
+        tables.ORIGINAL_RULE_NOTE[:40], "EndoVis instruments are formed by the pa",
+        "The 'parse: extended' panels parse the s", "Post-processing without the TV-gated hig"]
     table5_evals = [c[1] for c in calls() if c[0] == "experiments.evaluate"
                     and c[1].get("tv_boost") == "false"]
     assert {e["checkpoint"] for e in table5_evals} == {table5.runs[0]["directory"]}

@@ -117,7 +117,8 @@ class TableDef:
     ``parses`` (``PostprocessSettings.parse``; one panel per pair, see ``evaluations``).
 
     ``eval_flags``: extra evaluate flags of every evaluation (tests/test_tables.py checks that
-    the evaluate command defines them). ``notes``: printed under the table.
+    the evaluate command defines them), and ``eval_flag_notes`` what they change. Printed under
+    the table: ``notes``, then what each parse is (``parse_notes``), then ``eval_flag_notes``.
     """
 
     number: int
@@ -128,6 +129,7 @@ class TableDef:
     rules: tuple[str, ...] = ("paper",)
     parses: tuple[str, ...] = ("paper",)
     eval_flags: tuple[tuple[str, object], ...] = ()
+    eval_flag_notes: tuple[str, ...] = ()
     notes: tuple[str, ...] = ()
 
     @property
@@ -333,8 +335,9 @@ TABLES: dict[int, TableDef] = {t.number: t for t in (
         _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("seen", "unseen")),
         rules=("paper", "original"), parses=("paper", "extended"),
         eval_flags=_TABLE5_TV_FLAG,
-        notes=(ORIGINAL_RULE_NOTE,
-               "Post-processing without the TV-gated high-boost of the connection maps.")),
+        eval_flag_notes=("Post-processing without the TV-gated high-boost of the connection "
+                         "maps.",),
+        notes=(ORIGINAL_RULE_NOTE,)),
     TableDef(
         6, "EndoVis supervised baseline, unseen instruments, TV-gated post-processing",
         "Keypoint", _joint_rows(ENDOVIS), _metric_columns(ENDOVIS_SUPERVISED, ("unseen",)),
@@ -461,7 +464,8 @@ class TableBuilder:
                                 tuple(r.title for r in table.rows), tuple(columns), ours,
                                 published))
         return TableResult(table.number, table.title, self._header(table),
-                           panels, list(table.notes) + table.parse_notes(),
+                           panels,
+                           [*table.notes, *table.parse_notes(), *table.eval_flag_notes],
                            self._run_records(table, metrics_by_run, since))
 
     def _header(self, table: TableDef) -> list[str]:
