@@ -333,10 +333,16 @@ def _pseudo_maps_fn(folder: str, labels, header, input_size):
     return fn
 
 
+# The map functions are written as graph code (no Python control flow on tensors), so tf.data
+# traces them as they are: autograph's source conversion of them (augmentation, target
+# rendering, frame loading) cost seconds of CPU in every process that built a pipeline.
+_graph_fn = tf.autograph.experimental.do_not_convert
+
+
 def _stream(n: int, start: int, fn, batch: int, parallel: int) -> tf.data.Dataset:
     """Samples start, start+1, ... mapped by ``fn`` in order and batched."""
     ds = tf.data.Dataset.range(start, np.iinfo(np.int64).max)
-    ds = ds.map(fn, num_parallel_calls=parallel, deterministic=True)
+    ds = ds.map(_graph_fn(fn), num_parallel_calls=parallel, deterministic=True)
     ds = ds.ignore_errors(log_warning=True)
     return ds.batch(batch, drop_remainder=True)
 
@@ -384,7 +390,7 @@ def build_train_dataset(stream: str, spec: config.DatasetSpec, labelled: FrameTa
         n_rows = len(unlabelled)
     other = _stream(n_rows, start_step * n_other, other_fn, n_other, settings.parallel_calls)
     ds = tf.data.Dataset.zip(lab, other).map(
-        lambda a, b: {k: tf.concat([a[k], b[k]], axis=0) for k in a})
+        _graph_fn(lambda a, b: {k: tf.concat([a[k], b[k]], axis=0) for k in a}))
     return ds.prefetch(tf.data.AUTOTUNE)
 
 
@@ -399,8 +405,8 @@ def build_eval_dataset(spec: config.DatasetSpec, table: FrameTable, input_size,
             out["targets"] = loader.maps(i)
         return out
 
-    ds = tf.data.Dataset.range(len(table)).map(fn, num_parallel_calls=tf.data.AUTOTUNE,
-                                               deterministic=True)
+    ds = tf.data.Dataset.range(len(table)).map(
+        _graph_fn(fn), num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
     return ds.ignore_errors(log_warning=True).batch(batch_size).prefetch(tf.data.AUTOTUNE)
 
 
@@ -413,4 +419,5 @@ def build_target_dataset(spec: config.DatasetSpec, table: FrameTable, input_size
         return {"index": i, "targets": loader.maps(i)}
 
     ds = tf.data.Dataset.range(len(table)).batch(batch_size)
-    return ds.map(fn, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True).prefetch(2)
+    return ds.map(_graph_fn(fn), num_parallel_calls=tf.data.AUTOTUNE,
+                  deterministic=True).prefetch(2)
