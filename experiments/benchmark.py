@@ -23,7 +23,8 @@ model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mi
   included), median and least time; the forward GFLOP per frame (``ssl_pose.model.flops``),
   the GFLOP/s each figure implies, and its ratio to the GFLOP/s of a single 3 x 3 convolution
   (64 -> 64 channels, same size and precision) timed in the same run, the rate this CPU
-  attains; and the process's peak resident memory. Only ratios within one run compare well on a shared host.
+  attains; and the process's peak resident memory. Only ratios within one run compare well on
+  a shared host.
 """
 from __future__ import annotations
 
