@@ -95,6 +95,53 @@ def run_script():
     return run
 
 
+@pytest.fixture(scope="session")
+def run_in_process():
+    """``run_in_process(name, *args, env=None, expect_ok=True)``: runs ``experiments.<name>
+    ARGS`` in this interpreter (``ssl_pose.reproduction.in_process.run_command``: the exit
+    status a child process would give) with ``os.environ`` updated by ``env`` for the call (a
+    value of None removes the variable), and returns a ``subprocess.CompletedProcess`` of that
+    status and the command's captured stdout and stderr, as ``run_command`` does.
+
+    For tests of what a command does rather than of its process: it saves the child's start
+    (an interpreter importing TensorFlow). The working folder stays this process's, so pass
+    absolute paths."""
+    def run(name, *args, env=None, expect_ok=True):
+        from ssl_pose.reproduction import in_process
+
+        module = f"experiments.{name}"
+        stdout, stderr = io.StringIO(), io.StringIO()
+        with _environment(env), contextlib.redirect_stdout(stdout), \
+                contextlib.redirect_stderr(stderr):
+            status = in_process.run_command(module, list(args))
+        proc = subprocess.CompletedProcess([module, *args], status, stdout.getvalue(),
+                                           stderr.getvalue())
+        if expect_ok:
+            assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+        return proc
+    return run
+
+
+@contextlib.contextmanager
+def _environment(env):
+    """Within the block, ``os.environ`` is updated by ``env`` (None removes a variable);
+    afterwards those variables are as before."""
+    saved = {name: os.environ.get(name) for name in env or {}}
+    try:
+        for name, value in (env or {}).items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 # The stand-in commands run by ``fake_python``: every call is logged; ``FAKE_FAIL=<module>``
 # makes that command exit with status 3; pseudo_label makes its output folder; evaluate writes
 # a hand-made metrics.json (per-joint values that tell the joints and metric rules apart) and,
@@ -227,16 +274,9 @@ def _make_smoke_data(base):
     from ssl_pose.data import layout
     from ssl_pose.data.synthetic import ensure_synthetic
 
-    old = os.environ.get("SSL_POSE_DATA_DIR")
-    os.environ["SSL_POSE_DATA_DIR"] = str(base)
-    try:
+    with _environment({"SSL_POSE_DATA_DIR": str(base)}):
         for dataset in ("endovis", "rmit"):
             ensure_synthetic(dataset, "smoke", root=layout.default_synthetic_root(dataset, "smoke"))
-    finally:
-        if old is None:
-            del os.environ["SSL_POSE_DATA_DIR"]
-        else:
-            os.environ["SSL_POSE_DATA_DIR"] = old
 
 
 @pytest.fixture(scope="session")

@@ -11,7 +11,6 @@ import os
 import numpy as np
 import pytest
 import tensorflow as tf
-from absl import app, flags
 
 from ssl_pose import config, metrics
 from ssl_pose.data import pipeline, sources
@@ -88,18 +87,10 @@ def _compare(run_command, args, smoke_root, expect_ok=True):
                        expect_ok=expect_ok)
 
 
-def _compare_in_process(args, smoke_root):
-    """Runs the command's main in this process (for the checks that fail before any work)."""
-    from experiments import compare_checkpoints
-
-    compare_checkpoints.define_flags()
-    flags.FLAGS.unparse_flags()
-    flags.FLAGS(["compare_checkpoints", "--dataset=endovis", f"--data_root={smoke_root}",
-                 *args])
-    try:
-        return compare_checkpoints.main([])
-    finally:
-        flags.FLAGS.unparse_flags()
+def _compare_here(run_in_process, args, smoke_root, expect_ok=True):
+    """Runs the command in this process (``run_in_process``)."""
+    return run_in_process("compare_checkpoints", "--dataset=endovis",
+                          f"--data_root={smoke_root}", *args, expect_ok=expect_ok)
 
 
 def _metric_cells(folder):
@@ -173,15 +164,15 @@ def test_the_same_weights_ours_and_original_agree(models, smoke_endovis_root, tm
 
 
 @pytest.mark.slow
-def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path):
+def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path, run_in_process):
     """B's maps are all -1: no peaks, so B finds nothing, its TV is 0 and the map difference
     is the mean of (maps_A + 1) ** 2, computed here from the TF1 graph's maps."""
     out, overlays = tmp_path / "compare", tmp_path / "overlays"
-    _compare_in_process([f"--original_checkpoint={models['original']}",
-                         f"--original_checkpoint_b={models['constant']}", f"--output_dir={out}",
-                         f"--overlays={overlays}", "--disagreements=2", "--parse=extended",
-                         *SIZE_FLAGS],
-                        smoke_endovis_root)
+    _compare_here(run_in_process, [f"--original_checkpoint={models['original']}",
+                                   f"--original_checkpoint_b={models['constant']}",
+                                   f"--output_dir={out}", f"--overlays={overlays}",
+                                   "--disagreements=2", "--parse=extended", *SIZE_FLAGS],
+                  smoke_endovis_root)
     spec, records = config.ENDOVIS_SPEC, models["records"]
     assert json.loads((out / "comparison.json").read_text())["postprocess"]["parse"] == "extended"
     cells = _metric_cells(out)
@@ -214,11 +205,17 @@ def test_a_network_against_a_constant_one(models, smoke_endovis_root, tmp_path):
 
 
 @pytest.mark.slow
-def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root, tmp_path):
+def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root, tmp_path,
+                                                     run_in_process):
     def error(*args):
-        with pytest.raises(app.UsageError) as caught:
-            _compare_in_process([f"--output_dir={tmp_path / 'out'}", *args], smoke_endovis_root)
-        return str(caught.value)
+        """The one-line usage error of the command with ARGS (its stderr after the name)."""
+        proc = _compare_here(run_in_process, [f"--output_dir={tmp_path / 'out'}", *args],
+                             smoke_endovis_root, expect_ok=False)
+        assert proc.returncode == 1
+        (line,) = proc.stderr.strip().splitlines()
+        prefix = "experiments.compare_checkpoints: "
+        assert line.startswith(prefix), line
+        return line[len(prefix):]
 
     ours, original = f"--checkpoint={models['ours']}", f"--original_checkpoint={models['original']}"
     assert error(ours).startswith("give exactly two of --checkpoint, --original_checkpoint, "

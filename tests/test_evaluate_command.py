@@ -1,4 +1,5 @@
-"""The evaluate command end to end, in subprocesses as a user runs it."""
+"""The evaluate command end to end: a checkpoint's evaluation in a child process as a user
+runs it, the oracle's and the refusals of bad flags in this process (``run_in_process``)."""
 import json
 import os
 
@@ -11,13 +12,15 @@ from ssl_pose.data.records import FrameRecord
 
 
 @pytest.fixture
-def evaluate(run_command, synthetic_data_dir):
-    """``evaluate(args, expect_ok=True)``: the evaluate command in a child process, reading the
-    smoke stand-in through ``SSL_POSE_DATA_DIR``."""
-    def run(args, expect_ok=True):
-        return run_command("evaluate", *args, expect_ok=expect_ok, timeout=300,
-                           env={"SSL_POSE_DATA_DIR": synthetic_data_dir,
-                                "TF_CPP_MIN_LOG_LEVEL": "2"})
+def evaluate(run_command, run_in_process, synthetic_data_dir):
+    """``evaluate(args, expect_ok=True, child=False)``: the evaluate command, reading the
+    smoke stand-in through ``SSL_POSE_DATA_DIR``, in this process or a child one."""
+    def run(args, expect_ok=True, child=False):
+        env = {"SSL_POSE_DATA_DIR": synthetic_data_dir}
+        if child:
+            return run_command("evaluate", *args, expect_ok=expect_ok, timeout=300,
+                               env={**env, "TF_CPP_MIN_LOG_LEVEL": "2"})
+        return run_in_process("evaluate", *args, expect_ok=expect_ok, env=env)
     return run
 
 
@@ -67,7 +70,8 @@ def test_checkpoint_evaluation_writes_overlays_and_tv_report(tiny_endovis_run, e
     out, overlays = tmp_path / "eval", tmp_path / "overlays"
     proc = evaluate(["--dataset=endovis", f"--checkpoint={tiny_endovis_run}", "--profile=smoke",
                      "--input_height=32", "--input_width=40", f"--output_dir={out}",
-                     f"--overlays={overlays}", "--metric_rule=strict", "--parse=extended"])
+                     f"--overlays={overlays}", "--metric_rule=strict", "--parse=extended"],
+                    child=True)
     assert "rule 'strict'" in proc.stdout and "parse 'extended'" in proc.stdout
     summary = json.loads((out / "metrics.json").read_text())
     # 32 x 40 is an eighth of 256 x 320 per side: 21 -> 2.6 -> 3, 20 -> 2.5 -> 3.

@@ -209,26 +209,10 @@ def test_bad_flags_fail_before_work(synthetic_data_dir, tmp_path, run_command):
     assert not os.path.exists(tmp_path / "runs")
 
 
-def _figures_in_process(args):
-    """``python -m experiments.figures ARGS`` in this process (TensorFlow is imported once
-    for the whole file): flags parsed as app.run does, then main; the flags are reset after."""
-    from absl import flags
-
-    from experiments import figures as command
-
-    command.define_flags()
-    argv = ["experiments.figures"] + args
-    flags.FLAGS(argv)
-    try:
-        return command.main(argv[:1])
-    finally:
-        flags.FLAGS.unparse_flags()
-
-
 @pytest.mark.slow
 def test_command_draws_every_figure_from_the_cached_table_runs(synthetic_data_dir, tmp_path,
                                                                fake_python, monkeypatch,
-                                                               capsys):
+                                                               run_in_process):
     from ssl_pose.reproduction.runs import EvalSpec
     from ssl_pose.reproduction.tables import ENDOVIS_SUPERVISED, RMIT_64
 
@@ -240,11 +224,9 @@ def test_command_draws_every_figure_from_the_cached_table_runs(synthetic_data_di
     for run_spec, spec in ((ENDOVIS_SUPERVISED, ENDOVIS), (RMIT_64, RMIT)):
         runner.evaluate(run_spec, EvalSpec("paper"))
         _save_tiny_model(runner.resolve(run_spec).directory, spec)
-    capsys.readouterr()
     out = tmp_path / "figs"
-    assert _figures_in_process(["--profile=smoke", f"--results_dir={tmp_path / 'results'}",
-                                f"--output_dir={out}", "--frames=4"]) == 0
-    printed = capsys.readouterr().out
+    printed = run_in_process("figures", "--profile=smoke", f"--results_dir={tmp_path / 'results'}",
+                             f"--output_dir={out}", "--frames=4").stdout
     assert "[run]" not in printed and printed.count("[cache]") == 4
     expected = {  # name: (minimum height, minimum width)
         "fig4_attention.png": (3 * 200, 3 * 360), "fig6_random_swap.png": (2 * 200, 3 * 360),

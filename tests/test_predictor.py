@@ -222,14 +222,14 @@ def test_pseudo_labels_keep_by_the_parsed_instrument_count(tmp_path):
 
 @pytest.mark.slow
 def test_evaluate_command_and_periodic_evaluation_give_the_same_metrics(
-        tiny_endovis_run, smoke_endovis_root, synthetic_data_dir, run_command, tmp_path):
+        tiny_endovis_run, smoke_endovis_root, synthetic_data_dir, run_in_process, tmp_path):
     from ssl_pose.training import settings as S
     from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
 
     out = tmp_path / "eval"
-    run_command("evaluate", f"--checkpoint={tiny_endovis_run}", "--profile=smoke",
-                f"--output_dir={out}", "--batch_size=3",
-                env={"SSL_POSE_DATA_DIR": synthetic_data_dir})
+    run_in_process("evaluate", f"--checkpoint={tiny_endovis_run}", "--profile=smoke",
+                   f"--output_dir={out}", "--batch_size=3",
+                   env={"SSL_POSE_DATA_DIR": synthetic_data_dir})
     written = json.loads((out / "metrics.json").read_text())
     with open(os.path.join(tiny_endovis_run, run_dir.SETTINGS_FILE)) as f:
         settings = S.from_dict(json.load(f))

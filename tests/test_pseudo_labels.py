@@ -35,32 +35,20 @@ def test_index_round_trip_and_missing_folder_error(tmp_path):
 # --- the pseudo_label command with a stand-in network whose outputs are known ---------------
 
 SIZE = (64, 80)  # a quarter of EndoVis's 256 x 320 per side: TV thresholds scale by 1/4
-STAND_IN = r'''
-import sys
-import numpy as np
-import tensorflow as tf
-import ssl_pose.run_dir
-
-maps = np.load(sys.argv[1])
-
-
 class StandIn:
-    """Returns the saved maps of frame i for the i-th frame it is given, whatever the image."""
-    output_shape = (None,) + maps.shape[1:]
-    seen = 0
+    """A network stand-in that returns the maps of frame ``i % len(maps)`` for the i-th frame
+    it is given, whatever the image."""
+
+    def __init__(self, maps):
+        self.maps = maps
+        self.output_shape = (None,) + maps.shape[1:]
+        self.seen = 0
 
     def __call__(self, images, training=False):
         n = int(images.shape[0])
-        out = maps[[(StandIn.seen + i) % len(maps) for i in range(n)]]
-        StandIn.seen += n
+        out = self.maps[[(self.seen + i) % len(self.maps) for i in range(n)]]
+        self.seen += n
         return tf.constant(out)
-
-
-ssl_pose.run_dir.load_model = lambda path: (StandIn(), path)
-from experiments import pseudo_label
-sys.argv = ["pseudo_label"] + sys.argv[2:]
-pseudo_label.run()
-'''
 
 
 def _instrument_maps(instruments, weight=1.0):
@@ -96,7 +84,8 @@ def _tv(maps):  # anisotropic total variation, computed here independently
 @pytest.mark.parametrize("parse", ["paper", "extended"])
 def test_pseudo_label_command_counts_instruments_with_the_parse(parse, synthetic_data_dir,
                                                                smoke_endovis_root, tmp_path,
-                                                               run_script):
+                                                               run_in_process, monkeypatch):
+    from ssl_pose import run_dir
     from ssl_pose.data import sources
 
     two = _instrument_maps([LEFT, RIGHT])
@@ -108,17 +97,16 @@ def test_pseudo_label_command_counts_instruments_with_the_parse(parse, synthetic
     # pass the multi threshold (between the two TVs); the one-instrument frame passes the
     # single threshold (half its TV) but not the multi one; the flat frame passes neither.
     multi, single = 4 * (tv_one + tv_two) / 2, 4 * tv_one / 2
-    np.save(tmp_path / "maps.npy", frames)
     model_dir = tmp_path / "model"
     model_dir.mkdir()
     (model_dir / "model_config.json").write_text(json.dumps({"depth": 3}))
+    monkeypatch.setattr(run_dir, "load_model", lambda path: (StandIn(frames), path))
     out = tmp_path / "pseudo"
-    run_script(STAND_IN, str(tmp_path / "maps.npy"), f"--checkpoint={model_dir}",
-               f"--output={out}", "--profile=smoke", f"--input_height={SIZE[0]}",
-               f"--input_width={SIZE[1]}", f"--multi_threshold={multi}",
-               f"--single_threshold={single}", f"--parse={parse}", "--batch_size=4",
-               env={"SSL_POSE_DATA_DIR": synthetic_data_dir, "TF_CPP_MIN_LOG_LEVEL": "2"},
-               timeout=300)
+    run_in_process("pseudo_label", f"--checkpoint={model_dir}", f"--output={out}",
+                   "--profile=smoke", f"--input_height={SIZE[0]}", f"--input_width={SIZE[1]}",
+                   f"--multi_threshold={multi}", f"--single_threshold={single}",
+                   f"--parse={parse}", "--batch_size=4",
+                   env={"SSL_POSE_DATA_DIR": synthetic_data_dir})
     source = sources.resolve_source("endovis", data_root=smoke_endovis_root)
     unlabelled = [r for r in sources.load_split(source, "train")[0] if not r.labelled]
     # The paper's parse sees one instrument beside the blob (kept at the single threshold);

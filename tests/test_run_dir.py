@@ -122,22 +122,22 @@ def test_export_of_a_run_uses_its_dataset_and_trained_size(tmp_path):
 
 
 @pytest.mark.slow
-def test_exported_run_gives_evaluate_s_total_variation(tmp_path, synthetic_data_dir, run_command):
+def test_exported_run_gives_evaluate_s_total_variation(tmp_path, synthetic_data_dir,
+                                                        run_in_process):
     """The same frames through ``export``'s SavedModel and through ``evaluate`` (which takes
     the size from the run) give the same per-frame TV; at RMIT's paper size it would be about
     six times larger (TV grows with the image side)."""
     _, run = _run_directory(tmp_path / "run")
     export(run, str(tmp_path / "saved"))
     predictions = tmp_path / "predictions.json"
-    env = {"SSL_POSE_DATA_DIR": synthetic_data_dir, "TF_CPP_MIN_LOG_LEVEL": "2"}
+    env = {"SSL_POSE_DATA_DIR": synthetic_data_dir}
     args = [f"--checkpoint={run}/{AVERAGED_DIR}", "--profile=smoke",
             f"--output_dir={tmp_path / 'eval'}"]
-    refused = run_command("evaluate", *args, "--dataset=endovis", env=env, expect_ok=False,
-                          timeout=300)
+    refused = run_in_process("evaluate", *args, "--dataset=endovis", env=env, expect_ok=False)
     assert refused.returncode == 1
     assert "--dataset=endovis but the model of" in refused.stderr and "is for rmit" in refused.stderr
     assert not os.path.exists(tmp_path / "eval")
-    proc = run_command("evaluate", *args, f"--predictions={predictions}", env=env, timeout=300)
+    proc = run_in_process("evaluate", *args, f"--predictions={predictions}", env=env)
     assert "rmit test" in proc.stdout
     frames = read_json(str(predictions))["frames"]
     assert len(frames) >= 4

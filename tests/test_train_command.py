@@ -1,5 +1,6 @@
-"""`python -m experiments.train` as a user runs it: a short run on the smoke stand-in, resumed
-through a flagfile, and every bad input refused with its reason before training."""
+"""`python -m experiments.train` as a user runs it: a short run on the smoke stand-in (a child
+process), resumed through a flagfile, and every bad input refused with its reason before
+training; the pseudo-label command that feeds it."""
 import json
 import os
 import textwrap
@@ -20,23 +21,27 @@ def _env(data_dir):
 
 
 @pytest.fixture(scope="module")
-def train(run_command, synthetic_data_dir):
-    """``train(args) -> stdout``: the train command in a child process on the smoke stand-in;
-    the test fails unless it exits with status 0."""
-    def run(args):
+def train(run_command, run_in_process, synthetic_data_dir):
+    """``train(args, in_process=False) -> stdout``: the train command on the smoke stand-in,
+    in a child process as a user runs it, or in this one; the test fails unless it exits with
+    status 0."""
+    def run(args, in_process=False):
+        if in_process:
+            return run_in_process("train", *args, env=_env(synthetic_data_dir)).stdout
         return run_command("train", *args, env=_env(synthetic_data_dir), timeout=300).stdout
     return run
 
 
 @pytest.fixture(scope="module")
 def sup_run(train, tmp_path_factory):
-    """A 2-step supervised run, then resumed to 4 steps from a flagfile."""
+    """A 2-step supervised run (a child process), then resumed to 4 steps from a flagfile (in
+    this process)."""
     model_dir = tmp_path_factory.mktemp("run") / "supervised"
     first = train([*TINY, "--iterations=2", f"--model_dir={model_dir}"])
     flagfile = model_dir.parent / "flags.txt"
     flagfile.write_text("\n".join([*TINY, "--iterations=4",
                                    f"--model_dir={model_dir}"]) + "\n")
-    second = train([f"--flagfile={flagfile}"])
+    second = train([f"--flagfile={flagfile}"], in_process=True)
     return model_dir, first, second
 
 
@@ -66,7 +71,7 @@ def test_run_writes_resolved_settings_and_resumes(sup_run):
 def test_selection_run_holds_out_and_evaluates_the_validation_split(train, tmp_path):
     model_dir = tmp_path / "selected"
     out = train([*TINY, "--iterations=2", "--eval_every=1", "--best_metric=map_mse",
-                 "--best_mode=min", f"--model_dir={model_dir}"])
+                 "--best_mode=min", f"--model_dir={model_dir}"], in_process=True)
     # smoke: 2, 1, 1, 1 labelled frames per training sequence; ceil(0.1 * n) = 1 each
     assert ("validation split: 4 labelled training frames held out of training "
             "(train1: 1, train2: 1, train3: 1, train4: 1)") in out
@@ -138,7 +143,7 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
 def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(tiny_endovis_run,
                                                                 synthetic_data_dir,
                                                                 smoke_endovis_root, tmp_path,
-                                                                run_command):
+                                                                run_command, run_in_process):
     from ssl_pose.data import pseudo_labels
 
     model_dir = tiny_endovis_run
@@ -156,8 +161,8 @@ def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(tiny_endovis_ru
     from ssl_pose.confidence import total_variation_np
 
     assert total_variation_np(maps) == pytest.approx(labels[0].tv, rel=1e-2)
-    again = run_command("pseudo_label", f"--checkpoint={model_dir}", f"--output={folder}",
-                        env=env, expect_ok=False, timeout=300)
+    again = run_in_process("pseudo_label", f"--checkpoint={model_dir}", f"--output={folder}",
+                           env=env, expect_ok=False)
     assert again.returncode != 0 and "pass --overwrite" in again.stderr
     # the training input of --method=pseudo_label: 4 labelled + 1 pseudo-labelled, all mask 1,
     # the pseudo target being one of the written maps

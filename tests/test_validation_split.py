@@ -240,10 +240,9 @@ def test_rmit_smoke_split_holds_the_first_labelled_frame_of_each_sequence(smoke_
 
 
 @pytest.mark.slow
-def test_evaluate_command_reads_the_validation_split(marked_root, tmp_path, run_command):
+def test_evaluate_command_reads_the_validation_split(marked_root, tmp_path, run_in_process):
     def evaluate(*args, expect_ok=True):
-        return run_command("evaluate", *args, env={"TF_CPP_MIN_LOG_LEVEL": "3"}, timeout=300,
-                           expect_ok=expect_ok)
+        return run_in_process("evaluate", *args, expect_ok=expect_ok)
 
     labels = f"--endovis_labels={layout.endovis_labels_dir(marked_root)}"
     proc = evaluate("--oracle", labels, "--split=validation", "--validation_fraction=0.4",
