@@ -4,6 +4,7 @@ import dataclasses
 import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -17,7 +18,7 @@ import tensorflow as tf
 
 from ssl_pose.data import sources
 from ssl_pose.model import build_dau_net
-from ssl_pose.run_dir import load_model, restore_weights
+from ssl_pose.run_dir import load_model, load_model_config, restore_weights
 from ssl_pose.training import NonFiniteLossError, model_config, train
 from ssl_pose.training import settings as S
 from ssl_pose.training.data import training_dataset_fn
@@ -201,14 +202,19 @@ def test_best_checkpoint_keeps_the_best_evaluation(source, tmp_path):
 
 
 @pytest.mark.slow
-def test_model_dir_of_another_architecture_is_refused_before_training(source, tmp_path):
-    first = tiny_settings(iterations=1)
-    train(first, pipeline_fn(first, source), str(tmp_path), progress_stream=quiet())
+def test_model_dir_of_another_architecture_is_refused_before_training(source, tmp_path,
+                                                                       tiny_endovis_run):
+    run = tmp_path / "run"
+    shutil.copytree(tiny_endovis_run, run)
+    files = sorted(os.listdir(run))
+    recorded = load_model_config(str(run))["base_features"]
     other = tiny_settings(iterations=2)
-    other = dataclasses.replace(other, model=dataclasses.replace(other.model, base_features=8))
-    with pytest.raises(ValueError, match=r"different architecture.*base_features.*\(4, 8\)"):
-        train(other, pipeline_fn(other, source), str(tmp_path), progress_stream=quiet())
-    assert tf.train.latest_checkpoint(str(tmp_path)).endswith("ckpt-1")
+    other = dataclasses.replace(other, model=dataclasses.replace(other.model,
+                                                                 base_features=2 * recorded))
+    with pytest.raises(ValueError, match=rf"different architecture.*base_features.*"
+                                         rf"\({recorded}, {2 * recorded}\)"):
+        train(other, pipeline_fn(other, source), str(run), progress_stream=quiet())
+    assert sorted(os.listdir(run)) == files
 
 
 @pytest.mark.slow

@@ -214,11 +214,26 @@ def test_vat_total_for_one_batch_with_dropout():
     assert float(terms["total"]) == pytest.approx(supervised + vat, rel=1e-4)
 
 
+EMA_DECAY = 0.9
+
+
+@pytest.fixture(scope="module")
+def mean_teacher_run(smoke_source, tmp_path_factory):
+    """A 2-step mean-teacher run (EMA decay 0.9, consistency 1, ramp-up over 2 steps, dropout
+    0.1) checkpointed after each step: ``(settings, model_dir)``."""
+    base = tiny_settings("mean_teacher", iterations=2, checkpoint_every=1)
+    settings = dataclasses.replace(
+        base, model=dataclasses.replace(base.model, dropout=0.1),
+        mean_teacher=S.MeanTeacherSettings(ema_decay=EMA_DECAY, consistency=1.0, rampup_steps=2))
+    model_dir = tmp_path_factory.mktemp("mean_teacher")
+    train(settings, dataset_fn(settings, smoke_source), str(model_dir), progress_stream=_Null())
+    return settings, model_dir
+
+
 @pytest.mark.slow
-def test_the_loop_seeds_the_students_dropout_and_checkpoints_it(smoke_source, tmp_path):
-    settings = tiny_settings("mean_teacher", iterations=1)
-    train(settings, dataset_fn(settings, smoke_source), str(tmp_path), progress_stream=_Null())
-    reader = tf.train.load_checkpoint(str(tmp_path))
+def test_the_loop_seeds_the_students_dropout_and_checkpoints_it(mean_teacher_run):
+    _, model_dir = mean_teacher_run
+    reader = tf.train.load_checkpoint(str(model_dir))
     names = [k for k in reader.get_variable_to_shape_map() if k.startswith("dropout_seed/")]
     assert len(names) == 2
     assert [bool(reader.get_tensor(k)) for k in names if reader.get_tensor(k).ndim == 0] == [True]
@@ -254,26 +269,20 @@ def test_each_method_trains_and_writes_a_checkpoint(method, smoke_source, tmp_pa
 
 
 @pytest.mark.slow
-def test_mean_teacher_weights_follow_the_ema_recurrence(smoke_source, tmp_path):
+def test_mean_teacher_weights_follow_the_ema_recurrence(mean_teacher_run):
     """After each of 2 steps, teacher_k == d * teacher_{k-1} + (1 - d) * student_k for every
     weight, with teacher_0 = the initial student (rebuilt from the run's seed)."""
-    decay = 0.9
-    base = tiny_settings("mean_teacher", iterations=2)
-    settings = dataclasses.replace(
-        base, model=dataclasses.replace(base.model, dropout=0.1),
-        mean_teacher=S.MeanTeacherSettings(ema_decay=decay, consistency=1.0, rampup_steps=2))
+    settings, model_dir = mean_teacher_run
     config = model_config(S.resolve(settings))
     keras.utils.set_random_seed(settings.loop.seed)
     student0 = build_dau_net(**config)
     expected = [w.numpy() for w in student0.weights]
     for k in (1, 2):
-        train(settings, dataset_fn(settings, smoke_source), str(tmp_path), stop_at_step=k,
-              progress_stream=_Null())
         student, teacher = build_dau_net(**config), build_dau_net(**config)
         ckpt = tf.train.Checkpoint(model=student, teacher=teacher)
-        ckpt.restore(tf.train.latest_checkpoint(str(tmp_path))).expect_partial()
+        ckpt.restore(str(model_dir / f"ckpt-{k}")).expect_partial()
         students = [w.numpy() for w in student.weights]
-        expected = [decay * t + (1 - decay) * s for t, s in zip(expected, students)]
+        expected = [EMA_DECAY * t + (1 - EMA_DECAY) * s for t, s in zip(expected, students)]
         assert len(teacher.weights) == len(students) > 0
         for t, e, s in zip(teacher.weights, expected, students):
             np.testing.assert_allclose(t.numpy(), e, rtol=1e-5, atol=1e-7)
