@@ -385,20 +385,13 @@ def test_sweep_and_rmit_layouts_from_metrics(tmp_path, fake_python):
     assert table4.paper[(3, 0)] == (0.002288,)
 
 
-EVALUATE_FLAGS = """
-import json
-from absl import flags
-from experiments import evaluate
+def test_the_evaluate_command_defines_every_flag_the_tables_pass():
+    from absl import flags
 
-evaluate.define_flags()
-print(json.dumps(sorted(flags.FLAGS)))
-"""
+    from experiments import evaluate
 
-
-@pytest.mark.slow
-def test_the_evaluate_command_defines_every_flag_the_tables_pass(tmp_path, run_script):
-    proc = run_script(EVALUATE_FLAGS)
-    defined = set(json.loads(proc.stdout.strip().splitlines()[-1]))
+    evaluate.define_flags()  # removed after the test (conftest)
+    defined = set(flags.FLAGS)
     builder_flags = {"dataset", "checkpoint", "output_dir", "metric_rule", runs.PARSE_FLAG,
                      "input_height", "input_width", runs.CROPS_FLAG, "joints", "profile",
                      "data_root", "endovis_labels"}
@@ -574,12 +567,16 @@ def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
 
 
 @pytest.mark.slow
-def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir, run_command):
-    results, _ = e2e
+def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir, run_command,
+                                                run_in_process):
+    """Table 1 in this process, Table 6 in a child process as a user runs it, its run
+    trained and evaluated already (by the end-to-end test of Table 6, or here)."""
+    results, builder = e2e
+    builder.build(tables.get_table(6))
     env = {"SSL_POSE_DATA_DIR": synthetic_data_dir, "TF_CPP_MIN_LOG_LEVEL": "2"}
-    for number in (1, 6):
-        proc = run_command("tables", f"--table={number}", "--profile=smoke",
-                           f"--results_dir={results}", env=env)
+    for number, run in ((1, run_in_process), (6, run_command)):
+        proc = run("tables", f"--table={number}", "--profile=smoke", f"--results_dir={results}",
+                   env=env)
         assert f"# Table {number}" in proc.stdout
         for suffix in ("md", "csv", "tex", "json"):
             assert os.path.isfile(os.path.join(results, f"table{number}", f"table{number}.{suffix}"))
@@ -587,12 +584,11 @@ def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir, run_co
     assert "[run]" not in proc.stdout
 
 
-@pytest.mark.slow
-def test_tables_command_rejects_bad_flags(run_command):
-    proc = run_command("tables", "--table=13", expect_ok=False)
+def test_tables_command_rejects_bad_flags(run_in_process):
+    proc = run_in_process("tables", "--table=13", expect_ok=False)
     assert proc.returncode != 0 and "--table=13: expected 1..12 or 'all'" in proc.stderr
-    proc = run_command("tables", "--table=3", "--profile=smoke", "--rmit_root=/nonexistent",
-                       expect_ok=False)
+    proc = run_in_process("tables", "--table=3", "--profile=smoke", "--rmit_root=/nonexistent",
+                          expect_ok=False)
     assert proc.returncode != 0 and "runs on the synthetic stand-in" in proc.stderr
 
 
