@@ -61,12 +61,15 @@ class Prediction:
     frames: list
 
 
-def _inference_fn(model):
-    """``images -> model(images, training=False)``: traced once per input shape for a Keras
-    model (eager Keras calls cost a Python dispatch per layer), the plain call otherwise."""
+def _inference_fn(model, input_size):
+    """``images -> model(images, training=False)`` for float32 ``(B, H, W, 3)`` images at
+    ``input_size``: for a Keras model traced once, for any batch size (eager Keras calls cost
+    a Python dispatch per layer, and a trace per batch size would trace again for a table's
+    shorter last batch); the plain call otherwise."""
     if not isinstance(model, keras.Model):
         return lambda images: model(images, training=False)
-    return tf.function(lambda images: model(images, training=False), reduce_retracing=True)
+    signature = [tf.TensorSpec((None, *input_size, 3), tf.float32)]
+    return tf.function(lambda images: model(images, training=False), input_signature=signature)
 
 
 class Predictor:
@@ -106,7 +109,7 @@ class Predictor:
         self.input_size = (int(size[0]), int(size[1]))
         self.batch_size, self.oracle_noise, self.seed = batch_size, oracle_noise, seed
         self.checkpoint = checkpoint
-        self._forward = None if model is None else _inference_fn(model)
+        self._forward = None if model is None else _inference_fn(model, self.input_size)
         self.channels = None if model is None else output_channels(
             config.get_spec(spec.name), spec, int(model.output_shape[-1]))
 
