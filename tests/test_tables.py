@@ -10,7 +10,6 @@ Table 2 and the rows / columns whose runs other tables train anyway;
 ``SSL_POSE_FULL_TABLE_TESTS=1`` runs them whole.
 """
 import csv
-import dataclasses
 import io
 import json
 import os
@@ -528,14 +527,21 @@ def _check_outputs(result, definition, directory):
 def test_table_end_to_end(number, e2e):
     results, builder = e2e
     definition = tables.get_table(number).subset(**SUBSETS.get(number, {}))
+    # A run trained by an earlier table of this module (Table 6's by Table 5) is reused: its
+    # one training step says so; a run this table trains says it was not.
+    trained_before = {resolved.key: os.path.isfile(os.path.join(resolved.directory,
+                                                                runs.TRAIN_MARKER))
+                      for resolved in (runs.resolve(spec, _smoke_data(), results)
+                                       for spec in definition.runs())}
     result = builder.build(definition)
     doc = _check_outputs(result, definition, os.path.join(results, f"table{number}"))
     for record in doc["runs"]:
         folders = sorted(record["metrics"])
         assert [f.split("-")[1] for f in folders] == sorted(
             rule for rule, _ in definition.evaluations()), folders
-    if number == 6:  # Table 5 trained the same run: its training is reused
-        assert [s["reused"] for s in doc["runs"][0]["steps"] if s["step"] == "training"] == [True]
+        training = [(s["reused"], s["wall_time_s"] > 0) for s in record["steps"]
+                    if s["step"] == "training"]
+        assert training == [(trained_before[record["key"]], True)], record["key"]
 
 
 def test_three_point_tables_train_on_the_three_points(tmp_path):
@@ -545,25 +551,6 @@ def test_three_point_tables_train_on_the_three_points(tmp_path):
             ("Tip1", "Tip2", "Shaft")
     assert "3-point annotation" in tables.get_table(10).notes[0]
     assert "joints" not in runs.resolve(tables.RMIT_64, _smoke_data(), str(tmp_path)).train_flags
-
-
-@pytest.mark.slow
-def test_a_run_trained_by_the_table_is_reported_as_trained_then_as_reused(e2e):
-    # Table 6 evaluates its run under two metric rules; the second asks for the training again
-    # and gets the cache. The table that trained the run says so; a later table says reused.
-    _, builder = e2e
-    fresh = tables.run("fresh-for-steps", tables.ENDOVIS, settings={"model.dropout": 0.2})
-    table6 = tables.get_table(6)
-    assert len(table6.evaluations()) == 2
-    definition = dataclasses.replace(
-        table6, columns=tuple(dataclasses.replace(c, run=fresh) for c in table6.columns))
-
-    def training_steps():
-        (record,) = builder.build(definition).runs
-        return [(s["reused"], s["wall_time_s"] > 0) for s in record["steps"] if s["step"] == "training"]
-
-    assert training_steps() == [(False, True)]
-    assert training_steps() == [(True, True)]
 
 
 @pytest.mark.slow
