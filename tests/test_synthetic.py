@@ -1,6 +1,7 @@
 """Synthetic stand-in: layout, label format, counts, determinism, drawing, regeneration."""
 import json
 import os
+import shutil
 
 import cv2
 import numpy as np
@@ -230,8 +231,9 @@ def test_unseen_geometry_differs_from_training():
 
 
 @pytest.mark.slow
-def test_ensure_synthetic_reuses_and_regenerates(tmp_path):
+def test_ensure_synthetic_reuses_and_regenerates(tmp_path, smoke_rmit_root):
     root = str(tmp_path / "rmit-smoke")
+    shutil.copytree(smoke_rmit_root, root)  # as ensure_synthetic generated it (conftest)
     assert ensure_synthetic("rmit", "smoke", root=root, seed=0) == root
     sentinel = os.path.join(root, "sentinel")
     open(sentinel, "w").close()
