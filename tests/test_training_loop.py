@@ -117,7 +117,9 @@ def test_nan_loss_stops_with_step_and_term_and_keeps_last_checkpoint(source, tmp
 
 
 @pytest.mark.slow
-def test_sigterm_checkpoints_and_stops_cleanly_then_resumes(source, tmp_path):
+def test_sigterm_checkpoints_its_step_and_stops_cleanly(source, tmp_path):
+    """The checkpoint written on SIGTERM holds the step reached (what a resumed run starts
+    from: test_resumed_run_ends_with_identical_weights) and the weights."""
     def send_sigterm(step):
         if int(step) == 2:
             os.kill(os.getpid(), signal.SIGTERM)
@@ -130,11 +132,10 @@ def test_sigterm_checkpoints_and_stops_cleanly_then_resumes(source, tmp_path):
     assert result.checkpoint == str(tmp_path / f"ckpt-{result.step}")
     assert "SIGTERM received" in out.getvalue()
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
-    again = train(dataclasses.replace(settings, loop=dataclasses.replace(
-        settings.loop, iterations=result.step + 2)), pipeline_fn(settings, source),
-        str(tmp_path), progress_stream=quiet())
-    assert (again.start_step, again.step, again.status) == (result.step, result.step + 2,
-                                                            "completed")
+    reader = tf.train.load_checkpoint(result.checkpoint)
+    assert reader.get_tensor("step/.ATTRIBUTES/VARIABLE_VALUE") == result.step
+    model, prefix = load_model(str(tmp_path))
+    assert prefix == result.checkpoint and len(model.weights) > 0
 
 
 @pytest.mark.slow
