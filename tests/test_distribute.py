@@ -1,6 +1,7 @@
 """The training loop under tf.distribute, in subprocesses (logical devices and TF_CONFIG must be
 set before TensorFlow initialises): MirroredStrategy over two logical CPUs follows the
-single-device loss curve; MultiWorkerMirroredStrategy with two local workers trains."""
+single-device loss curve and gives each replica its own dropout masks;
+MultiWorkerMirroredStrategy with two local workers trains."""
 import json
 import os
 import socket
@@ -8,6 +9,7 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 
 TIMEOUT = 240
@@ -35,6 +37,9 @@ def dataset_fn(settings, root):
 '''
 
 MIRRORED = COMMON + '''
+from ssl_pose.model import build_dau_net, set_dropout_seed
+from ssl_pose.training.vat import vat_loss
+
 cpu = tf.config.list_physical_devices("CPU")[0]
 tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * 2)
 root, out = sys.argv[1], sys.argv[2]
@@ -42,8 +47,28 @@ settings = tiny(4, "mean_teacher")
 single = train(settings, dataset_fn(settings, root), out + "/single")
 strategy = tf.distribute.MirroredStrategy(["/cpu:0", "/cpu:1"])
 mirrored = train(settings, dataset_fn(settings, root), out + "/mirrored", strategy=strategy)
-print(json.dumps({"replicas": strategy.num_replicas_in_sync,
-                  "single": single.history, "mirrored": mirrored.history}))
+
+# Dropout seeds per replica: two passes of one step's seed, and VAT's loss, on each replica.
+with strategy.scope():
+    model = build_dau_net(base_features=4, depth=2, num_outputs=9, dropout=0.3)
+x = tf.ones([1, 16, 16, 3])
+
+@tf.function
+def step(seed):
+    set_dropout_seed(model, seed)
+    def replica():
+        out = model(x, training=True)
+        again = model(x, training=True)
+        loss = vat_loss(model, x, out, tf.constant([1, 2]), 1e-6, 1.0, method="original")
+        return out, again, loss
+    return strategy.run(replica)
+
+seeded = []
+for seed in ([1, 2], [1, 2], [3, 4]):
+    local = [strategy.experimental_local_results(t) for t in step(tf.constant(seed))]
+    seeded.append([[t.numpy().tolist() for t in ts] for ts in local])
+print(json.dumps({"replicas": strategy.num_replicas_in_sync, "single": single.history,
+                  "mirrored": mirrored.history, "seeded": seeded}))
 '''
 
 MULTI_WORKER = COMMON + '''
@@ -85,9 +110,15 @@ def _free_ports(n):
     return ports
 
 
-def test_mirrored_run_follows_the_single_device_loss_curve(smoke_endovis_root, tmp_path,
-                                                          repo_root):
-    result = _result(_run(repo_root, MIRRORED, [smoke_endovis_root, str(tmp_path)]))
+@pytest.fixture(scope="module")
+def mirrored(smoke_endovis_root, tmp_path_factory, repo_root):
+    """The output of MIRRORED, run once in a child process (two logical CPUs)."""
+    return _result(_run(repo_root, MIRRORED,
+                        [smoke_endovis_root, str(tmp_path_factory.mktemp("mirrored"))]))
+
+
+def test_mirrored_run_follows_the_single_device_loss_curve(mirrored):
+    result = mirrored
     assert result["replicas"] == 2
     assert len(result["single"]) == len(result["mirrored"]) == 4
     for single, mirrored in zip(result["single"], result["mirrored"]):
@@ -96,6 +127,19 @@ def test_mirrored_run_follows_the_single_device_loss_curve(smoke_endovis_root, t
             assert mirrored[key] == pytest.approx(single[key], rel=1e-4, abs=1e-7), key
     # the run learned something, so the comparison is not between two constant curves
     assert result["single"][-1]["supervised"] != result["single"][0]["supervised"]
+
+
+def test_dropout_seed_under_mirrored_strategy_differs_per_replica(mirrored):
+    """One seed gives each replica its own masks, the same for every pass of the step; the
+    seed, not the call, sets them (the VAT passes rely on it)."""
+    runs = [[[np.array(t) for t in ts] for ts in run] for run in mirrored["seeded"]]
+    (out1, again1, loss1), (out2, _, _), (out3, _, _) = runs
+    np.testing.assert_array_equal(out1[0], again1[0])  # one seed: the same masks per replica
+    np.testing.assert_array_equal(out1[1], again1[1])
+    assert np.abs(out1[0] - out1[1]).max() > 1e-3  # replicas draw their own masks
+    np.testing.assert_array_equal(out1[0], out2[0])  # the seed, not the call, sets the masks
+    assert np.abs(out1[0] - out3[0]).max() > 1e-3
+    assert all(np.isfinite(v) for v in loss1)
 
 
 def test_multi_worker_run_of_two_local_processes_completes(smoke_endovis_root, tmp_path,

@@ -1,9 +1,6 @@
 """VAT's adversarial direction against the network's explicit input Jacobian, the shared dropout
-masks it relies on (eagerly, in tf.function, under tf.distribute, in checkpoints), and its loss
-term computed by hand."""
-import json
-import textwrap
-
+masks it relies on (eagerly, in tf.function, in checkpoints; under tf.distribute in
+test_distribute.py), and its loss term computed by hand."""
 import keras
 import numpy as np
 import pytest
@@ -203,49 +200,3 @@ def test_checkpoints_of_plain_keras_dropout_models_still_restore(monkeypatch, tm
     assert [w.path for w in new.weights] == [w.path for w in old.weights]
     for a, b in zip(new.weights, old.weights):
         np.testing.assert_array_equal(a.numpy(), b.numpy())
-
-
-MIRRORED = '''
-import json
-import numpy as np
-import tensorflow as tf
-from ssl_pose.model import build_dau_net, set_dropout_seed
-from ssl_pose.training.vat import vat_loss
-cpu = tf.config.list_physical_devices("CPU")[0]
-tf.config.set_logical_device_configuration(cpu, [tf.config.LogicalDeviceConfiguration()] * 2)
-strategy = tf.distribute.MirroredStrategy(["/cpu:0", "/cpu:1"])
-with strategy.scope():
-    model = build_dau_net(base_features=4, depth=2, num_outputs=9, dropout=0.3)
-x = tf.ones([1, 16, 16, 3])
-
-@tf.function
-def step(seed):
-    set_dropout_seed(model, seed)
-    def replica():
-        out = model(x, training=True)
-        again = model(x, training=True)
-        loss = vat_loss(model, x, out, tf.constant([1, 2]), 1e-6, 1.0, method="original")
-        return out, again, loss
-    return strategy.run(replica)
-
-result = []
-for seed in ([1, 2], [1, 2], [3, 4]):
-    out, again, loss = step(tf.constant(seed))
-    local = [strategy.experimental_local_results(t) for t in (out, again, loss)]
-    result.append([[t.numpy().tolist() for t in ts] for ts in local])
-print(json.dumps(result))
-'''
-
-
-@pytest.mark.slow
-def test_dropout_seed_under_mirrored_strategy_differs_per_replica(run_script):
-    proc = run_script(textwrap.dedent(MIRRORED), timeout=240, env={"TF_CPP_MIN_LOG_LEVEL": "3"})
-    runs = [[[np.array(t) for t in ts] for ts in run]
-            for run in json.loads(proc.stdout.splitlines()[-1])]
-    (out1, again1, loss1), (out2, _, _), (out3, _, _) = runs
-    np.testing.assert_array_equal(out1[0], again1[0])  # one seed: the same masks per replica
-    np.testing.assert_array_equal(out1[1], again1[1])
-    assert np.abs(out1[0] - out1[1]).max() > 1e-3  # replicas draw their own masks
-    np.testing.assert_array_equal(out1[0], out2[0])  # the seed, not the call, sets the masks
-    assert np.abs(out1[0] - out3[0]).max() > 1e-3
-    assert all(np.isfinite(v) for v in loss1)
