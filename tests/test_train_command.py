@@ -3,7 +3,6 @@ process), resumed through a flagfile, and every bad input refused with its reaso
 training; the pseudo-label command that feeds it."""
 import json
 import os
-import textwrap
 
 import numpy as np
 import pytest
@@ -85,28 +84,9 @@ def test_selection_run_holds_out_and_evaluates_the_validation_split(train, tmp_p
     assert best["metric"] == "map_mse" and best["step"] in (1, 2)
 
 
-BAD_INPUTS = '''
-import json, sys
-from absl import app
-from experiments import train as cmd
-
-cmd.define_flags()
-results = []
-for argv in json.loads(sys.argv[1]):
-    try:
-        cmd.FLAGS.unparse_flags()
-        cmd.FLAGS(["train", *argv])
-        cmd.main(["train"])
-        results.append("no error")
-    except (app.UsageError, Exception) as e:
-        results.append(f"{type(e).__name__}: {e}")
-print(json.dumps(results))
-'''
-
-
 @pytest.mark.slow
 def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data_dir, tmp_path,
-                                                         run_script):
+                                                         run_in_process):
     model_dir, _, _ = sup_run
     fresh = str(tmp_path / "fresh")
     cases = [
@@ -129,12 +109,11 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
         (["--eval_every=1", "--best_metric=unseen/f1"],
          "--best_metric=unseen/f1 is not among the results of evaluating the validation split"),
     ]
-    argvs = [[*TINY, f"--model_dir={fresh}", "--iterations=1", *args] for args, _ in cases]
-    proc = run_script(textwrap.dedent(BAD_INPUTS), json.dumps(argvs), timeout=300,
-                      env={**_env(synthetic_data_dir), "TF_CONFIG": None})
-    messages = json.loads(proc.stdout.strip().splitlines()[-1])
-    for (args, expected), message in zip(cases, messages):
-        assert expected in message, (args, message)
+    env = {**_env(synthetic_data_dir), "TF_CONFIG": None}
+    for args, expected in cases:
+        proc = run_in_process("train", *TINY, f"--model_dir={fresh}", "--iterations=1", *args,
+                              env=env, expect_ok=False)
+        assert proc.returncode == 1 and expected in proc.stderr, (args, proc.stderr[-2000:])
     assert not os.path.exists(fresh)  # nothing was trained or written
     assert not (model_dir / "ckpt-5.index").exists()
 
