@@ -51,13 +51,14 @@ NOISE_SIGMA_PX = 4.0
 def define_flags():
     """Defines the flags (only when run as a program)."""
     flags.DEFINE_list("what", ["all"], f"Benchmarks to run: all or some of {sorted(BENCHMARKS)}.")
-    flags.DEFINE_integer("repeats", 200, "Timed calls per measurement.")
+    flags.DEFINE_integer("repeats", 200, "Timed calls per measurement.", lower_bound=1)
     flags.DEFINE_integer("seed", 0, "Seed of the noise added to the rendered maps.")
-    flags.DEFINE_integer("model_repeats", 5, "model: timed calls per figure.")
-    flags.DEFINE_integer("model_base_features", 64, "model: DAU-Net base features.")
-    flags.DEFINE_integer("model_depth", 3, "model: DAU-Net resolution levels.")
-    flags.DEFINE_integer("model_height", 256, "model: input height.")
-    flags.DEFINE_integer("model_width", 320, "model: input width.")
+    flags.DEFINE_integer("model_repeats", 5, "model: timed calls per figure.", lower_bound=1)
+    flags.DEFINE_integer("model_base_features", 64, "model: DAU-Net base features.",
+                         lower_bound=1)
+    flags.DEFINE_integer("model_depth", 3, "model: DAU-Net resolution levels.", lower_bound=2)
+    flags.DEFINE_integer("model_height", 256, "model: input height.", lower_bound=1)
+    flags.DEFINE_integer("model_width", 320, "model: input width.", lower_bound=1)
 
 
 def _noisy_targets(keypoints_frame_px, spec, rng) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""experiments.benchmark's model figures: timing protocol and the FLOP rates it derives."""
+"""experiments.benchmark: the model figures' timing protocol and the FLOP rates it derives, and
+its flags' ranges."""
 import pytest
 
 from experiments import benchmark
@@ -31,3 +32,11 @@ def test_model_figures_derive_gflop_rates_from_the_median_times(capsys):
     assert results["model"]["peak_rss_mb"] > 0
     printed = capsys.readouterr().out
     assert "DAU-Net-4-3 at 32 x 40" in printed and "float32        training step b5" in printed
+
+
+@pytest.mark.parametrize("flag", ["--repeats=0", "--model_repeats=0", "--model_depth=1",
+                                  "--model_width=-8"])
+def test_counts_and_sizes_out_of_range_are_refused_before_any_benchmark(flag, run_in_process):
+    proc = run_in_process("benchmark", flag, expect_ok=False)
+    assert proc.returncode == 1 and f"flag {flag}" in proc.stderr, proc.stderr
+    assert proc.stdout == ""  # nothing was timed
