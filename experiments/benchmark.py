@@ -36,6 +36,8 @@ import time
 import numpy as np
 from absl import app, flags
 
+from ssl_pose import cli
+
 FLAGS = flags.FLAGS
 
 # Two EndoVis instruments entering from either side, (x, y) original-frame pixels.
@@ -289,4 +291,4 @@ def main(argv):
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    cli.run(main)

@@ -44,6 +44,7 @@ import tempfile
 from absl import app, flags, logging
 
 from experiments import evaluate
+from ssl_pose import cli
 from ssl_pose.jsonfile import write_json
 
 FLAGS = flags.FLAGS
@@ -455,7 +456,7 @@ def main(argv):
 
 def run():
     define_flags()
-    app.run(main)
+    cli.run(main)
 
 
 if __name__ == "__main__":

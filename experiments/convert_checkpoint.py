@@ -24,7 +24,7 @@ import os
 import tensorflow as tf
 from absl import app, flags, logging
 
-from ssl_pose import config as ssl_config
+from ssl_pose import cli, config as ssl_config
 from ssl_pose.jsonfile import write_json
 from ssl_pose.model import build_dau_net, load_original_checkpoint
 from ssl_pose.run_dir import CONVERSION_FILE, MODEL_CONFIG_FILE, save_model_config
@@ -107,4 +107,4 @@ def main(argv):
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    cli.run(main)

@@ -42,6 +42,7 @@ import sys
 
 from absl import app, flags, logging
 
+from ssl_pose import cli
 from ssl_pose.jsonfile import write_json
 
 FLAGS = flags.FLAGS
@@ -354,7 +355,7 @@ def main(argv):
 
 def run():
     define_flags()
-    app.run(main)
+    cli.run(main)
 
 
 if __name__ == "__main__":

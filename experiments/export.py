@@ -28,7 +28,7 @@ import os
 import tensorflow as tf
 from absl import app, flags
 
-from ssl_pose import config as ssl_config
+from ssl_pose import cli, config as ssl_config
 from ssl_pose.confidence import total_variation
 from ssl_pose.jsonfile import write_json
 from ssl_pose.model import check_input_size
@@ -153,4 +153,4 @@ def main(argv):
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    cli.run(main)

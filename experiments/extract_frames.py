@@ -34,7 +34,7 @@ import sys
 import cv2
 from absl import app, flags, logging
 
-from ssl_pose import config
+from ssl_pose import cli, config
 from ssl_pose.data import layout
 
 FLAGS = flags.FLAGS
@@ -209,4 +209,4 @@ def run():
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    cli.run(main)

@@ -38,7 +38,7 @@ import sys
 from absl import app, flags
 
 from experiments import tables as table_command
-from ssl_pose import config
+from ssl_pose import cli, config
 
 FLAGS = flags.FLAGS
 
@@ -363,7 +363,7 @@ def main(argv):
 
 def run():
     define_flags()
-    app.run(main)
+    cli.run(main)
 
 
 if __name__ == "__main__":

@@ -18,9 +18,9 @@ import time
 
 import cv2
 import numpy as np
-from absl import app, flags
+from absl import flags
 
-from ssl_pose import config, viz
+from ssl_pose import cli, config, viz
 from ssl_pose.data import layout
 from ssl_pose.data.synthetic import PROFILES, generate_atomically, is_synthetic_output
 
@@ -136,4 +136,4 @@ def main(argv):
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    cli.run(main)

@@ -12,9 +12,10 @@ stand-in (--profile) is used.
 from __future__ import annotations
 
 import os
-import sys
 
 from absl import app, flags
+
+from ssl_pose import cli
 
 FLAGS = flags.FLAGS
 
@@ -95,4 +96,4 @@ def main(argv):
 
 if __name__ == "__main__":
     define_flags()
-    sys.exit(app.run(main))
+    cli.run(main)

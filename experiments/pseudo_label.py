@@ -31,6 +31,8 @@ import os
 import numpy as np
 from absl import app, flags, logging
 
+from ssl_pose import cli
+
 FLAGS = flags.FLAGS
 
 def define_flags() -> None:
@@ -154,7 +156,7 @@ def main(argv):
 
 def run():
     define_flags()
-    app.run(main)
+    cli.run(main)
 
 
 if __name__ == "__main__":

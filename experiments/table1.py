@@ -24,9 +24,9 @@ import dataclasses
 import os
 import sys
 
-from absl import app, flags
+from absl import flags
 
-from ssl_pose import config
+from ssl_pose import cli, config
 from ssl_pose.data import endovis, layout, rmit
 from ssl_pose.data.summary import sequence_counts
 from ssl_pose.jsonfile import write_json
@@ -267,4 +267,4 @@ def run():
 
 if __name__ == "__main__":
     define_flags()
-    app.run(main)
+    cli.run(main)

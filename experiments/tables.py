@@ -36,6 +36,8 @@ import sys
 
 from absl import app, flags
 
+from ssl_pose import cli
+
 FLAGS = flags.FLAGS
 
 
@@ -188,7 +190,7 @@ def main(argv):
 
 def run():
     define_flags()
-    app.run(main)
+    cli.run(main)
 
 
 if __name__ == "__main__":

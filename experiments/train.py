@@ -49,7 +49,7 @@ import os
 
 from absl import app, flags, logging
 
-from ssl_pose import config
+from ssl_pose import cli, config
 from ssl_pose.training import settings as S
 from ssl_pose.training import settings_flags
 
@@ -181,7 +181,7 @@ def main(argv):
 
 def run():
     define_flags()
-    app.run(main)
+    cli.run(main)
 
 
 if __name__ == "__main__":

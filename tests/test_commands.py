@@ -1,9 +1,18 @@
 """The experiment commands: importing one defines no flags, so their functions can be imported
-side by side (each command defines its flags when run as a program)."""
+side by side (each command defines its flags when run as a program); each runs through
+``ssl_pose.cli.run``, which reports a usage error as one line."""
 import json
 import os
+import re
 
 import pytest
+
+from ssl_pose import cli
+
+
+def _command_names(repo_root):
+    return sorted(name[:-3] for name in os.listdir(os.path.join(repo_root, "experiments"))
+                  if name.endswith(".py") and name != "__init__.py")
 
 PROBE = '''
 import importlib, json, sys
@@ -20,8 +29,7 @@ print(json.dumps({"imported": imported, "figures": sorted(set(flags.FLAGS) - bef
 
 @pytest.mark.slow
 def test_importing_the_commands_defines_no_flags(repo_root, run_script):
-    commands = sorted(name[:-3] for name in os.listdir(os.path.join(repo_root, "experiments"))
-                      if name.endswith(".py") and name != "__init__.py")
+    commands = _command_names(repo_root)
     assert {"train", "evaluate", "pseudo_label", "tables", "figures", "benchmark"} <= set(commands)
     proc = run_script(PROBE, *commands, env={"TF_CPP_MIN_LOG_LEVEL": "3"}, timeout=300)
     found = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -30,3 +38,22 @@ def test_importing_the_commands_defines_no_flags(repo_root, run_script):
     assert set(found["figures"]) == {
         "table", "profile", "data_root", "endovis_root", "rmit_root", "endovis_labels",
         "results_dir", "force", "sweep_scale", "output_dir", "frames", "seed"}
+
+
+def test_every_command_runs_through_the_one_line_usage_error_entry_point(repo_root):
+    for name in _command_names(repo_root):
+        with open(os.path.join(repo_root, "experiments", f"{name}.py")) as f:
+            source = f.read()
+        assert 'if __name__ == "__main__":' in source, name
+        assert re.search(r"^    cli\.run\(main\)$", source, re.M), name
+        assert "app.run(" not in source, name
+
+
+@pytest.mark.slow
+def test_a_usage_error_is_one_line_and_a_pointer_to_help(run_command):
+    proc = run_command("train", "--method=bogus", expect_ok=False,
+                       env={"TF_CPP_MIN_LOG_LEVEL": "3"})
+    assert proc.returncode == 1
+    assert proc.stderr.strip().splitlines() == [
+        "experiments.train: unknown method 'bogus' (method, --method); expected one of "
+        "('supervised', 'mean_teacher', 'vat', 'pseudo_label')", cli.HELP_POINTER]
