@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import json
 import os
 
 from absl import app, flags, logging
@@ -92,16 +93,50 @@ def settings_from_flags() -> S.TrainSettings:
     return settings
 
 
+TF_CONFIG_DOC = "README.md, 'Multi-GPU and multi-machine training'"
+TF_CONFIG_EXAMPLE = '{"cluster": {"worker": ["host1:port", ...]}, "task": {"type": "worker", ' \
+    '"index": i}}'
+
+
+def check_tf_config(text: str | None) -> dict:
+    """The parsed value of the TF_CONFIG environment variable of a multi-worker run: a cluster
+    of task types, each a non-empty list of addresses, and this process's task, whose type is
+    one of them and whose index is in range. ValueError naming the variable and what was
+    expected otherwise."""
+    expected = f"expected {TF_CONFIG_EXAMPLE} ({TF_CONFIG_DOC})"
+    if not text:
+        raise ValueError(f"--distribute=multi_worker needs the TF_CONFIG environment variable: "
+                         f"{expected}")
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"TF_CONFIG is not JSON ({e}): {expected}") from None
+    cluster = value.get("cluster") if isinstance(value, dict) else None
+    if not isinstance(cluster, dict) or not cluster or not all(
+            isinstance(addresses, list) and addresses for addresses in cluster.values()):
+        raise ValueError(f"TF_CONFIG has no cluster of task types with their addresses: "
+                         f"{expected}")
+    task = value.get("task")
+    kind = task.get("type") if isinstance(task, dict) else None
+    if kind not in cluster:
+        raise ValueError(f"TF_CONFIG's task type {kind!r} is not one of the cluster's "
+                         f"{sorted(cluster)}: {expected}")
+    index, count = task.get("index"), len(cluster[kind])
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < count:
+        raise ValueError(f"TF_CONFIG's task index {index!r} is not in 0..{count - 1}, the "
+                         f"{count} {kind} address(es) of the cluster")
+    return value
+
+
 def make_strategy(name: str):
-    """The tf.distribute strategy of --distribute (created before any other TF work)."""
+    """The tf.distribute strategy of --distribute (created before any other TF work);
+    ValueError for a multi-worker run without a usable TF_CONFIG (``check_tf_config``)."""
     import tensorflow as tf
 
     if name == "mirrored":
         return tf.distribute.MirroredStrategy()
     if name == "multi_worker":
-        if not os.environ.get("TF_CONFIG"):
-            raise ValueError("--distribute=multi_worker needs the TF_CONFIG environment "
-                             "variable (README.md, 'Multi-GPU and multi-machine training')")
+        check_tf_config(os.environ.get("TF_CONFIG"))
         return tf.distribute.MultiWorkerMirroredStrategy()
     return tf.distribute.get_strategy()
 
@@ -120,9 +155,9 @@ def main(argv):
     logging.set_verbosity(logging.WARNING)
     try:
         settings = settings_from_flags()
+        strategy = make_strategy(FLAGS.distribute)
     except ValueError as e:
         raise app.UsageError(str(e)) from None
-    strategy = make_strategy(FLAGS.distribute)
 
     from ssl_pose.data import sources
     from ssl_pose.model import check_input_size

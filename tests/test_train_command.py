@@ -157,3 +157,25 @@ def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(tiny_endovis_ru
     stored = [pseudo_labels.decode_maps((folder / label.file).read_bytes(), (32, 40, 9))
               for label in labels]
     assert any(np.array_equal(batch["targets"][4].numpy(), m) for m in stored)
+
+
+@pytest.mark.parametrize("value, message", [
+    (None, "needs the TF_CONFIG environment variable: expected {\"cluster\""),
+    ('{"cluster": {"worker": ["a:1"]}', "TF_CONFIG is not JSON (Expecting ',' delimiter"),
+    ('["a:1"]', "TF_CONFIG has no cluster of task types with their addresses"),
+    ('{"cluster": {"worker": []}, "task": {"type": "worker", "index": 0}}',
+     "TF_CONFIG has no cluster of task types"),
+    ('{"cluster": {"worker": ["a:1"]}, "task": {"type": "chief", "index": 0}}',
+     "task type 'chief' is not one of the cluster's ['worker']"),
+    ('{"cluster": {"worker": ["a:1", "b:1"]}, "task": {"type": "worker", "index": 2}}',
+     "task index 2 is not in 0..1, the 2 worker address(es) of the cluster"),
+    ('{"cluster": {"worker": ["a:1"]}, "task": {"type": "worker"}}', "task index None"),
+])
+def test_a_multi_worker_tf_config_is_checked_and_its_fault_named(value, message):
+    from experiments.train import check_tf_config
+
+    with pytest.raises(ValueError) as caught:
+        check_tf_config(value)
+    assert message in str(caught.value)
+    good = '{"cluster": {"worker": ["a:1", "b:1"]}, "task": {"type": "worker", "index": 1}}'
+    assert check_tf_config(good)["task"] == {"type": "worker", "index": 1}
