@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
 from absl import app, flags, logging
 
 from ssl_pose import cli
@@ -72,16 +71,6 @@ def define_flags() -> None:
                        "its TV band at the paper size.")
 
 
-def distribution(values) -> str:
-    """``n, min / 25% / median / 75% / max`` of the values (``n=0`` when empty)."""
-    values = np.asarray(values, np.float64)
-    if not len(values):
-        return "n=0"
-    q = np.percentile(values, [0, 25, 50, 75, 100])
-    return f"n={len(values)}, min {q[0]:.1f} / 25% {q[1]:.1f} / median {q[2]:.1f} / " \
-           f"75% {q[3]:.1f} / max {q[4]:.1f}"
-
-
 def _check_flags():
     if not FLAGS.checkpoint:
         raise app.UsageError("--checkpoint is required (a training run directory)")
@@ -89,9 +78,15 @@ def _check_flags():
         raise app.UsageError("--output is required (the pseudo-label folder to write)")
     from ssl_pose.data import pseudo_labels
 
+    from ssl_pose.pseudo_labelling import check_output_folder
+
     index = os.path.join(FLAGS.output, pseudo_labels.INDEX_NAME)
     if os.path.exists(index) and not FLAGS.overwrite:
         raise app.UsageError(f"{index} exists; pass --overwrite to replace that folder")
+    try:
+        check_output_folder(FLAGS.output)
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
     if (FLAGS.input_height is None) != (FLAGS.input_width is None):
         raise app.UsageError("give both --input_height and --input_width, or neither")
 
@@ -105,7 +100,7 @@ def main(argv):
     from ssl_pose.data import pipeline, sources
     from ssl_pose.postprocess import PostprocessSettings
     from ssl_pose.predictor import Predictor
-    from ssl_pose.pseudo_labelling import ConfidenceRule, write_pseudo_labels
+    from ssl_pose.pseudo_labelling import ConfidenceRule, distribution, write_pseudo_labels
     from ssl_pose.run_dir import run_dataset
     from ssl_pose.training.progress import Progress
 
@@ -144,8 +139,12 @@ def main(argv):
         done[0] += frames
         progress.update(done[0], {"kept": kept})
 
-    result = write_pseudo_labels(predictor, table, rule, FLAGS.output, source, on_batch)
-    progress.close()
+    try:
+        result = write_pseudo_labels(predictor, table, rule, FLAGS.output, source, on_batch)
+    except ValueError as e:  # no frame confident
+        raise app.UsageError(str(e)) from None
+    finally:
+        progress.close()
     kept, all_tv = result.kept, result.tv
     print(f"kept {len(kept)} of {len(all_tv)} frames ({100 * len(kept) / len(all_tv):.1f}%)")
     print(f"TV of all frames:  {distribution(all_tv)}")

@@ -5,7 +5,8 @@ its raw output maps) is kept as a soft target when its total variation (TV, low 
 low confidence, ``ssl_pose.confidence``) passes the confidence rule. ``write_pseudo_labels``
 writes the kept maps and their index to a folder in the format of ``ssl_pose.data.pseudo_labels``
 (data/README.md, "Pseudo-label folders"), which the training pipeline's "pseudo" stream reads
-(``ssl_pose.training.pseudo_label``, the loss side).
+(``ssl_pose.training.pseudo_label``, the loss side). It writes into a sibling folder and puts it
+in place when complete, so an interrupted run leaves the earlier folder (if any) as it was.
 
 Confidence rules (:class:`ConfidenceRule`), thresholds stated for the dataset's own paper output
 size (``confidence.paper_output_size``: EndoVis 256 x 320, RMIT 288 x 384):
@@ -26,7 +27,10 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 from typing import Callable
+
+import numpy as np
 
 from ssl_pose import config, confidence
 from ssl_pose.data import pipeline, pseudo_labels
@@ -83,6 +87,28 @@ class PseudoLabelling:
     index: str
 
 
+def distribution(values) -> str:
+    """``n, min / 25% / median / 75% / max`` of the values (``n=0`` when empty)."""
+    values = np.asarray(values, np.float64)
+    if not len(values):
+        return "n=0"
+    q = np.percentile(values, [0, 25, 50, 75, 100])
+    return f"n={len(values)}, min {q[0]:.1f} / 25% {q[1]:.1f} / median {q[2]:.1f} / " \
+           f"75% {q[3]:.1f} / max {q[4]:.1f}"
+
+
+def check_output_folder(folder: str) -> None:
+    """ValueError unless ``folder`` is absent, empty or a pseudo-label folder (its index): the
+    writer replaces it whole, and must not remove files it did not write."""
+    if os.path.isdir(folder) and os.listdir(folder) and not os.path.isfile(
+            os.path.join(folder, pseudo_labels.INDEX_NAME)):
+        raise ValueError(f"{folder} holds files but no {pseudo_labels.INDEX_NAME}: not a "
+                         "pseudo-label folder, so it is not replaced; name another --output "
+                         "(data/README.md, 'Pseudo-label folders')")
+    if os.path.exists(folder) and not os.path.isdir(folder):
+        raise ValueError(f"{folder} is a file, not a folder")
+
+
 def write_pseudo_labels(predictor: Predictor, table: pipeline.FrameTable, rule: ConfidenceRule,
                         folder: str, source: DataSource,
                         on_batch: Callable[[int, int], None] | None = None) -> PseudoLabelling:
@@ -94,7 +120,44 @@ def write_pseudo_labels(predictor: Predictor, table: pipeline.FrameTable, rule: 
     ``pseudo_labels.map_file_name``; the index records the rule, both threshold sets, the
     checkpoint (``predictor.checkpoint``) and ``source``. ``on_batch(frames, kept)`` is called
     after each batch with its size and the frames kept so far (progress).
+
+    The folder is written as ``<folder>.partial-<pid>`` and renamed to ``folder`` when
+    complete, replacing an earlier pseudo-label folder there (``check_output_folder`` first).
+    ValueError, with nothing written, when no frame is confident: the TV distribution and the
+    thresholds at this size name why.
     """
+    folder = os.path.abspath(folder)
+    check_output_folder(folder)
+    partial = f"{folder}.partial-{os.getpid()}"
+    shutil.rmtree(partial, ignore_errors=True)
+    try:
+        result = _write(predictor, table, rule, partial, source, on_batch)
+    except BaseException:
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    if not result.kept:
+        shutil.rmtree(partial, ignore_errors=True)
+        scaled = rule.scaled(predictor.input_size)
+        raise ValueError(
+            f"no frame passed the confidence rule '{rule.rule}' (kept 0 of {len(result.tv)}), "
+            f"so nothing was written to {folder}; TV of the frames: {distribution(result.tv)}; "
+            f"thresholds at {predictor.input_size[0]}x{predictor.input_size[1]}: multi "
+            f"{scaled.multi_threshold:.1f}, single {scaled.single_threshold:.1f}, band "
+            f"{scaled.band[0]:.1f}..{scaled.band[1]:.1f} (--multi_threshold, "
+            f"--single_threshold, --band_low, --band_high are given at the paper size)")
+    if os.path.isdir(folder):
+        old = f"{folder}.old-{os.getpid()}"
+        os.rename(folder, old)
+        os.rename(partial, folder)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.rename(partial, folder)
+    return PseudoLabelling(result.kept, result.tv,
+                           os.path.join(folder, os.path.basename(result.index)))
+
+
+def _write(predictor, table, rule, folder, source, on_batch) -> PseudoLabelling:
+    """``write_pseudo_labels``' work, into ``folder`` as it is."""
     scaled = rule.scaled(predictor.input_size)
     spec = predictor.spec
     os.makedirs(folder, exist_ok=True)

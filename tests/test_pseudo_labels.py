@@ -1,4 +1,5 @@
 import json
+import os
 
 import numpy as np
 import pytest
@@ -117,3 +118,65 @@ def test_pseudo_label_command_counts_instruments_with_the_parse(parse, synthetic
     assert {(label.sequence, label.frame_index) for label in labels} == expected
     assert header["settings"]["instrument_count"] == f"post-processing parse '{parse}'"
     assert header["settings"]["scaled_thresholds"]["multi"] == pytest.approx(multi / 4)
+
+
+@pytest.mark.slow
+def test_no_confident_frame_fails_with_the_tv_and_thresholds_and_writes_nothing(
+        synthetic_data_dir, tmp_path, run_in_process, monkeypatch):
+    from ssl_pose import run_dir
+
+    model_dir = tmp_path / "model"
+    model_dir.mkdir()
+    (model_dir / "model_config.json").write_text(json.dumps({"depth": 3}))
+    frames = np.stack([_instrument_maps([LEFT, RIGHT])])
+    monkeypatch.setattr(run_dir, "load_model", lambda path: (StandIn(frames), path))
+    out = tmp_path / "pseudo"
+    proc = run_in_process("pseudo_label", f"--checkpoint={model_dir}", f"--output={out}",
+                          "--profile=smoke", f"--input_height={SIZE[0]}",
+                          f"--input_width={SIZE[1]}", "--multi_threshold=1e9",
+                          "--single_threshold=1e9", env={"SSL_POSE_DATA_DIR": synthetic_data_dir},
+                          expect_ok=False)
+    tv = _tv(frames[0])
+    assert proc.returncode == 1
+    assert "no frame passed the confidence rule 'paper' (kept 0 of 16)" in proc.stderr
+    assert f"min {tv:.1f} / 25% {tv:.1f}" in proc.stderr  # every frame has this TV
+    assert f"thresholds at {SIZE[0]}x{SIZE[1]}: multi {1e9 / 4:.1f}" in proc.stderr
+    assert sorted(os.listdir(tmp_path)) == ["model"]  # no folder, no partial one
+
+
+def test_an_interrupted_write_leaves_the_earlier_folder_and_no_partial_one(tmp_path,
+                                                                           monkeypatch):
+    from ssl_pose import pseudo_labelling
+    from ssl_pose.pseudo_labelling import ConfidenceRule, write_pseudo_labels
+
+    folder = tmp_path / "pseudo"
+    folder.mkdir()
+    earlier = pseudo_labels.PseudoLabel("endovis", "train", 1, 3, "/x.png", 900.0,
+                                        pseudo_labels.map_file_name("train", 1, 3))
+    pseudo_labels.write_index(str(folder), [earlier], (8, 10, 9), (8, 10), {"rule": "paper"})
+    before = (folder / pseudo_labels.INDEX_NAME).read_bytes()
+
+    def interrupted(predictor, table, rule, partial, source, on_batch):
+        os.makedirs(partial)
+        with open(os.path.join(partial, "half-written"), "w") as f:
+            f.write("x")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pseudo_labelling, "_write", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        write_pseudo_labels(None, None, ConfidenceRule(), str(folder), None)
+    assert (folder / pseudo_labels.INDEX_NAME).read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == ["pseudo"]
+
+
+def test_a_folder_of_other_files_is_not_replaced(tmp_path):
+    from ssl_pose.pseudo_labelling import check_output_folder
+
+    check_output_folder(str(tmp_path / "absent"))
+    (tmp_path / "empty").mkdir()
+    check_output_folder(str(tmp_path / "empty"))
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("keep")
+    with pytest.raises(ValueError, match=r"mine holds files but no pseudo_labels.json: not a "
+                                         r"pseudo-label folder"):
+        check_output_folder(str(tmp_path / "mine"))
