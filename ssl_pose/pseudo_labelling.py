@@ -35,6 +35,7 @@ import numpy as np
 from ssl_pose import config, confidence
 from ssl_pose.data import pipeline, pseudo_labels
 from ssl_pose.data.sources import DataSource
+from ssl_pose.folders import replace_folder
 from ssl_pose.postprocess import parses_multi
 from ssl_pose.predictor import Predictor
 
@@ -145,13 +146,7 @@ def write_pseudo_labels(predictor: Predictor, table: pipeline.FrameTable, rule: 
             f"{scaled.multi_threshold:.1f}, single {scaled.single_threshold:.1f}, band "
             f"{scaled.band[0]:.1f}..{scaled.band[1]:.1f} (--multi_threshold, "
             f"--single_threshold, --band_low, --band_high are given at the paper size)")
-    if os.path.isdir(folder):
-        old = f"{folder}.old-{os.getpid()}"
-        os.rename(folder, old)
-        os.rename(partial, folder)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(partial, folder)
+    replace_folder(partial, folder)
     return PseudoLabelling(result.kept, result.tv,
                            os.path.join(folder, os.path.basename(result.index)))
 

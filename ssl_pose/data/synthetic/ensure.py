@@ -13,6 +13,7 @@ import time
 
 from ssl_pose.config import ENDOVIS, RMIT, get_spec
 from ssl_pose.data import layout
+from ssl_pose.folders import replace_folder
 from ssl_pose.data.synthetic.profiles import check_profile
 from ssl_pose.data.synthetic.writer import (
     generate_endovis, generate_rmit, marker_content, read_marker)
@@ -45,13 +46,7 @@ def generate_atomically(dataset: str, root: str, profile: str, seed: int,
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    if os.path.lexists(root):
-        old = f"{root}.old-{os.getpid()}"
-        os.rename(root, old)
-        os.rename(tmp, root)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.rename(tmp, root)
+    replace_folder(tmp, root)
     _log.info("synthetic %s (%s, seed %d) written to %s in %.1f s",
               dataset, profile, seed, root, time.monotonic() - started)
     return root
