@@ -77,7 +77,6 @@ def _check_flags():
     if not FLAGS.output:
         raise app.UsageError("--output is required (the pseudo-label folder to write)")
     from ssl_pose.data import pseudo_labels
-
     from ssl_pose.pseudo_labelling import check_output_folder
 
     index = os.path.join(FLAGS.output, pseudo_labels.INDEX_NAME)
@@ -100,7 +99,8 @@ def main(argv):
     from ssl_pose.data import pipeline, sources
     from ssl_pose.postprocess import PostprocessSettings
     from ssl_pose.predictor import Predictor
-    from ssl_pose.pseudo_labelling import ConfidenceRule, distribution, write_pseudo_labels
+    from ssl_pose.pseudo_labelling import (ConfidenceRule, NoConfidentFrames, distribution,
+                                          write_pseudo_labels)
     from ssl_pose.run_dir import run_dataset
     from ssl_pose.training.progress import Progress
 
@@ -141,7 +141,7 @@ def main(argv):
 
     try:
         result = write_pseudo_labels(predictor, table, rule, FLAGS.output, source, on_batch)
-    except ValueError as e:  # no frame confident
+    except NoConfidentFrames as e:
         raise app.UsageError(str(e)) from None
     finally:
         progress.close()

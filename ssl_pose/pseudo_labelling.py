@@ -88,6 +88,10 @@ class PseudoLabelling:
     index: str
 
 
+class NoConfidentFrames(ValueError):
+    """No predicted frame passed the confidence rule, so no pseudo-label folder was written."""
+
+
 def distribution(values) -> str:
     """``n, min / 25% / median / 75% / max`` of the values (``n=0`` when empty)."""
     values = np.asarray(values, np.float64)
@@ -124,8 +128,8 @@ def write_pseudo_labels(predictor: Predictor, table: pipeline.FrameTable, rule: 
 
     The folder is written as ``<folder>.partial-<pid>`` and renamed to ``folder`` when
     complete, replacing an earlier pseudo-label folder there (``check_output_folder`` first).
-    ValueError, with nothing written, when no frame is confident: the TV distribution and the
-    thresholds at this size name why.
+    NoConfidentFrames, with nothing written, when no frame is confident: the TV distribution
+    and the thresholds at this size name why.
     """
     folder = os.path.abspath(folder)
     check_output_folder(folder)
@@ -139,7 +143,7 @@ def write_pseudo_labels(predictor: Predictor, table: pipeline.FrameTable, rule: 
     if not result.kept:
         shutil.rmtree(partial, ignore_errors=True)
         scaled = rule.scaled(predictor.input_size)
-        raise ValueError(
+        raise NoConfidentFrames(
             f"no frame passed the confidence rule '{rule.rule}' (kept 0 of {len(result.tv)}), "
             f"so nothing was written to {folder}; TV of the frames: {distribution(result.tv)}; "
             f"thresholds at {predictor.input_size[0]}x{predictor.input_size[1]}: multi "
