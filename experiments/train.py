@@ -50,7 +50,7 @@ import os
 
 from absl import app, flags, logging
 
-from ssl_pose import cli, config
+from ssl_pose import cli
 from ssl_pose.training import settings as S
 from ssl_pose.training import settings_flags
 

@@ -2,7 +2,6 @@
 the periodic evaluation that runs on them."""
 import dataclasses
 import json
-import os
 import shutil
 
 import cv2
