@@ -70,7 +70,8 @@ class WarmupDecay(keras.optimizers.schedules.LearningRateSchedule):
 def learning_rate_schedule(settings: OptimizerSettings, iterations: int):
     """A float (constant schedule, no warm-up) or a :class:`WarmupDecay` for ``settings``.
 
-    ``decay_steps=None`` means all ``iterations`` (cosine) or ``iterations // 3`` (step).
+    ``decay_steps=None`` means all ``iterations`` (cosine) or ``iterations // 3`` (step); a
+    constant schedule does not use it (:func:`schedule_uses_iterations`).
     """
     if settings.schedule == "constant" and settings.warmup_steps == 0:
         return settings.learning_rate
@@ -81,6 +82,12 @@ def learning_rate_schedule(settings: OptimizerSettings, iterations: int):
         settings.learning_rate, settings.schedule, decay_steps, settings.decay_rate,
         settings.final_fraction, settings.warmup_steps,
     )
+
+
+def schedule_uses_iterations(settings: OptimizerSettings) -> bool:
+    """Whether :func:`learning_rate_schedule` of ``settings`` depends on the run's iterations:
+    a cosine or step decay without ``decay_steps`` (then derived from the iterations)."""
+    return settings.schedule != "constant" and settings.decay_steps is None
 
 
 def current_learning_rate(optimizer) -> float:

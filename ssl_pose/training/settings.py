@@ -48,6 +48,18 @@ ACTIVATIONS = ("rlrelu", "lrelu", "relu")  # ssl_pose.model.layers.ACTIVATIONS, 
 CROP_INPUT_SIZE = config.CROP_INPUT_SIZE
 
 
+# The fields a resumed run may change without --allow_changes (``ssl_pose.training.resume``):
+# they change neither what the steps done so far mean nor what later steps compute, only what
+# is logged and summarised, and when checkpoints are written and how many are kept. Periodic
+# evaluation (``loop.eval_every``, ``best_*``) is not among them: it decides which frames are
+# held out of training and which checkpoint is the best. ``loop.iterations`` may change freely
+# only while the learning-rate schedule does not depend on it
+# (``ssl_pose.training.schedules.schedule_uses_iterations``).
+FREE_ON_RESUME = ("loop.checkpoint_every", "loop.max_checkpoints", "loop.summary_every",
+                  "loop.image_summary_every", "loop.log_every")
+ITERATIONS = "loop.iterations"
+
+
 def setting(default, flag: str | tuple[str, ...] | None = None, help: str = "", *,
             choices: tuple | None = None, enum_flag: bool = True, minimum: float | None = None,
             below: float | None = None, label: str | None = None, path: bool = False,
@@ -196,7 +208,7 @@ class DataSettings:
     """
 
     data_root: str | None = setting(None, "data_root", "Dataset root (data/README.md); default: "
-                                    "the synthetic stand-in of --profile.")
+                                    "the synthetic stand-in of --profile.", path=True)
     input_size: tuple[int, int] | None = setting(
         None, ("input_height", "input_width"),
         ("Network input height (default: the dataset's).",
