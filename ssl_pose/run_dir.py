@@ -1,6 +1,7 @@
 """A run directory: the files training writes, their names, and their readers.
 
     <run>/settings.json                   every resolved training setting (``TrainSettings``)
+                                          and the changes made when the run was resumed
     <run>/model_config.json               the ``build_dau_net`` keyword arguments
     <run>/checkpoint, <run>/ckpt-<step>.*  training checkpoints (``tf.train.CheckpointManager``)
     <run>/best/                           weights of the best periodic evaluation, with its own
@@ -159,9 +160,41 @@ def load_model(checkpoint: str) -> tuple[keras.Model, str]:
 
 
 # --- settings.json -------------------------------------------------------------------------
-def write_settings(run_dir: str, settings: dict) -> str:
-    """Writes a run's resolved settings (``TrainSettings.to_dict()``) to its settings.json."""
-    return write_json(os.path.join(run_dir, SETTINGS_FILE), settings, sort_keys=True)
+# settings.json holds ``TrainSettings.to_dict()`` of the run's current settings and, once a
+# resumed run changed one, the list CHANGES_KEY of ``{"step", "setting", "old", "new"}``
+# (oldest first): the setting (a dotted field name) had value "old" for the steps before
+# "step" and "new" from it on.
+CHANGES_KEY = "changes"
+CHANGE_KEYS = ("new", "old", "setting", "step")
+
+
+def write_settings(run_dir: str, settings: dict, changes: list | tuple = ()) -> str:
+    """Writes a run's resolved settings (``TrainSettings.to_dict()``) and, when there are any,
+    its ``changes`` at resumptions to its settings.json; returns the path."""
+    values = {**settings, CHANGES_KEY: list(changes)} if changes else settings
+    return write_json(os.path.join(run_dir, SETTINGS_FILE), values, sort_keys=True)
+
+
+def read_settings(run_dir: str) -> tuple[dict, list[dict]]:
+    """``(settings, changes)`` of ``run_dir/settings.json`` (see ``write_settings``): the
+    current settings (``TrainSettings.to_dict()`` form) and the changes made at resumptions
+    (empty when none). ValueError naming the file when it is absent, not JSON, not an object,
+    or its changes are not a list of ``{step, setting, old, new}`` objects."""
+    path = os.path.join(run_dir, SETTINGS_FILE)
+    expected = f"expected the JSON object of every setting that training writes ({_DOC})"
+    try:
+        with open(path, encoding="utf-8") as f:
+            values = json.load(f)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot read {path} ({type(e).__name__}: {e}); {expected}") from None
+    if not isinstance(values, dict):
+        raise ValueError(f"{path} holds a {type(values).__name__}, not an object; {expected}")
+    changes = values.pop(CHANGES_KEY, [])
+    if not isinstance(changes, list) or not all(
+            isinstance(c, dict) and sorted(c) == list(CHANGE_KEYS) for c in changes):
+        raise ValueError(f"{path}: {CHANGES_KEY!r} must be a list of objects with the keys "
+                         f"{', '.join(CHANGE_KEYS)}, got {changes!r}")
+    return values, changes
 
 
 @dataclasses.dataclass(frozen=True)
