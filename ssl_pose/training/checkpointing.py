@@ -27,8 +27,8 @@ import tempfile
 import tensorflow as tf
 
 from ssl_pose.jsonfile import write_json
-from ssl_pose.run_dir import (BEST_DIR, BEST_STATE, CHECKPOINT_PREFIX, load_model_config,
-                               save_model_config)
+from ssl_pose.run_dir import (BEST_DIR, BEST_STATE, CHECKPOINT_PREFIX, MODEL_CONFIG_FILE,
+                               load_model_config, save_model_config)
 
 
 class IncompatibleCheckpointError(ValueError):
@@ -39,14 +39,17 @@ def check_model_dir(model_dir: str, model_config: dict) -> None:
     """Raise ValueError if ``model_dir`` holds a checkpoint of another architecture.
 
     Compares ``model_config`` (``build_dau_net`` keyword arguments) with the directory's
-    ``model_config.json``; a directory without checkpoints or without that file passes.
+    ``model_config.json``; a directory without checkpoints or without that file passes, and
+    one with checkpoints and an unreadable file is refused (ValueError naming it).
     """
     if not os.path.isdir(model_dir) or tf.train.latest_checkpoint(model_dir) is None:
         return
+    if not os.path.isfile(os.path.join(model_dir, MODEL_CONFIG_FILE)):
+        return
     try:
         saved = load_model_config(model_dir)
-    except ValueError:
-        return
+    except ValueError as e:
+        raise ValueError(f"cannot resume the run in {model_dir!r}: {e}") from None
     ours = json.loads(json.dumps(model_config))
     if saved != ours:
         diff = {k: (saved.get(k), ours.get(k)) for k in sorted(set(saved) | set(ours))
