@@ -25,7 +25,13 @@ The run directory (--model_dir) receives settings.json (every resolved setting),
 model_config.json, checkpoints every --checkpoint_every steps and on SIGINT / SIGTERM, and
 TensorBoard summaries under train/. Running again with the same --model_dir resumes from its
 latest checkpoint (step, optimizer state, random state; the input position follows from the
-step). --eval_every evaluates --best_split periodically and --best_metric keeps the best
+step). A run is resumed only with the settings its settings.json records: any other
+difference is refused before anything is written or loaded, listing each as
+``name (--flag): old -> new``, except the free ones (the logging, summary and checkpoint
+intervals, --max_checkpoints; --iterations while the learning-rate schedule does not depend on
+it; ``ssl_pose.training.resume``). --allow_changes=optimizer.learning_rate,loop.seed changes the
+named settings deliberately: each must differ, and settings.json records every change as
+{step, setting, old, new} under "changes" at the step resumed from. --eval_every evaluates --best_split periodically and --best_metric keeps the best
 checkpoint under model_dir/best. The default split, validation, is held out of the training
 frames (--validation_fraction of each training sequence's labelled frames, a contiguous block,
 ``ssl_pose.data.records.split_validation``); --best_split=test selects by test-set results, as
@@ -141,6 +147,13 @@ def make_strategy(name: str):
     return tf.distribute.get_strategy()
 
 
+def filled_after_loading(data_root: str | None) -> tuple[str, ...]:
+    """The settings ``main`` fills in only once the data are loaded, which the resume check
+    before loading leaves out (``loop.train`` checks them): the held-out frame count, and the
+    data root when ``data_root`` (--data_root) is None (the synthetic stand-in's folder)."""
+    return ("data.validation_frames",) + (() if data_root else ("data.data_root",))
+
+
 def held_out_line(records) -> str:
     """The log line naming how many labelled training frames were held out, per sequence."""
     counts = collections.Counter(r.sequence for r in records)
@@ -161,7 +174,7 @@ def main(argv):
 
     from ssl_pose.data import sources
     from ssl_pose.model import check_input_size
-    from ssl_pose.training import checkpointing, loop
+    from ssl_pose.training import checkpointing, loop, resume
     from ssl_pose.training.data import training_dataset_fn
     from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
 
@@ -169,6 +182,8 @@ def main(argv):
     try:
         check_input_size(*settings.data.input_size, settings.model.depth)
         checkpointing.check_model_dir(model_dir, loop.model_config(settings))
+        resume.check_resume(model_dir, settings, FLAGS.allow_changes,
+                            unknown=filled_after_loading(FLAGS.data_root))
         source = sources.resolve_source(settings.dataset, FLAGS.data_root, FLAGS.endovis_labels,
                                         FLAGS.profile, seed=0)
         if source.root is None:
@@ -202,13 +217,15 @@ def main(argv):
           f"model_dir {model_dir}")
     try:
         result = loop.train(settings, dataset_fn, model_dir, evaluate_fn=evaluate_fn,
-                            strategy=strategy)
+                            strategy=strategy, allow_changes=FLAGS.allow_changes)
     except loop.NonFiniteLossError as e:
         print(f"error: {e}")
         return 3
     except checkpointing.IncompatibleCheckpointError as e:
         print(f"error: {e}")
         return 1
+    except resume.SettingsChangedError as e:  # a field compared only once the data are loaded
+        raise app.UsageError(str(e)) from None
     print(f"{result.status} at step {result.step}; latest checkpoint {result.checkpoint}"
           + (f"; best {result.best}" if result.best else ""))
     return 0 if result.status == loop.COMPLETED else 2

@@ -85,13 +85,15 @@ def _train_flags(*argv) -> flags.FlagValues:
 
 def test_train_flags_keep_their_names_types_and_defaults():
     fv = _train_flags()
-    assert set(fv) == {row[0] for row in TRAIN_FLAGS} | {"params_override"}
+    assert set(fv) == {row[0] for row in TRAIN_FLAGS} | {"params_override", "allow_changes"}
     for name, kind, default, *enum in TRAIN_FLAGS:
         flag = fv[name]
         assert (flag.flag_type(), flag.default) == (kind, default), name
         if enum:
             assert tuple(flag.parser.enum_values) == enum[0], name
     assert fv["params_override"].flag_type() == "string" and fv.params_override is None
+    assert fv["allow_changes"].flag_type() == "comma separated list of strings"
+    assert fv.allow_changes == []
     assert set(settings_flags.flag_names()) == {row[0] for row in TRAIN_FLAGS} - COMMAND_FLAGS
 
 

@@ -30,7 +30,7 @@ import contextlib
 import dataclasses
 import math
 import os
-from typing import Callable
+from typing import Callable, Iterable
 
 import keras
 import tensorflow as tf
@@ -44,6 +44,7 @@ from ssl_pose.model import (
 from ssl_pose.model.layers import draw_rlrelu_slope
 from ssl_pose.run_dir import save_model_config, write_settings
 from ssl_pose.training import checkpointing
+from ssl_pose.training.resume import Resume, check_resume
 from ssl_pose.training.actions import (
     Evaluate,
     ExportWeightAverage,
@@ -155,7 +156,8 @@ def _check_finite(step: int, values: dict, saver) -> None:
 def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
           model_dir: str, *, evaluate_fn: Callable | None = None,
           strategy: tf.distribute.Strategy | None = None, model_fn: Callable | None = None,
-          stop_at_step: int | None = None, progress_stream=None) -> TrainResult:
+          stop_at_step: int | None = None, progress_stream=None,
+          allow_changes: Iterable[str] = ()) -> TrainResult:
     """Train (or resume training) one model; see the module docstring for the step.
 
     Args:
@@ -173,13 +175,17 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
       model_fn: builds the network (default ``build_dau_net(**model_config(settings))``).
       stop_at_step: stop (with a checkpoint) once this many steps are done, as after a signal.
       progress_stream: where the progress goes (default stdout).
+      allow_changes: dotted setting names that may differ from those ``model_dir``'s
+        settings.json records when resuming (``ssl_pose.training.resume``); each must differ,
+        and settings.json records the change at the step resumed from.
     Seeds Python, NumPy and TF's global RNGs with ``loop.seed`` (``keras.utils.set_random_seed``)
     before building the model; ``loop.deterministic`` enables deterministic TF ops for the call.
     Returns:
       TrainResult.
     Raises:
-      ValueError for invalid settings or a model_dir of another architecture (before any
-      training); NonFiniteLossError on a NaN / Inf loss (the last checkpoint is kept);
+      ValueError for invalid settings, a model_dir of another architecture or one whose
+      run has other settings than ``settings`` beyond ``allow_changes``
+      (``resume.check_resume``), all before anything is written; NonFiniteLossError on a NaN / Inf loss (the last checkpoint is kept);
       RuntimeError if the dataset ends early.
     """
     settings = resolve(settings)
@@ -188,9 +194,10 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
     chief = is_chief(strategy)
     config = model_config(settings)
     checkpointing.check_model_dir(model_dir, config)
+    resume = check_resume(model_dir, settings, allow_changes)
     with _op_determinism(loop.deterministic):
         return _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config,
-                      model_fn, stop_at_step, progress_stream)
+                      model_fn, stop_at_step, progress_stream, resume)
 
 
 @contextlib.contextmanager
@@ -208,23 +215,27 @@ def _op_determinism(enabled: bool):
             tf_config.disable_op_determinism()
 
 
-def _write_run_files(model_dir: str, settings: TrainSettings, config: dict) -> None:
-    """``model_dir``'s ``model_config.json`` and ``settings.json`` (the folder made if needed)."""
+def _write_run_files(model_dir: str, settings: TrainSettings, config: dict,
+                     changes: list) -> None:
+    """``model_dir``'s ``model_config.json`` and ``settings.json`` with its ``changes`` at
+    resumptions (``run_dir.write_settings``; the folder made if needed)."""
     os.makedirs(model_dir, exist_ok=True)
     save_model_config(model_dir, config)
-    write_settings(model_dir, settings.to_dict())
+    write_settings(model_dir, settings.to_dict(), changes)
 
 
 class Trainer:
     """One run's training state and its optimizer step (after TF Model Garden's
     ``base_trainer``).
 
-    Construction seeds Python, NumPy and TF's global RNGs with ``loop.seed``, writes the run
-    files (chief only), then builds, in this order (which fixes every initial value): the task,
-    and, in the strategy's scope under the precision policy, the student, the optimizer, the
-    task's state, the step counter and the weight average (``average``, None when off); then
-    the loop's ``tf.random.Generator`` and the checkpoint of all of them, and restores the
-    latest checkpoint of ``model_dir``.
+    Construction seeds Python, NumPy and TF's global RNGs with ``loop.seed``, then builds, in
+    this order (which fixes every initial value): the task, and, in the strategy's scope under
+    the precision policy, the student, the optimizer, the task's state, the step counter and
+    the weight average (``average``, None when off); then the loop's ``tf.random.Generator``
+    and the checkpoint of all of them, restores the latest checkpoint of ``model_dir``, and
+    then writes the run files (chief only): settings.json records ``resume``'s changes
+    (``resume.Resume``, from ``check_resume``) at the step restored, so a restore that fails
+    leaves it as it was; a new run (nothing restored) records none.
 
     Attributes the loop and its actions use: ``model`` (the student), ``optimizer``, ``task``,
     ``average``, ``saver`` (the training checkpoint's CheckpointSaver), ``strategy``, ``chief``,
@@ -234,11 +245,9 @@ class Trainer:
     """
 
     def __init__(self, settings: TrainSettings, model_dir: str, strategy, chief: bool,
-                 config: dict, model_fn: Callable | None):
+                 config: dict, model_fn: Callable | None, resume: Resume = Resume()):
         loop = settings.loop
         keras.utils.set_random_seed(loop.seed)
-        if chief:
-            _write_run_files(model_dir, settings, config)
         self.strategy, self.chief = strategy, chief
         self.model_dir, self.config = model_dir, config
         self.task = make_task(settings)
@@ -248,8 +257,11 @@ class Trainer:
         self.slope_models = self.task.slope_models(self.model)
         self.saver = checkpointing.CheckpointSaver(model_dir, self._checkpoint(),
                                                    loop.max_checkpoints, is_chief=chief)
-        self.saver.restore_latest()
+        restored = self.saver.restore_latest()
         self.start = int(self.step.numpy())
+        if chief:
+            _write_run_files(model_dir, settings, config,
+                             resume.records(self.start) if restored else [])
         self.train_step = tf.function(self._train_step, autograph=False)
 
     def _build(self, settings: TrainSettings, model_fn: Callable) -> None:
@@ -369,9 +381,9 @@ def _run_steps(trainer: Trainer, dataset_fn, end: int, iterations: int,
 
 
 def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config, model_fn,
-           stop_at_step, progress_stream) -> TrainResult:
+           stop_at_step, progress_stream, resume) -> TrainResult:
     loop = settings.loop
-    trainer = Trainer(settings, model_dir, strategy, chief, config, model_fn)
+    trainer = Trainer(settings, model_dir, strategy, chief, config, model_fn, resume)
     best = (checkpointing.BestCheckpoint(model_dir, trainer.model, config, loop.best_metric,
                                          loop.best_mode, is_chief=chief)
             if loop.best_metric and evaluate_fn is not None else None)

@@ -29,6 +29,7 @@ from absl import flags
 from ssl_pose.training import settings as S
 
 PARAMS_OVERRIDE = "params_override"
+ALLOW_CHANGES = "allow_changes"
 NONE_TEXT = "None"  # not "none": that is an augmentation policy (data.augment=none)
 BOOL_TEXTS = {"true": True, "false": False, "1": True, "0": False}
 
@@ -74,13 +75,19 @@ def _define(leaf: S.Leaf, flag_values: flags.FlagValues) -> None:
 
 
 def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
-    """Defines every settings flag and ``--params_override`` in ``flag_values``."""
+    """Defines every settings flag, ``--params_override`` and ``--allow_changes`` (the names
+    ``ssl_pose.training.resume.check_resume`` takes) in ``flag_values``."""
     for leaf in flag_leaves():
         _define(leaf, flag_values)
     flags.DEFINE_string(
         PARAMS_OVERRIDE, None, "Comma-separated settings overrides section.field=value, e.g. "
         "vat.epsilon=0.1,loop.iterations=200 (fields: ssl_pose/training/settings.py; lists in "
         "brackets: data.joints=[Tip1,Tip2]); a field set here must not also be set by its flag.",
+        flag_values=flag_values)
+    flags.DEFINE_list(
+        ALLOW_CHANGES, [], "Resuming: the settings (dotted names, e.g. "
+        "optimizer.learning_rate,loop.seed) that may differ from the run's settings.json, "
+        "each of which must; settings.json records the change at the step resumed from.",
         flag_values=flag_values)
 
 

@@ -1,0 +1,157 @@
+"""Resuming a run with other settings: the train command and ``loop.train`` compare them with the
+run's settings.json before anything is written, refuse a difference with one line naming it,
+accept the free ones, and record a deliberate change (--allow_changes) at the step resumed from.
+
+Every test works on a copy of the session's tiny EndoVis run (supervised, base_features 4,
+depth 3, 32 x 40, no augmentation, 3 iterations, a checkpoint at step 3)."""
+import dataclasses
+import json
+import shutil
+
+import pytest
+
+from ssl_pose.run_dir import MODEL_CONFIG_FILE, SETTINGS_FILE
+from ssl_pose.training import loop, resume
+from ssl_pose.training import settings as S
+
+TINY_STEP = 3  # the tiny run's iterations and its one checkpoint
+
+
+@pytest.fixture
+def run_copy(tiny_endovis_run, tmp_path):
+    """A copy of the tiny run to resume (the session's own stays untouched)."""
+    return shutil.copytree(tiny_endovis_run, tmp_path / "run")
+
+
+@pytest.fixture
+def train(run_in_process, run_copy, smoke_endovis_root):
+    """``train(*flags, expect_ok=False)``: the train command on ``run_copy`` with the tiny run's
+    own settings plus ``flags``."""
+    def run(*extra, expect_ok=False):
+        return run_in_process(
+            "train", f"--data_root={smoke_endovis_root}", "--input_height=32",
+            "--input_width=40", "--base_features=4", "--augment=none", "--checkpoint_every=3",
+            f"--iterations={TINY_STEP}", f"--model_dir={run_copy}", *extra,
+            expect_ok=expect_ok)
+    return run
+
+
+def _one_line_error(proc) -> str:
+    """The usage error of a refused command: exit status 1 and one line on stderr."""
+    assert proc.returncode == 1, proc.stdout[-2000:] + proc.stderr[-2000:]
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("experiments.train: ")
+    assert "training frames" not in proc.stdout  # refused before the data were loaded
+    return line
+
+
+def test_a_changed_method_and_learning_rate_are_refused_before_settings_json_changes(
+        train, run_copy):
+    path = run_copy / SETTINGS_FILE
+    before, mtime = path.read_bytes(), path.stat().st_mtime_ns
+    line = _one_line_error(train("--method=mean_teacher", "--learning_rate=0.5"))
+    assert "method (--method): 'supervised' -> 'mean_teacher'" in line
+    assert "optimizer.learning_rate (--learning_rate): 0.001 -> 0.5" in line
+    assert "--allow_changes=method,optimizer.learning_rate" in line
+    assert path.read_bytes() == before and path.stat().st_mtime_ns == mtime
+
+
+@pytest.mark.parametrize("flag, expected", [
+    ("--learning_rate=0.002", "optimizer.learning_rate (--learning_rate): 0.001 -> 0.002"),
+    ("--seed=7", "loop.seed (--seed): 0 -> 7"),
+    ("--augment=endovis", "data.augment (--augment): 'none' -> 'endovis'"),
+    ("--label_noise=0.05", "data.label_noise (--label_noise): 0.01 -> 0.05"),
+])
+def test_each_changed_setting_is_refused_with_old_and_new(train, flag, expected):
+    line = _one_line_error(train(flag))
+    assert expected in line
+    assert line.count(" -> ") == 1  # nothing else differs from the record
+
+
+def test_allow_changes_resumes_and_records_each_change_at_the_step_resumed_from(train, run_copy):
+    recorded = json.loads((run_copy / SETTINGS_FILE).read_text())
+    # the run is complete at step 3, so the command resumes, restores and trains no step
+    out = train("--allow_changes=optimizer.learning_rate", "--learning_rate=0.002",
+                "--log_every=7", expect_ok=True).stdout
+    assert f"completed at step {TINY_STEP}" in out
+    settings = json.loads((run_copy / SETTINGS_FILE).read_text())
+    assert settings["optimizer"]["learning_rate"] == 0.002
+    # log_every is free: it needed no permission, and is recorded too
+    assert sorted(settings.pop("changes"), key=lambda c: c["setting"]) == [
+        {"step": TINY_STEP, "setting": "loop.log_every", "old": 100, "new": 7},
+        {"step": TINY_STEP, "setting": "optimizer.learning_rate", "old": 0.001, "new": 0.002}]
+    recorded["optimizer"]["learning_rate"] = 0.002
+    recorded["loop"]["log_every"] = 7
+    assert settings == recorded
+
+
+def test_allow_changes_refuses_an_unknown_name_listing_the_valid_ones(train):
+    line = _one_line_error(train("--allow_changes=learning_rate", "--learning_rate=0.002"))
+    assert "unknown setting(s) learning_rate (--learning_rate sets optimizer.learning_rate)" in line
+    assert "valid names: dataset, method, model.base_features," in line
+
+
+def test_allow_changes_refuses_a_name_that_did_not_change(train, run_copy):
+    line = _one_line_error(train("--allow_changes=optimizer.learning_rate,loop.seed",
+                                 "--learning_rate=0.002"))
+    assert "--allow_changes names loop.seed, which the run" in line
+    assert "optimizer.learning_rate" not in line.split("which")[0]
+    assert "changes" not in json.loads((run_copy / SETTINGS_FILE).read_text())
+
+
+def test_a_truncated_settings_json_is_named(train, run_copy):
+    path = run_copy / SETTINGS_FILE
+    path.write_text(path.read_text()[:40])
+    line = _one_line_error(train())
+    assert f"cannot read {path} (JSONDecodeError" in line
+    assert "expected the JSON object of every setting" in line
+
+
+def test_a_truncated_model_config_json_is_named(train, run_copy):
+    path = run_copy / MODEL_CONFIG_FILE
+    path.write_text(path.read_text()[:20])
+    line = _one_line_error(train())
+    assert f"cannot resume the run in '{run_copy}': {path} is not valid JSON" in line
+
+
+def test_loop_train_refuses_other_settings_before_writing(run_copy):
+    path = run_copy / SETTINGS_FILE
+    recorded = S.from_dict(json.loads(path.read_text()))
+    before = path.read_bytes()
+    other = dataclasses.replace(recorded, loop=dataclasses.replace(recorded.loop, seed=7))
+
+    def no_data(start):
+        raise AssertionError("the data were asked for")
+
+    with pytest.raises(resume.SettingsChangedError, match=r"loop\.seed \(--seed\): 0 -> 7"):
+        loop.train(other, no_data, str(run_copy))
+    assert path.read_bytes() == before
+
+
+def _run_with_schedule(run_copy, schedule, decay_steps):
+    """The copy's settings.json rewritten as if the run had this learning-rate schedule;
+    returns those settings."""
+    path = run_copy / SETTINGS_FILE
+    values = json.loads(path.read_text())
+    values["optimizer"].update(schedule=schedule, decay_steps=decay_steps)
+    path.write_text(json.dumps(values))
+    return S.from_dict(values)
+
+
+# cosine decays over all iterations and step every iterations // 3 unless decay_steps is given
+@pytest.mark.parametrize("schedule, decay_steps, refused", [
+    ("constant", None, False), ("cosine", None, True), ("step", None, True),
+    ("cosine", 10, False), ("step", 10, False)])
+def test_more_iterations_need_the_flag_only_when_the_schedule_depends_on_them(
+        run_copy, schedule, decay_steps, refused):
+    recorded = _run_with_schedule(run_copy, schedule, decay_steps)
+    longer = dataclasses.replace(recorded, loop=dataclasses.replace(recorded.loop, iterations=5))
+    if refused:
+        with pytest.raises(resume.SettingsChangedError,
+                           match=r"loop\.iterations \(--iterations\): 3 -> 5"):
+            resume.check_resume(str(run_copy), longer)
+        found = resume.check_resume(str(run_copy), longer, ["loop.iterations"])
+    else:
+        found = resume.check_resume(str(run_copy), longer)
+    assert found.records(TINY_STEP) == [
+        {"step": TINY_STEP, "setting": "loop.iterations", "old": 3, "new": 5}]
