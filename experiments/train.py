@@ -31,7 +31,9 @@ difference is refused before anything is written or loaded, listing each as
 intervals, --max_checkpoints; --iterations while the learning-rate schedule does not depend on
 it; ``ssl_pose.training.resume``). --allow_changes=optimizer.learning_rate,loop.seed changes the
 named settings deliberately: each must differ, and settings.json records every change as
-{step, setting, old, new} under "changes" at the step resumed from. --eval_every evaluates --best_split periodically and --best_metric keeps the best
+{step, setting, old, new} under "changes" at the step resumed from.
+
+--eval_every evaluates --best_split periodically and --best_metric keeps the best
 checkpoint under model_dir/best. The default split, validation, is held out of the training
 frames (--validation_fraction of each training sequence's labelled frames, a contiguous block,
 ``ssl_pose.data.records.split_validation``); --best_split=test selects by test-set results, as

@@ -44,7 +44,6 @@ from ssl_pose.model import (
 from ssl_pose.model.layers import draw_rlrelu_slope
 from ssl_pose.run_dir import save_model_config, write_settings
 from ssl_pose.training import checkpointing
-from ssl_pose.training.resume import Resume, check_resume
 from ssl_pose.training.actions import (
     Evaluate,
     ExportWeightAverage,
@@ -59,6 +58,7 @@ from ssl_pose.training.actions import (
 from ssl_pose.training.ema import WeightEMA
 from ssl_pose.training.methods import make_task
 from ssl_pose.training.progress import Progress
+from ssl_pose.training.resume import Resume, check_resume
 from ssl_pose.training.schedules import learning_rate_schedule
 from ssl_pose.training.settings import TrainSettings, resolve
 from ssl_pose.training.summaries import TrainingSummaries
@@ -185,8 +185,8 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
     Raises:
       ValueError for invalid settings, a model_dir of another architecture or one whose
       run has other settings than ``settings`` beyond ``allow_changes``
-      (``resume.check_resume``), all before anything is written; NonFiniteLossError on a NaN / Inf loss (the last checkpoint is kept);
-      RuntimeError if the dataset ends early.
+      (``resume.check_resume``), all before anything is written; NonFiniteLossError on a
+      NaN / Inf loss (the last checkpoint is kept); RuntimeError if the dataset ends early.
     """
     settings = resolve(settings)
     loop = settings.loop
