@@ -99,6 +99,14 @@ def test_allow_changes_refuses_a_name_that_did_not_change(train, run_copy):
     assert "changes" not in json.loads((run_copy / SETTINGS_FILE).read_text())
 
 
+def test_allow_changes_refuses_a_run_directory_without_a_run_to_resume(train, tmp_path):
+    fresh = tmp_path / "fresh"
+    line = _one_line_error(train("--allow_changes=loop.seed", "--seed=7",
+                                 f"--model_dir={fresh}"))
+    assert f"but '{fresh}' holds no checkpoint, so no run to resume" in line
+    assert not fresh.exists()
+
+
 def test_a_truncated_settings_json_is_named(train, run_copy):
     path = run_copy / SETTINGS_FILE
     path.write_text(path.read_text()[:40])
