@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from ssl_pose.run_dir import MODEL_CONFIG_FILE, SETTINGS_FILE
+from ssl_pose.run_dir import MODEL_CONFIG_FILE, SETTINGS_FILE, recorded_run
 from ssl_pose.training import loop, resume
 from ssl_pose.training import settings as S
 
@@ -83,6 +83,8 @@ def test_allow_changes_resumes_and_records_each_change_at_the_step_resumed_from(
     recorded["optimizer"]["learning_rate"] = 0.002
     recorded["loop"]["log_every"] = 7
     assert settings == recorded
+    run = recorded_run(str(run_copy))  # what evaluate, export, ... read: unchanged by the record
+    assert (run.dataset, run.input_size) == ("endovis", (32, 40))
 
 
 def test_allow_changes_refuses_an_unknown_name_listing_the_valid_ones(train):
