@@ -24,6 +24,7 @@ import re
 import shutil
 import tempfile
 
+import keras
 import tensorflow as tf
 
 from ssl_pose.jsonfile import write_json
@@ -177,3 +178,42 @@ class BestCheckpoint:
             write_json(self._state_path(), {"metric": self.metric, "mode": self.mode,
                                             "value": value, "step": step})
         return True
+
+
+# What a ``tf.train.CheckpointManager`` save writes temporarily (TensorFlow 2.21 source): the
+# sharded save's folder ``<prefix>_temp`` (``functional_saver``, renamed into ``<prefix>.index``
+# and ``<prefix>.data-*`` and removed when the save completes) and the state file's
+# ``checkpoint.tmp<uuid4 hex>`` (``file_io.atomic_write_string_to_file``, renamed to
+# ``checkpoint``).
+_LEFTOVER_FOLDER = re.compile(rf"{re.escape(CHECKPOINT_PREFIX)}-\d+_temp")
+_LEFTOVER_FILE = re.compile(r"checkpoint\.tmp[0-9a-f]{32}")
+
+
+def remove_leftovers(directory: str) -> list[str]:
+    """Removes from ``directory`` what an interrupted checkpoint save left there: folders
+    ``ckpt-<N>_temp`` and files ``checkpoint.tmp<32 hex digits>``, the exact names
+    ``tf.train.CheckpointManager`` writes temporarily (see above; symbolic links and anything
+    else are left alone). Only for a directory no live run is saving into (one whose run lock
+    this process holds). Returns the names removed, sorted, a folder's with a trailing "/";
+    [] when ``directory`` does not exist."""
+    if not os.path.isdir(directory):
+        return []
+    removed = []
+    for entry in sorted(os.scandir(directory), key=lambda e: e.name):
+        if entry.is_symlink():
+            continue
+        if entry.is_dir() and _LEFTOVER_FOLDER.fullmatch(entry.name):
+            shutil.rmtree(entry.path)
+            removed.append(entry.name + "/")
+        elif entry.is_file() and _LEFTOVER_FILE.fullmatch(entry.name):
+            os.remove(entry.path)
+            removed.append(entry.name)
+    return removed
+
+
+def checkpoint_bytes(checkpoint: tf.train.Checkpoint) -> int:
+    """The bytes of the variable values ``checkpoint`` saves (every ``tf.Variable`` and Keras
+    variable it reaches): the size of its data file, which its index file adds little to."""
+    variables = [obj for obj in tf.train.TrackableView(checkpoint).descendants()
+                 if isinstance(obj, (tf.Variable, keras.Variable))]
+    return sum(int(tf.size(v)) * tf.as_dtype(v.dtype).size for v in variables)
