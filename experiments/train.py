@@ -44,6 +44,7 @@ printed; the last good checkpoint is kept). Viewing the summaries needs TensorBo
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import json
 import os
@@ -159,16 +160,30 @@ def main(argv):
     except ValueError as e:
         raise app.UsageError(str(e)) from None
 
-    from ssl_pose.data import sources
     from ssl_pose.model import check_input_size
     from ssl_pose.training import checkpointing, loop
-    from ssl_pose.training.data import training_dataset_fn
-    from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
 
     model_dir = FLAGS.model_dir or os.path.join("runs", f"{settings.dataset}-{settings.method}")
     try:
         check_input_size(*settings.data.input_size, settings.model.depth)
         checkpointing.check_model_dir(model_dir, loop.model_config(settings))
+        lock = loop.hold_run_dir(model_dir, settings, loop.is_chief(strategy))
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+    with lock or contextlib.nullcontext():
+        return load_and_train(settings, strategy, model_dir, lock)
+
+
+def load_and_train(settings, strategy, model_dir: str, lock) -> int:
+    """Loads the training data and trains into ``model_dir``, which this process holds with
+    ``lock`` (``loop.hold_run_dir``; None on a non-chief worker); returns the exit status."""
+    from ssl_pose import run_lock
+    from ssl_pose.data import sources
+    from ssl_pose.training import checkpointing, loop
+    from ssl_pose.training.data import training_dataset_fn
+    from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
+
+    try:
         source = sources.resolve_source(settings.dataset, FLAGS.data_root, FLAGS.endovis_labels,
                                         FLAGS.profile, seed=0)
         if source.root is None:
@@ -202,7 +217,9 @@ def main(argv):
           f"model_dir {model_dir}")
     try:
         result = loop.train(settings, dataset_fn, model_dir, evaluate_fn=evaluate_fn,
-                            strategy=strategy)
+                            strategy=strategy, lock=lock)
+    except run_lock.RunDirError as e:
+        raise app.UsageError(str(e)) from None
     except loop.NonFiniteLossError as e:
         print(f"error: {e}")
         return 3

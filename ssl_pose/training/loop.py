@@ -21,6 +21,10 @@ evaluation with a best checkpoint, checkpoints, the report of a SIGINT / SIGTERM
 the loop cleanly, and the weight average's export at the end of training). Resumption needs
 no input state: ``dataset_fn(start_step)`` must yield the batch of global step
 ``start_step + k`` as element k.
+The chief holds ``model_dir`` for the whole call (``hold_run_dir``: its lock, taken after
+checking that its folders can be written, and the removal of a dead run's temporary checkpoint
+files) and, once the training state is built, checks that its disk can hold one more
+checkpoint of it.
 Dropout, label noise and augmentation belong to training only: evaluation calls the model with
 ``training=False``.
 """
@@ -30,6 +34,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import sys
 from typing import Callable
 
 import keras
@@ -42,7 +47,8 @@ from ssl_pose.model import (
     set_rlrelu_slope,
 )
 from ssl_pose.model.layers import draw_rlrelu_slope
-from ssl_pose.run_dir import save_model_config, write_settings
+from ssl_pose import run_lock
+from ssl_pose.run_dir import AVERAGED_DIR, BEST_DIR, save_model_config, write_settings
 from ssl_pose.training import checkpointing
 from ssl_pose.training.actions import (
     Evaluate,
@@ -155,7 +161,8 @@ def _check_finite(step: int, values: dict, saver) -> None:
 def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
           model_dir: str, *, evaluate_fn: Callable | None = None,
           strategy: tf.distribute.Strategy | None = None, model_fn: Callable | None = None,
-          stop_at_step: int | None = None, progress_stream=None) -> TrainResult:
+          stop_at_step: int | None = None, progress_stream=None,
+          lock: run_lock.RunLock | None = None) -> TrainResult:
     """Train (or resume training) one model; see the module docstring for the step.
 
     Args:
@@ -173,13 +180,17 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
       model_fn: builds the network (default ``build_dau_net(**model_config(settings))``).
       stop_at_step: stop (with a checkpoint) once this many steps are done, as after a signal.
       progress_stream: where the progress goes (default stdout).
+      lock: ``model_dir``'s lock, taken by the caller with ``hold_run_dir``; without it the
+        chief takes it for the call (``hold_run_dir``, its notes on ``progress_stream``).
     Seeds Python, NumPy and TF's global RNGs with ``loop.seed`` (``keras.utils.set_random_seed``)
     before building the model; ``loop.deterministic`` enables deterministic TF ops for the call.
     Returns:
       TrainResult.
     Raises:
       ValueError for invalid settings or a model_dir of another architecture (before any
-      training); NonFiniteLossError on a NaN / Inf loss (the last checkpoint is kept);
+      training); run_lock.RunDirError (a ValueError) for a model_dir another run holds, that
+      cannot be written, or whose disk cannot hold a checkpoint (before the first step);
+      NonFiniteLossError on a NaN / Inf loss (the last checkpoint is kept);
       RuntimeError if the dataset ends early.
     """
     settings = resolve(settings)
@@ -188,9 +199,69 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
     chief = is_chief(strategy)
     config = model_config(settings)
     checkpointing.check_model_dir(model_dir, config)
-    with _op_determinism(loop.deterministic):
+    with _held_for_the_call(lock, model_dir, settings, chief, progress_stream), \
+            _op_determinism(loop.deterministic):
         return _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config,
                       model_fn, stop_at_step, progress_stream)
+
+
+def hold_run_dir(model_dir: str, settings: TrainSettings, chief: bool,
+                 stream=None) -> run_lock.RunLock | None:
+    """Takes ``model_dir`` for one training run, before anything is written there: checks that
+    training can write its folders (``run_lock.check_writable``: the run directory, and its
+    ``best/`` / ``averaged/`` when ``settings`` keep them), takes its lock
+    (``ssl_pose.run_lock``), then removes what an interrupted run left of its checkpoint saves
+    (``checkpointing.remove_leftovers``, in the run directory, ``best/`` and ``averaged/``). A
+    stale lock taken over and the files removed are one line each on ``stream`` (default
+    stdout).
+
+    Returns the held RunLock (leaving a ``with`` block on it releases it), or None when
+    ``chief`` is False: a non-chief worker writes nothing in ``model_dir``. Raises
+    run_lock.RunDirError naming the path when it is locked or cannot be written.
+    """
+    if not chief:
+        return None
+    for folder in _written_folders(model_dir, settings):
+        run_lock.check_writable(folder)
+    lock = run_lock.RunLock(model_dir)
+    note = lock.acquire()
+    try:
+        removed = [os.path.join(sub, name) for sub in ("", BEST_DIR, AVERAGED_DIR)
+                   for name in checkpointing.remove_leftovers(os.path.join(model_dir, sub))]
+    except BaseException:
+        lock.release()
+        raise
+    stream = stream or sys.stdout
+    if note:
+        print(note, file=stream)
+    if removed:
+        print(f"removed what an interrupted run left of its checkpoint saves in {model_dir}: "
+              f"{', '.join(removed)}", file=stream)
+    return lock
+
+
+def _written_folders(model_dir: str, settings: TrainSettings) -> list[str]:
+    """The folders a training run of ``settings`` writes in ``model_dir``."""
+    folders = [model_dir]
+    if settings.loop.best_metric:
+        folders.append(os.path.join(model_dir, BEST_DIR))
+    if settings.optimizer.weight_average_decay is not None:
+        folders.append(os.path.join(model_dir, AVERAGED_DIR))
+    return folders
+
+
+def _held_for_the_call(lock: run_lock.RunLock | None, model_dir: str,
+                       settings: TrainSettings, chief: bool, stream):
+    """What ``train`` holds ``model_dir`` with: nothing more when the caller holds ``lock``
+    (ValueError when it is another folder's or no longer held), else the lock of
+    ``hold_run_dir`` (nothing on a non-chief worker)."""
+    if lock is None:
+        return hold_run_dir(model_dir, settings, chief, stream) or contextlib.nullcontext()
+    if not lock.held or not os.path.samefile(lock.directory, model_dir):
+        raise ValueError(f"train(lock=...) must be the held lock of model_dir {model_dir!r}; "
+                         f"got the {'held' if lock.held else 'released'} lock of "
+                         f"{lock.directory!r}")
+    return contextlib.nullcontext()
 
 
 @contextlib.contextmanager
@@ -372,6 +443,9 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
            stop_at_step, progress_stream) -> TrainResult:
     loop = settings.loop
     trainer = Trainer(settings, model_dir, strategy, chief, config, model_fn)
+    if chief:
+        run_lock.check_free_space(
+            model_dir, checkpointing.checkpoint_bytes(trainer.saver.checkpoint))
     best = (checkpointing.BestCheckpoint(model_dir, trainer.model, config, loop.best_metric,
                                          loop.best_mode, is_chief=chief)
             if loop.best_metric and evaluate_fn is not None else None)
