@@ -102,18 +102,21 @@ class RunLock:
         self.path = os.path.join(directory, LOCK_FILE)
         self.command = shlex.join(sys.argv) if command is None else command
         self._fd: int | None = None
+        self._made: list[str] = []  # the folders acquire() made, outermost first
 
     @property
     def held(self) -> bool:
         return self._fd is not None
 
     def acquire(self) -> str | None:
-        """Takes the lock (making ``directory`` if needed) and records this process in it.
+        """Takes the lock (making ``directory`` if needed; ``release`` removes the folders it
+        made if they are still empty) and records this process in it.
 
         Returns a one-line note when it took over a stale lock, else None. Raises
         RunLockedError naming the holder and what to do when another run holds it or it was
         left by another host; RunDirError naming the path when the file cannot be made.
         """
+        self._made = _missing_folders(self.directory)
         fd = self._locked_file()
         previous = read_holder(self.path)
         if previous is not None and previous.get("host") != socket.gethostname():
@@ -159,8 +162,9 @@ class RunLock:
             os.close(fd)
 
     def release(self) -> None:
-        """Removes the lock file (if it is still this lock's) and frees the lock; nothing
-        when not held."""
+        """Removes the lock file (if it is still this lock's) and frees the lock, then removes
+        the folders ``acquire`` made that are still empty (a run refused before writing
+        anything leaves no trace); nothing when not held."""
         if self._fd is None:
             return
         fd, self._fd = self._fd, None
@@ -169,6 +173,11 @@ class RunLock:
                 os.remove(self.path)
         finally:
             os.close(fd)
+        for folder in reversed(self._made):
+            try:
+                os.rmdir(folder)
+            except OSError:  # not empty: the run wrote into it
+                break
 
     def __enter__(self) -> RunLock:
         return self
@@ -177,12 +186,20 @@ class RunLock:
         self.release()
 
 
-def _nearest_existing(path: str) -> str:
-    """``path`` if it exists, else its nearest existing ancestor (where it would be made)."""
+def _missing_folders(path: str) -> list[str]:
+    """The folders of ``path`` (itself included) that do not exist, outermost first."""
+    missing = []
     path = os.path.abspath(path)
     while not os.path.exists(path):
+        missing.insert(0, path)
         path = os.path.dirname(path)
-    return path
+    return missing
+
+
+def _nearest_existing(path: str) -> str:
+    """``path`` if it exists, else its nearest existing ancestor (where it would be made)."""
+    missing = _missing_folders(path)
+    return os.path.dirname(missing[0]) if missing else os.path.abspath(path)
 
 
 def check_writable(folder: str) -> None:

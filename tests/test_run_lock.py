@@ -56,8 +56,9 @@ def test_lock_records_pid_host_start_and_command_and_release_removes_it(tmp_path
     assert (holder["pid"], holder["host"], holder["command"]) == (
         os.getpid(), HOST, "python -m experiments.train --seed=1")
     assert re.fullmatch(r"\d{4}-\d\d-\d\dT\d\d:\d\d:\d\dZ", holder["since"])
+    (tmp_path / "new" / "kept").mkdir()
     lock.release()
-    assert os.listdir(run) == []
+    assert os.listdir(tmp_path / "new") == ["kept"]  # "run", made by acquire, empty: removed
 
 
 def test_a_second_lock_is_refused_naming_the_holder(tmp_path):
