@@ -40,6 +40,7 @@ from typing import Callable
 import keras
 import tensorflow as tf
 
+from ssl_pose import run_lock
 from ssl_pose.model import (
     build_dau_net,
     dropout_seed_variables,
@@ -47,7 +48,6 @@ from ssl_pose.model import (
     set_rlrelu_slope,
 )
 from ssl_pose.model.layers import draw_rlrelu_slope
-from ssl_pose import run_lock
 from ssl_pose.run_dir import AVERAGED_DIR, BEST_DIR, save_model_config, write_settings
 from ssl_pose.training import checkpointing
 from ssl_pose.training.actions import (
@@ -257,7 +257,7 @@ def _held_for_the_call(lock: run_lock.RunLock | None, model_dir: str,
     ``hold_run_dir`` (nothing on a non-chief worker)."""
     if lock is None:
         return hold_run_dir(model_dir, settings, chief, stream) or contextlib.nullcontext()
-    if not lock.held or not os.path.samefile(lock.directory, model_dir):
+    if not lock.held or os.path.realpath(lock.directory) != os.path.realpath(model_dir):
         raise ValueError(f"train(lock=...) must be the held lock of model_dir {model_dir!r}; "
                          f"got the {'held' if lock.held else 'released'} lock of "
                          f"{lock.directory!r}")
