@@ -32,6 +32,17 @@ frames (--validation_fraction of each training sequence's labelled frames, a con
 the original did: label anything made from such a checkpoint accordingly. Without
 --eval_every nothing is held out and training uses every labelled frame.
 
+One run at a time per --model_dir: from before the data are loaded until it exits, whatever
+the exit, a run holds the lock file model_dir/train.lock (``ssl_pose.run_lock``: the holder's
+pid, host, start time and command, under an flock the system frees when the process dies).
+A second run is refused, naming the holder. A lock left by a killed run of this host is
+taken over with a note; one written on another host is refused, as this host cannot tell
+whether that run still lives: remove the file once it is known to have ended. Taking the lock
+removes what interrupted checkpoint saves left (``ckpt-<N>_temp/``, ``checkpoint.tmp<hex>``).
+A run directory (or its best/ / averaged/) that cannot be written, or a disk without room for
+one more checkpoint, is a usage error before the first step. With --distribute=multi_worker
+the chief alone takes the lock.
+
 Exit status: 0 when --iterations are done, 2 when stopped by SIGINT / SIGTERM (checkpoint
 written; run again to resume), 3 when a loss became NaN / Inf (the step and loss term are
 printed; the last good checkpoint is kept). Viewing the summaries needs TensorBoard

@@ -8,6 +8,7 @@
     <run>/averaged/                       the weight average at the end of training, with its
                                           own model_config.json
     <run>/train/                          TensorBoard summaries
+    <run>/train.lock                      while a run trains: its lock (``ssl_pose.run_lock``)
 
 A *model directory* holds ``model_config.json`` and ``tf.train.Checkpoint`` files whose ``model``
 attribute holds the weights: a run directory, its ``best/`` or ``averaged/``, or the folder
