@@ -86,6 +86,15 @@ def test_a_stale_lock_of_a_dead_pid_on_this_host_is_taken_over(tmp_path):
     lock.release()
 
 
+def test_a_free_lock_naming_a_live_pid_of_this_host_is_taken_over_as_a_reused_pid(tmp_path):
+    (tmp_path / LOCK_FILE).write_text(json.dumps(
+        {"pid": os.getppid(), "host": HOST, "since": "2026-01-02T03:04:05Z", "command": "old"}))
+    with RunLock(str(tmp_path)) as lock:
+        assert lock.acquire().endswith(
+            f"of pid {os.getppid()} on host {HOST} since 2026-01-02T03:04:05Z (old): that "
+            "process is running but no longer holds the lock (a reused pid)")
+
+
 def test_a_lock_left_by_another_host_is_refused_and_kept(tmp_path):
     left = {"pid": os.getpid(), "host": "elsewhere.example.org",
             "since": "2026-01-02T03:04:05Z", "command": "old"}
