@@ -40,6 +40,17 @@ frames (--validation_fraction of each training sequence's labelled frames, a con
 the original did: label anything made from such a checkpoint accordingly. Without
 --eval_every nothing is held out and training uses every labelled frame.
 
+One run at a time per --model_dir: from before the data are loaded until it exits, whatever
+the exit, a run holds the lock file model_dir/train.lock (``ssl_pose.run_lock``: the holder's
+pid, host, start time and command, under an flock the system frees when the process dies).
+A second run is refused, naming the holder. A lock left by a killed run of this host is
+taken over with a note; one written on another host is refused, as this host cannot tell
+whether that run still lives: remove the file once it is known to have ended. Taking the lock
+removes what interrupted checkpoint saves left (``ckpt-<N>_temp/``, ``checkpoint.tmp<hex>``).
+A run directory (or its best/ / averaged/) that cannot be written, or a disk without room for
+one more checkpoint, is a usage error before the first step. With --distribute=multi_worker
+the chief alone takes the lock.
+
 Exit status: 0 when --iterations are done, 2 when stopped by SIGINT / SIGTERM (checkpoint
 written; run again to resume), 3 when a loss became NaN / Inf (the step and loss term are
 printed; the last good checkpoint is kept). Viewing the summaries needs TensorBoard
@@ -52,6 +63,7 @@ printed; the last good checkpoint is kept). Viewing the summaries needs TensorBo
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import json
 import os
@@ -174,16 +186,30 @@ def main(argv):
     except ValueError as e:
         raise app.UsageError(str(e)) from None
 
-    from ssl_pose.data import sources
     from ssl_pose.model import check_input_size
-    from ssl_pose.training import checkpointing, loop, resume
-    from ssl_pose.training.data import training_dataset_fn
-    from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
+    from ssl_pose.training import checkpointing, loop
 
     model_dir = FLAGS.model_dir or os.path.join("runs", f"{settings.dataset}-{settings.method}")
     try:
         check_input_size(*settings.data.input_size, settings.model.depth)
         checkpointing.check_model_dir(model_dir, loop.model_config(settings))
+        lock = loop.hold_run_dir(model_dir, settings, loop.is_chief(strategy))
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
+    with lock or contextlib.nullcontext():
+        return load_and_train(settings, strategy, model_dir, lock)
+
+
+def load_and_train(settings, strategy, model_dir: str, lock) -> int:
+    """Loads the training data and trains into ``model_dir``, which this process holds with
+    ``lock`` (``loop.hold_run_dir``; None on a non-chief worker); returns the exit status."""
+    from ssl_pose import run_lock
+    from ssl_pose.data import sources
+    from ssl_pose.training import checkpointing, loop, resume
+    from ssl_pose.training.data import training_dataset_fn
+    from ssl_pose.training.periodic_evaluation import PeriodicEvaluation
+
+    try:
         resume.check_resume(model_dir, settings, FLAGS.allow_changes,
                             unknown=filled_after_loading(FLAGS.data_root))
         source = sources.resolve_source(settings.dataset, FLAGS.data_root, FLAGS.endovis_labels,
@@ -219,7 +245,9 @@ def main(argv):
           f"model_dir {model_dir}")
     try:
         result = loop.train(settings, dataset_fn, model_dir, evaluate_fn=evaluate_fn,
-                            strategy=strategy, allow_changes=FLAGS.allow_changes)
+                            strategy=strategy, allow_changes=FLAGS.allow_changes, lock=lock)
+    except run_lock.RunDirError as e:
+        raise app.UsageError(str(e)) from None
     except loop.NonFiniteLossError as e:
         print(f"error: {e}")
         return 3
