@@ -33,8 +33,13 @@ the original did: label anything made from such a checkpoint accordingly. Withou
 --eval_every nothing is held out and training uses every labelled frame.
 
 Exit status: 0 when --iterations are done, 2 when stopped by SIGINT / SIGTERM (checkpoint
-written; run again to resume), 3 when a loss became NaN / Inf (the step and loss term are
-printed; the last good checkpoint is kept). Viewing the summaries needs TensorBoard
+written; run again to resume), 3 when a loss or the training state became NaN / Inf (nothing
+non-finite is ever saved). The message names the step, the loss term (or variables) and the
+last good checkpoint: not the one of the step before, whose weights gave the non-finite
+value, which is taken out of the 'checkpoint' state file (its files stay on disk), so running
+again resumes from the good one, or from step 0 when none remains. On resume, a latest
+checkpoint whose files are truncated is skipped with one line naming it, and the newest one
+that reads is used; exit status 1 when none reads. Viewing the summaries needs TensorBoard
 (``pip install tensorboard``), which training itself does not.
 
 --distribute=mirrored uses every local GPU (tf.distribute.MirroredStrategy);
@@ -206,7 +211,8 @@ def main(argv):
     except loop.NonFiniteLossError as e:
         print(f"error: {e}")
         return 3
-    except checkpointing.IncompatibleCheckpointError as e:
+    except (checkpointing.IncompatibleCheckpointError,
+            checkpointing.UnreadableCheckpointError) as e:
         print(f"error: {e}")
         return 1
     print(f"{result.status} at step {result.step}; latest checkpoint {result.checkpoint}"

@@ -110,10 +110,29 @@ def build_from_model_dir(directory: str) -> keras.Model:
 
 
 # --- checkpoints ---------------------------------------------------------------------------
+# What TensorFlow raises reading a truncated or corrupt checkpoint file (a data file cut short:
+# IndexError "Read less bytes than requested"; a bad index: DataLossError and other OpErrors).
+READ_ERRORS = (IndexError, tf.errors.OpError)
+
+
+def read_error(error: Exception) -> str:
+    """``error`` (one of READ_ERRORS) shortened to one line: its type and first line."""
+    text = (getattr(error, "message", None) or str(error)).strip().splitlines()
+    return f"{type(error).__name__}: {text[0][:160] if text else ''}"
+
+
+def _unreadable(prefix: str, error: Exception) -> ValueError:
+    """The one-line error for a checkpoint ``prefix`` whose files do not read."""
+    return ValueError(f"checkpoint {prefix!r} is unreadable ({read_error(error)}): its "
+                      f"{prefix}.index or {prefix}.data-* file is truncated or corrupt; "
+                      f"give another checkpoint of the run ({_DOC})")
+
+
 def resolve_checkpoint(path: str) -> str:
     """The TF2 checkpoint prefix that ``path`` (a prefix, or a directory: its latest) names.
 
-    Raises ValueError naming ``path`` when it holds no checkpoint or a TF1 name-based one.
+    Raises ValueError naming ``path`` when it holds no checkpoint, a TF1 name-based one or an
+    unreadable index file.
     """
     if os.path.isdir(path):
         prefix = tf.train.latest_checkpoint(path)
@@ -125,7 +144,10 @@ def resolve_checkpoint(path: str) -> str:
     else:
         raise ValueError(f"checkpoint {path!r} does not exist: expected a directory or a "
                          f"checkpoint prefix with a {path}.index file ({_DOC})")
-    reader = tf.train.load_checkpoint(prefix)
+    try:
+        reader = tf.train.load_checkpoint(prefix)
+    except READ_ERRORS as e:
+        raise _unreadable(prefix, e) from None
     if "_CHECKPOINTABLE_OBJECT_GRAPH" not in reader.get_variable_to_shape_map():
         raise ValueError(f"{prefix!r} is a TF1 name-based checkpoint; convert it first with "
                          f"python -m experiments.convert_checkpoint ({_DOC})")
@@ -140,10 +162,14 @@ def restore_weights(model: keras.Model, checkpoint: str) -> str:
     match layers by position, not by name, so ``model`` must be built from the same config
     (``model_config.json`` beside the checkpoint; ``load_model`` does that). A variable with a
     different shape raises ValueError; a model variable absent from the checkpoint raises
-    AssertionError naming it. Returns the prefix.
+    AssertionError naming it, and truncated or corrupt files raise ValueError naming the
+    prefix. Returns the prefix.
     """
     prefix = resolve_checkpoint(checkpoint)
-    status = tf.train.Checkpoint(model=model).restore(prefix).expect_partial()
+    try:
+        status = tf.train.Checkpoint(model=model).restore(prefix).expect_partial()
+    except READ_ERRORS as e:
+        raise _unreadable(prefix, e) from None
     status.assert_existing_objects_matched()
     return prefix
 

@@ -105,12 +105,14 @@ def test_resumed_run_ends_with_identical_weights(source, tmp_path):
 
 
 @pytest.mark.slow
-def test_nan_loss_stops_with_step_and_term_and_keeps_last_checkpoint(source, tmp_path):
+def test_nan_loss_stops_with_step_and_term_and_keeps_last_good_checkpoint(source, tmp_path):
+    """The loss of step 5 comes from the weights of ckpt-4, so ckpt-2 is the last good one."""
     settings = tiny_settings(iterations=10, checkpoint_every=2)
-    with pytest.raises(NonFiniteLossError, match=r"'supervised' is nan at step 5.*ckpt-4"):
+    with pytest.raises(NonFiniteLossError, match=r"'supervised' is nan at step 5.*last good "
+                       r"checkpoint is \S*ckpt-2 \(\S*ckpt-4, whose weights led to it"):
         train(settings, pipeline_fn(settings, source, nan_at_step=4), str(tmp_path),
               progress_stream=quiet())
-    assert tf.train.latest_checkpoint(str(tmp_path)).endswith("ckpt-4")
+    assert tf.train.latest_checkpoint(str(tmp_path)).endswith("ckpt-2")
     model = build_dau_net(**model_config(S.resolve(settings)))
     restore_weights(model, str(tmp_path))
     assert all(np.all(np.isfinite(w.numpy())) for w in model.weights)

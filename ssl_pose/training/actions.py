@@ -125,7 +125,8 @@ class Evaluate:
 
 
 class SaveCheckpoint:
-    """Writes the training checkpoint ``ckpt-<step>`` through ``saver``."""
+    """Writes the training checkpoint ``ckpt-<step>`` through ``saver``, which refuses a
+    non-finite training state (``NonFiniteStateError``, reported by the loop)."""
 
     def __init__(self, saver: CheckpointSaver):
         self.saver = saver

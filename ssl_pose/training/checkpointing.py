@@ -10,7 +10,10 @@ step alone restores the input position.
 
 ``tf.train.CheckpointManager`` writes the data and index files of a checkpoint first and then
 replaces the ``checkpoint`` state file atomically (write to a temporary file, rename), so a
-process killed mid-write leaves the previous checkpoint as the latest loadable one.
+process killed mid-write leaves the previous checkpoint as the latest loadable one. Files that
+are cut short afterwards (a full disk, a copy interrupted) are skipped on resume in favour of
+the newest checkpoint that reads (``CheckpointSaver.restore_latest``). No checkpoint holds a
+NaN / Inf: saving checks every floating-point variable first.
 
 Multi-worker training: every worker saves (saving may involve collective reads), the chief into
 the model directory, the others into a temporary folder that is deleted afterwards.
@@ -24,11 +27,16 @@ import re
 import shutil
 import tempfile
 
+import keras
 import tensorflow as tf
+# the CheckpointManager's own (atomic) writer of its state file, names relative to the folder
+from tensorflow.python.checkpoint.checkpoint_management import update_checkpoint_state_internal
 
 from ssl_pose.jsonfile import write_json
-from ssl_pose.run_dir import (BEST_DIR, BEST_STATE, CHECKPOINT_PREFIX, load_model_config,
-                               save_model_config)
+from ssl_pose.run_dir import (BEST_DIR, BEST_STATE, CHECKPOINT_PREFIX, READ_ERRORS,
+                               load_model_config, read_error, save_model_config)
+
+STATE_FILE = "checkpoint"  # tf.train.CheckpointManager's state file: the latest and the kept
 
 
 class IncompatibleCheckpointError(ValueError):
@@ -58,8 +66,63 @@ def check_model_dir(model_dir: str, model_config: dict) -> None:
         )
 
 
+class NonFiniteStateError(RuntimeError):
+    """The state of a checkpoint about to be saved holds NaN / Inf; nothing was written.
+
+    ``step``: the step of the refused save; ``names``: the non-finite variables' names."""
+
+    def __init__(self, step: int, names: list[str]):
+        self.step, self.names = step, names
+        shown = ", ".join(names[:3]) + (f" and {len(names) - 3} more" if len(names) > 3 else "")
+        super().__init__(f"the training state is non-finite at step {step} ({shown}); "
+                         "it was not saved")
+
+
+class UnreadableCheckpointError(ValueError):
+    """None of a model directory's checkpoints can be read (truncated or corrupt files)."""
+
+
+def float_variables(checkpoint: tf.train.Checkpoint) -> list[tuple[str, tf.Variable]]:
+    """(name, variable) of every floating-point variable reachable from ``checkpoint``: the
+    part of a training state that can hold NaN / Inf. A Keras variable is named by its path
+    and given as its backing ``tf.Variable``."""
+    found = []
+    for item in tf.train.TrackableView(checkpoint).descendants():
+        name = item.path if isinstance(item, keras.Variable) else None
+        if isinstance(item, keras.Variable):
+            item = item.value
+        if isinstance(item, tf.Variable) and item.dtype.is_floating:
+            found.append((name or item.name.split(":")[0], item))
+    return found
+
+
+def nonfinite_names(variables: list[tuple[str, tf.Variable]]) -> list[str]:
+    """Names of the (name, variable) pairs ``variables`` holding NaN or Inf ([] when all are
+    finite).
+
+    The common case costs one reduction over the variables' per-variable flags and one read
+    back to the host; the names are looked up only when some value is non-finite."""
+    if not variables:
+        return []
+    flags = tf.stack([tf.reduce_all(tf.math.is_finite(v)) for _, v in variables])
+    if bool(tf.reduce_all(flags)):
+        return []
+    return [name for (name, _), ok in zip(variables, flags.numpy()) if not ok]
+
+
+def checkpoint_step(prefix: str) -> int:
+    """The step of a training checkpoint prefix ``.../ckpt-<step>``."""
+    return int(prefix.rsplit("-", 1)[1])
+
+
 class CheckpointSaver:
     """A ``tf.train.CheckpointManager`` over ``directory`` that also works on non-chief workers.
+
+    Saving refuses a non-finite state (``NonFiniteStateError``), so every checkpoint written
+    holds finite weights and optimizer state. Restoring falls back past unreadable checkpoints
+    (``restore_latest``), and ``forget`` takes checkpoints out of the ``checkpoint`` state file
+    (the newest kept one becomes the latest); the files themselves stay on disk in both cases,
+    for inspection, and a later save of the same step overwrites them.
 
     Args:
       directory: where checkpoints live (the chief writes here).
@@ -75,36 +138,97 @@ class CheckpointSaver:
         self.checkpoint = checkpoint
         self.is_chief = is_chief
         self.max_to_keep = max_to_keep
+        self.variables = float_variables(checkpoint)
         if is_chief:
-            self.manager = tf.train.CheckpointManager(
-                checkpoint, directory, max_to_keep=max_to_keep, checkpoint_name=CHECKPOINT_PREFIX)
+            self._open_manager()
+
+    def _open_manager(self) -> None:
+        """(Re)reads the ``checkpoint`` state file into a new CheckpointManager."""
+        self.manager = tf.train.CheckpointManager(
+            self.checkpoint, self.directory, max_to_keep=self.max_to_keep,
+            checkpoint_name=CHECKPOINT_PREFIX)
 
     @property
     def latest(self) -> str | None:
         """Prefix of the latest checkpoint in ``directory`` (None if there is none)."""
         return tf.train.latest_checkpoint(self.directory)
 
-    def restore_latest(self) -> str | None:
-        """Restore the latest checkpoint if there is one; returns its prefix or None.
+    @property
+    def checkpoints(self) -> list[str]:
+        """Prefixes of the checkpoints the ``checkpoint`` state file lists, oldest first (the
+        latest last)."""
+        state = tf.train.get_checkpoint_state(self.directory)
+        if state is None or not state.model_checkpoint_path:
+            return []
+        paths = list(state.all_model_checkpoint_paths)
+        if state.model_checkpoint_path not in paths:
+            paths.append(state.model_checkpoint_path)
+        return paths
 
-        Raises IncompatibleCheckpointError when the checkpoint lacks part of this run's
-        training state (e.g. one written by another version of ssl-pose)."""
-        prefix = self.latest
-        if prefix is not None:
+    def restore_latest(self, report=print) -> str | None:
+        """Restore the newest readable checkpoint if there is one; returns its prefix or None.
+
+        The checkpoints of the state file are tried newest first; each one that cannot be read
+        (a truncated or corrupt file) is skipped with one line to ``report`` naming it and the
+        error, and the chief then takes the skipped ones out of the state file (``forget``),
+        so that later saves and ``max_to_keep`` go on from the one restored. A failed read
+        assigns no variable, and a later restore supersedes the deferred restorations of an
+        earlier one, so the variables hold exactly the restored checkpoint's values.
+
+        Raises UnreadableCheckpointError naming the files when none reads, and
+        IncompatibleCheckpointError when one lacks part of this run's training state (e.g.
+        one written by another version of ssl-pose)."""
+        candidates = self.checkpoints
+        skipped = []
+        for prefix in reversed(candidates):
             try:
                 self.checkpoint.restore(prefix).assert_existing_objects_matched()
+            except READ_ERRORS as e:
+                report(f"skipped checkpoint {prefix}: unreadable ({read_error(e)})")
+                skipped.append(prefix)
+                continue
             except AssertionError as e:
-                missing = re.findall(r"<tf\.Variable '([^']+)'", str(e))
-                raise IncompatibleCheckpointError(
-                    f"cannot resume from {prefix}: it lacks part of this run's training state "
-                    f"({', '.join(missing) or 'see TensorFlow: ' + str(e)[:200]}); it was "
-                    "written by another version of ssl-pose or for other settings. Its weights "
-                    "still load (evaluate, export); to train, give a new --model_dir "
-                    "(README.md, 'Training')") from None
-        return prefix
+                raise _incompatible(prefix, e) from None
+            if skipped:
+                self.forget(skipped)
+            return prefix
+        if candidates:
+            raise UnreadableCheckpointError(
+                f"no checkpoint of {self.directory} can be read: {', '.join(skipped)} (each "
+                "prefix's .index and .data-* files are truncated or corrupt); give a new "
+                "--model_dir, or remove the 'checkpoint' file there to start from step 0")
+        return None
+
+    def forget(self, prefixes: list[str]) -> str | None:
+        """Takes ``prefixes`` out of the ``checkpoint`` state file (chief only; their files stay
+        on disk); returns the latest checkpoint left, None when none is (the state file is then
+        removed, and a run in ``directory`` starts from step 0)."""
+        if not self.is_chief:
+            return self.latest
+        state = tf.train.get_checkpoint_state(self.directory)
+        paths = list(state.all_model_checkpoint_paths)
+        times = (list(state.all_model_checkpoint_timestamps)
+                 or [state.last_preserved_timestamp] * len(paths))
+        dropped = {os.path.basename(p) for p in prefixes}
+        kept = [(p, t) for p, t in zip(paths, times) if os.path.basename(p) not in dropped]
+        if kept:
+            update_checkpoint_state_internal(
+                os.path.abspath(self.directory), os.path.abspath(kept[-1][0]),
+                [os.path.abspath(p) for p, _ in kept], save_relative_paths=True,
+                all_model_checkpoint_timestamps=[t for _, t in kept],
+                last_preserved_timestamp=state.last_preserved_timestamp)
+        else:
+            os.remove(os.path.join(self.directory, STATE_FILE))
+        self._open_manager()
+        return self.latest
 
     def save(self, step: int) -> str:
-        """Save at ``step`` (checkpoint number = step); returns the written prefix."""
+        """Save at ``step`` (checkpoint number = step); returns the written prefix.
+
+        Raises NonFiniteStateError, writing nothing, when a variable holds NaN / Inf."""
+        bad = nonfinite_names(self.variables)
+        if bad:
+            raise NonFiniteStateError(step, bad)
         if self.is_chief:
             return self.manager.save(checkpoint_number=step)
         tmp = tempfile.mkdtemp(prefix="ssl_pose_worker_ckpt_")
@@ -113,6 +237,17 @@ class CheckpointSaver:
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
         return ""
+
+
+def _incompatible(prefix: str, error: AssertionError) -> IncompatibleCheckpointError:
+    """The error for a checkpoint ``prefix`` lacking part of the training state."""
+    missing = re.findall(r"<tf\.Variable '([^']+)'", str(error))
+    return IncompatibleCheckpointError(
+        f"cannot resume from {prefix}: it lacks part of this run's training state "
+        f"({', '.join(missing) or 'see TensorFlow: ' + str(error)[:200]}); it was "
+        "written by another version of ssl-pose or for other settings. Its weights "
+        "still load (evaluate, export); to train, give a new --model_dir "
+        "(README.md, 'Training')")
 
 
 class BestCheckpoint:

@@ -69,7 +69,9 @@ INTERRUPTED = "interrupted"
 
 
 class NonFiniteLossError(RuntimeError):
-    """A loss term became NaN or Inf; training stopped without writing a checkpoint."""
+    """A loss term or the training state became NaN or Inf; training stopped, without writing
+    a checkpoint, and the message names the step, the loss term (or variables) and the last
+    good checkpoint (``_diverged``)."""
 
 
 @dataclasses.dataclass
@@ -143,13 +145,47 @@ def _seed_states(models) -> list:
 
 
 def _check_finite(step: int, values: dict, saver) -> None:
+    """Raises NonFiniteLossError (``_diverged``) when a loss term of ``step`` is NaN / Inf."""
     bad = {k: v for k, v in values.items() if not math.isfinite(v)}
     if bad:
         term = next(iter(k for k in values if k in bad and k != TOTAL), TOTAL)
-        raise NonFiniteLossError(
-            f"loss term {term!r} is {bad[term]} at step {step} (all non-finite terms: {bad}); "
-            f"training stopped without saving; the last good checkpoint is "
-            f"{saver.latest or 'none (no checkpoint was written yet)'}")
+        raise _diverged(step, f"loss term {term!r} is {bad[term]} at step {step} (all "
+                        f"non-finite terms: {bad})", saver, from_loss=True)
+
+
+def _untrusted_steps(step: int, saved: set[int], from_loss: bool) -> set[int]:
+    """The steps whose checkpoints may hold the weights that diverged at ``step``.
+
+    The loss of step N + 1, and the update it applies, are computed from the weights after
+    step N, so after a non-finite loss or state at ``step`` its previous step's checkpoint is
+    not good even though its values are finite. A non-finite loss can also come from weights
+    made non-finite by the previous step's update without a loss showing it yet; a save
+    would have caught that, so when no checkpoint of ``step - 1`` was written (``saved``:
+    the steps of the checkpoints kept), the one of ``step - 2`` is not trusted either."""
+    if from_loss and step - 1 not in saved:
+        return {step - 1, step - 2}
+    return {step - 1}
+
+
+def _diverged(step: int, what: str, saver, from_loss: bool) -> NonFiniteLossError:
+    """The error ending a run whose loss (``from_loss``) or state became non-finite at
+    ``step`` (``what`` says which), after taking the checkpoints of ``_untrusted_steps`` out
+    of the ``checkpoint`` state file, so that a resume starts from the last good checkpoint
+    rather than from weights that diverge again. Their files are kept on disk for
+    inspection (a resume that reaches their step overwrites them); when no good checkpoint
+    remains, the state file goes and a resume starts from step 0."""
+    saved = {checkpointing.checkpoint_step(p): p for p in saver.checkpoints}
+    dropped = [saved[s] for s in sorted(_untrusted_steps(step, set(saved), from_loss))
+               if s in saved]
+    good = saver.forget(dropped) if dropped else saver.latest
+    note = (f"{', '.join(dropped)}, whose weights led to it, is kept on disk but no longer "
+            "the latest checkpoint" if dropped else "")
+    if good:
+        tail = f"the last good checkpoint is {good}" + (f" ({note})" if note else "")
+    else:
+        tail = ("no good checkpoint remains (" + (f"{note}; a resume starts from step 0)"
+                                                  if note else "none was written)"))
+    return NonFiniteLossError(f"{what}; training stopped; {tail}")
 
 
 def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
@@ -179,7 +215,9 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
       TrainResult.
     Raises:
       ValueError for invalid settings or a model_dir of another architecture (before any
-      training); NonFiniteLossError on a NaN / Inf loss (the last checkpoint is kept);
+      training); NonFiniteLossError on a NaN / Inf loss or training state (the last good
+      checkpoint is kept, see ``_diverged``); UnreadableCheckpointError (``checkpointing``)
+      when no checkpoint of ``model_dir`` reads;
       RuntimeError if the dataset ends early.
     """
     settings = resolve(settings)
@@ -362,7 +400,10 @@ def _run_steps(trainer: Trainer, dataset_fn, end: int, iterations: int,
             progress.update(step, values)
             outcome = StepOutcome(step, values, strategy.experimental_local_results(batch)[0],
                                   last=step == end or stop.received is not None)
-            run_due(actions, outcome)
+            try:
+                run_due(actions, outcome)
+            except checkpointing.NonFiniteStateError as e:
+                raise _diverged(step, str(e), trainer.saver, from_loss=False) from None
             if outcome.last:
                 break
     return history
