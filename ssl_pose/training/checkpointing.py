@@ -138,7 +138,6 @@ class CheckpointSaver:
         self.checkpoint = checkpoint
         self.is_chief = is_chief
         self.max_to_keep = max_to_keep
-        self.variables = float_variables(checkpoint)
         if is_chief:
             self._open_manager()
 
@@ -147,6 +146,12 @@ class CheckpointSaver:
         self.manager = tf.train.CheckpointManager(
             self.checkpoint, self.directory, max_to_keep=self.max_to_keep,
             checkpoint_name=CHECKPOINT_PREFIX)
+
+    @property
+    def variables(self) -> list[tuple[str, tf.Variable]]:
+        """(name, variable) of the checkpoint's floating-point variables, as they are now
+        (``float_variables``; a variable created after this saver is included)."""
+        return float_variables(self.checkpoint)
 
     @property
     def latest(self) -> str | None:
@@ -171,9 +176,10 @@ class CheckpointSaver:
         The checkpoints of the state file are tried newest first; each one that cannot be read
         (a truncated or corrupt file) is skipped with one line to ``report`` naming it and the
         error, and the chief then takes the skipped ones out of the state file (``forget``),
-        so that later saves and ``max_to_keep`` go on from the one restored. A failed read
-        assigns no variable, and a later restore supersedes the deferred restorations of an
-        earlier one, so the variables hold exactly the restored checkpoint's values.
+        so that later saves and ``max_to_keep`` go on from the one restored. The restore that
+        succeeds assigns every variable of the state (``assert_existing_objects_matched``) and
+        supersedes the deferred restorations a failed one queued, so whatever a failed read
+        left, the variables hold exactly the restored checkpoint's values.
 
         Raises UnreadableCheckpointError naming the files when none reads, and
         IncompatibleCheckpointError when one lacks part of this run's training state (e.g.
