@@ -15,8 +15,8 @@ from ssl_pose.run_dir import load_model_config
 from ssl_pose.training import checkpointing, loop
 from ssl_pose.training import settings as S
 
-TINY = ("--input_height=32", "--input_width=40", "--base_features=4", "--checkpoint_every=1",
-        "--iterations=3")
+TINY = ("--input_height=32", "--input_width=40", "--base_features=4", "--depth=2",
+        "--augment=none", "--checkpoint_every=1", "--iterations=3")
 
 
 def train_tiny(run_in_process, data_root, model_dir, *flags):
@@ -206,16 +206,18 @@ def test_no_readable_checkpoint_is_one_error_naming_them(two_checkpoint_run, cap
 
 
 @pytest.mark.slow
-def test_evaluate_on_a_truncated_checkpoint_is_one_line_naming_it(two_checkpoint_run,
-                                                                  run_in_process, tmp_path,
-                                                                  smoke_endovis_root):
+@pytest.mark.parametrize("command", ["evaluate", "export"])
+def test_a_truncated_checkpoint_is_one_line_naming_it(command, two_checkpoint_run,
+                                                      run_in_process, tmp_path,
+                                                      smoke_endovis_root):
     run, _, _ = two_checkpoint_run
     truncate(f"{run}/ckpt-4")
-    proc = run_in_process("evaluate", f"--checkpoint={run}/ckpt-4",
-                          f"--data_root={smoke_endovis_root}",
-                          f"--output_dir={tmp_path / 'eval'}", expect_ok=False)
+    output = {"evaluate": (f"--data_root={smoke_endovis_root}",
+                           f"--output_dir={tmp_path / 'eval'}"),
+              "export": (f"--output={tmp_path / 'export'}",)}[command]
+    proc = run_in_process(command, f"--checkpoint={run}/ckpt-4", *output, expect_ok=False)
     assert proc.returncode == 1
-    assert proc.stderr.strip() == (f"experiments.evaluate: checkpoint '{run}/ckpt-4' is unreadable "
-                     f"(IndexError: Read less bytes than requested): its {run}/ckpt-4.index "
-                     f"or {run}/ckpt-4.data-* file is truncated or corrupt; give another "
-                     "checkpoint of the run (see README.md, 'Training')")
+    assert proc.stderr.strip() == (
+        f"experiments.{command}: checkpoint '{run}/ckpt-4' is unreadable (IndexError: Read "
+        f"less bytes than requested): its {run}/ckpt-4.index or {run}/ckpt-4.data-* file is "
+        "truncated or corrupt; give another checkpoint of the run (see README.md, 'Training')")
