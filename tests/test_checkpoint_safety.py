@@ -143,17 +143,19 @@ def truncate(prefix):
 @pytest.fixture(scope="module")
 def two_checkpoint_template(tiny_endovis_run, tmp_path_factory):
     """A copy of the tiny run with a second, newer checkpoint ckpt-4 of other values (every
-    float variable + 1, step 4), made by a Trainer that restored ckpt-3: (run folder, its
-    settings, the values of every float variable in ckpt-3). Tests work on copies."""
+    float variable + 1, the loop's random state + 1, step 4), made by a Trainer that restored
+    ckpt-3: (run folder, its settings, ckpt-3's values of the step, the random state and every
+    float variable). Tests work on copies."""
     run = str(tmp_path_factory.mktemp("template") / "run")
     shutil.copytree(tiny_endovis_run, run)
     with open(os.path.join(run, "settings.json")) as f:
         settings = S.resolve(S.from_dict(json.load(f)))
     trainer = new_trainer(settings, run)
     assert trainer.start == 3 and trainer.saver.checkpoints == [f"{run}/ckpt-3"]
-    good = [v.numpy() for _, v in trainer.saver.variables]
+    good = state_values(trainer)
     for _, v in trainer.saver.variables:
         v.assign_add(tf.ones_like(v))
+    trainer.generator.state.assign_add(tf.ones_like(trainer.generator.state))
     trainer.step.assign(4)
     trainer.saver.save(4)
     return run, settings, good
@@ -167,6 +169,12 @@ def two_checkpoint_run(two_checkpoint_template, tmp_path):
     run = str(tmp_path / "run")
     shutil.copytree(template, run)
     return run, settings, good
+
+
+def state_values(trainer):
+    """The step, the loop's random state and every float variable of ``trainer`` (arrays)."""
+    return [trainer.step.numpy(), trainer.generator.state.numpy(),
+            *(v.numpy() for _, v in trainer.saver.variables)]
 
 
 def new_trainer(settings, run):
@@ -183,8 +191,8 @@ def test_resume_skips_a_truncated_latest_checkpoint(two_checkpoint_run, capsys):
     assert out == (f"skipped checkpoint {run}/ckpt-4: unreadable (IndexError: Read less bytes "
                    "than requested)\n")
     assert trainer.start == 3
-    for value, (name, variable) in zip(good, trainer.saver.variables, strict=True):
-        np.testing.assert_array_equal(variable.numpy(), value, err_msg=name)
+    for value, resumed in zip(good, state_values(trainer), strict=True):
+        np.testing.assert_array_equal(resumed, value)
     assert trainer.saver.checkpoints == [f"{run}/ckpt-3"]
     trainer.saver.save(5)
     assert trainer.saver.checkpoints == [f"{run}/ckpt-3", f"{run}/ckpt-5"]
