@@ -200,8 +200,8 @@ class CheckpointSaver:
             return prefix
         if candidates:
             raise UnreadableCheckpointError(
-                f"no checkpoint of {self.directory} can be read: {', '.join(skipped)} (each "
-                "prefix's .index and .data-* files are truncated or corrupt); give a new "
+                f"no checkpoint of {self.directory} can be read: {', '.join(skipped)} (a "
+                "prefix's .index or .data-* file is truncated or corrupt); give a new "
                 "--model_dir, or remove the 'checkpoint' file there to start from step 0")
         return None
 
