@@ -106,14 +106,29 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
         (["--input_height=31"], "expected multiples of 2"),
         (["--validation_fraction=0"], "validation_fraction must be in (0, 1)"),
         (["--validation_fraction=1"], "validation_fraction must be in (0, 1)"),
+        (["--dropout=1.5"], "dropout must be in [0, 1) (model.dropout, --dropout), got 1.5"),
+        (["--dropout=-0.1"], "dropout must be in [0, 1) (model.dropout, --dropout), got -0.1"),
+        (["--base_features=0"], "base_features must be >= 1 (model.base_features, "
+                                "--base_features), got 0"),
+        (["--depth=0"], "depth must be >= 1 (model.depth, --depth), got 0"),
+        (["--input_height=-32"], "input_size must be >= 1 (data.input_size, --input_height, "
+                                 "--input_width), got (-32, 40)"),
+        (["--labelled_fraction=1.5"], "labelled_fraction must be in (0, 1) "
+                                      "(data.labelled_fraction, --labelled_fraction), got 1.5"),
+        (["--loss_scale_factor=-1"], "loss_scale_factor must be > 0"),
         (["--eval_every=1", "--best_metric=unseen/f1"],
          "--best_metric=unseen/f1 is not among the results of evaluating the validation split"),
     ]
-    env = {**_env(synthetic_data_dir), "TF_CONFIG": None}
-    for args, expected in cases:
+    multi_worker = ["--distribute=multi_worker"]
+    cases += [(multi_worker, "TF_CONFIG is not JSON", "{cluster"),
+              (multi_worker, "task index 1 is not in 0..0",
+               '{"cluster": {"worker": ["a:1"]}, "task": {"type": "worker", "index": 1}}')]
+    for args, expected, *tf_config in cases:
+        env = {**_env(synthetic_data_dir), "TF_CONFIG": tf_config[0] if tf_config else None}
         proc = run_in_process("train", *TINY, f"--model_dir={fresh}", "--iterations=1", *args,
                               env=env, expect_ok=False)
         assert proc.returncode == 1 and expected in proc.stderr, (args, proc.stderr[-2000:])
+        assert proc.stderr.count("\n") == 1, proc.stderr  # one line
     assert not os.path.exists(fresh)  # nothing was trained or written
     assert not (model_dir / "ckpt-5.index").exists()
 

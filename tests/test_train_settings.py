@@ -193,10 +193,53 @@ def test_batch_split_rule():
      r"loop.iterations, --iterations: expected int, got float 2.5"),
     (S.TrainSettings(data=S.DataSettings(input_size=(0, 40))),
      r"input_size must be >= 1 \(data.input_size, --input_height, --input_width\)"),
+    # supervised batches do not split, yet a labelled share must still be a share
+    (S.TrainSettings(data=S.DataSettings(labelled_fraction=1.0)),
+     r"labelled_fraction must be in \(0, 1\) \(data.labelled_fraction, --labelled_fraction\), "
+     r"got 1.0"),
+    (S.TrainSettings(data=S.DataSettings(labelled_fraction=0.0)),
+     r"labelled_fraction must be in \(0, 1\)"),
+    (S.TrainSettings(optimizer=S.OptimizerSettings(learning_rate=0.0)),
+     r"learning_rate must be > 0 \(optimizer.learning_rate, --learning_rate\), got 0.0"),
+    (S.TrainSettings(optimizer=S.OptimizerSettings(epsilon=0.0)),
+     r"epsilon must be > 0 \(optimizer.epsilon\), got 0.0"),
+    (S.TrainSettings(optimizer=S.OptimizerSettings(decay_rate=0.0)),
+     r"decay_rate must be in \(0, 1\] \(optimizer.decay_rate, --lr_decay_rate\)"),
+    (S.TrainSettings(optimizer=S.OptimizerSettings(decay_rate=1.5)),
+     r"decay_rate must be in \(0, 1\]"),
+    (S.TrainSettings(optimizer=S.OptimizerSettings(final_fraction=1.01)),
+     r"final_fraction must be in \[0, 1\] \(optimizer.final_fraction, --lr_final_fraction\)"),
+    (S.TrainSettings(vat=S.VATSettings(xi=0.0)), r"VAT xi must be > 0 \(vat.xi, --vat_xi\)"),
+    (S.TrainSettings(loop=S.LoopSettings(loss_scale_factor=-1.0)),
+     r"loss_scale_factor must be > 0 \(loop.loss_scale_factor, --loss_scale_factor\), got -1.0"),
+    (S.TrainSettings(loop=S.LoopSettings(seed=-1)),
+     r"seed must be in \[0, 4294967296\) \(loop.seed, --seed\), got -1"),
+    (S.TrainSettings(loop=S.LoopSettings(seed=2**32)), r"seed must be in \[0, 4294967296\)"),
 ])
 def test_validate_names_the_field_and_its_flag(settings, message):
     with pytest.raises(ValueError, match=message):
         S.resolve(settings)
+
+
+@pytest.mark.parametrize("section, values", [
+    ("data", {"labelled_fraction": 0.999}),
+    ("optimizer", {"decay_rate": 1.0, "final_fraction": 1.0, "learning_rate": 1e-12}),
+    ("loop", {"seed": 2**32 - 1, "loss_scale_factor": 1e-9}),
+    ("vat", {"xi": 1e-12}),
+])
+def test_values_at_the_edge_of_a_range_are_accepted(section, values):
+    section_settings = S.SECTIONS[section](**values)
+    resolved = S.resolve(S.TrainSettings(**{section: section_settings}))
+    assert {k: getattr(getattr(resolved, section), k) for k in values} == values
+
+
+def test_every_numeric_setting_has_a_range():
+    numeric = [leaf for leaf in S.leaves()
+               if S.value_type(leaf.hint)[0] in (int, float, tuple[int, int])]
+    unbounded = [leaf.path for leaf in numeric
+                 if all(leaf.meta.get(k) is None for k in ("minimum", "above", "maximum", "below"))]
+    # validation_fraction's range, (0, 1), is ssl_pose.data.records.check_validation_fraction's
+    assert unbounded == ["data.validation_fraction"]
 
 
 # A settings.json as the train command wrote it before the fields carried their flags.

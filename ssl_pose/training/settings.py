@@ -50,6 +50,7 @@ CROP_INPUT_SIZE = config.CROP_INPUT_SIZE
 
 def setting(default, flag: str | tuple[str, ...] | None = None, help: str = "", *,
             choices: tuple | None = None, enum_flag: bool = True, minimum: float | None = None,
+            above: float | None = None, maximum: float | None = None,
             below: float | None = None, label: str | None = None, path: bool = False,
             recorded: bool = False):
     """A settings field whose metadata says how users set it (``ssl_pose.training.settings_flags``).
@@ -61,14 +62,21 @@ def setting(default, flag: str | tuple[str, ...] | None = None, help: str = "", 
       help: the flag's help text.
       choices: the valid values (checked by :func:`validate`); with ``enum_flag`` the flag is
         an enum of them, else a free string checked later (``method``: its message lists them).
-      minimum, below: valid range ``minimum <= value < below`` (either may be None).
+      minimum, above: the valid range's lower bound, inclusive (``minimum <= value``) or
+        exclusive (``above < value``); at most one of them, or neither.
+      maximum, below: its upper bound, inclusive (``value <= maximum``) or exclusive
+        (``value < below``); at most one of them, or neither. A tuple field's every element
+        must be in range.
       label: how error messages name the field (default: its name).
       path: a folder path, made absolute when read from a flag or an override.
       recorded: written by the train command itself; no flag and no override sets it.
     """
+    if (minimum is not None and above is not None) or (maximum is not None and below is not None):
+        raise TypeError("setting() takes one lower bound (minimum or above) and one upper bound "
+                        "(maximum or below)")
     metadata = {"flag": flag, "help": help, "choices": choices, "enum_flag": enum_flag,
-                "minimum": minimum, "below": below, "label": label, "path": path,
-                "recorded": recorded}
+                "minimum": minimum, "above": above, "maximum": maximum, "below": below,
+                "label": label, "path": path, "recorded": recorded}
     return dataclasses.field(default=default, metadata=metadata)
 
 
@@ -104,17 +112,19 @@ class OptimizerSettings:
     ``beta_1``, ``beta_2`` and ``epsilon`` have no flag (``--params_override`` sets them).
     """
 
-    learning_rate: float = setting(1e-3, "learning_rate", "Adam learning rate.", minimum=0.0)
+    learning_rate: float = setting(1e-3, "learning_rate", "Adam learning rate.", above=0.0)
     beta_1: float = setting(0.9, minimum=0.0, below=1.0)
     beta_2: float = setting(0.999, minimum=0.0, below=1.0)
-    epsilon: float = setting(1e-8, minimum=0.0)
+    epsilon: float = setting(1e-8, above=0.0)
     schedule: str = setting("constant", "lr_schedule", "Learning-rate schedule.",
                             choices=LR_SCHEDULES, label="learning-rate schedule")
     decay_steps: int | None = setting(None, "lr_decay_steps",
                                       "Cosine length / step interval of the decay.", minimum=1)
-    decay_rate: float = setting(0.1, "lr_decay_rate", "Step decay factor.", minimum=0.0)
+    decay_rate: float = setting(0.1, "lr_decay_rate", "Step decay factor.", above=0.0,
+                                maximum=1.0)
     final_fraction: float = setting(0.0, "lr_final_fraction",
-                                    "Cosine: final learning rate / initial.", minimum=0.0)
+                                    "Cosine: final learning rate / initial.", minimum=0.0,
+                                    maximum=1.0)
     warmup_steps: int = setting(0, "warmup_steps", "Linear learning-rate warm-up steps.",
                                 minimum=0)
     weight_average_decay: float | None = setting(
@@ -150,7 +160,7 @@ class VATSettings:
     epsilon: float = setting(1.0, "vat_epsilon", "VAT: perturbation norm epsilon.", minimum=0.0,
                              label="VAT epsilon")
     xi: float = setting(1e-6, "vat_xi", "VAT: finite-difference step xi of "
-                        "--vat_power_method=original.", minimum=0.0, label="VAT xi")
+                        "--vat_power_method=original.", above=0.0, label="VAT xi")
     power_iterations: int = setting(1, "vat_power_iterations", "VAT: power iterations.",
                                     minimum=1, label="VAT power_iterations")
     power_method: str = setting(
@@ -206,7 +216,8 @@ class DataSettings:
     label_noise: float = setting(0.01, "label_noise",
                                  "Half-width of the uniform per-sample label noise.", minimum=0.0)
     labelled_fraction: float = setting(0.8, "labelled_fraction",
-                                       "Labelled share of semi-supervised batches.")
+                                       "Labelled share of semi-supervised batches.", above=0.0,
+                                       below=1.0)
     joints: tuple[str, ...] | None = setting(
         None, "joints", "Train on these joints only, e.g. Tip1,Tip2,Shaft (RMIT's 3-point "
         "annotation, Tables 2 and 10); default: all.")
@@ -235,12 +246,14 @@ class LoopSettings:
     code's extra ``batch / n_labelled`` factor (1.25 for batch 5) is reached with 1.25.
     ``precision``: a Keras dtype policy of ``PRECISIONS``, or "auto", which :func:`resolve`
     replaces by the one this machine runs fastest (``ssl_pose.hardware.resolve_precision``).
+    ``seed`` is in [0, 2**32), the range of NumPy's seed (the loop seeds NumPy with it).
     """
 
     iterations: int = setting(50_000, "iterations", "Optimizer steps.", minimum=1)
     batch_size: int = setting(5, "batch_size", "Global batch size.", minimum=1)
     loss_scale_factor: float = setting(1.0, "loss_scale_factor", "Factor on the supervised loss "
-                                       "(the original's batch / n_labelled is 1.25 for batch 5).")
+                                       "(the original's batch / n_labelled is 1.25 for batch 5).",
+                                       above=0.0)
     checkpoint_every: int | None = setting(None, "checkpoint_every", "Checkpoint interval "
                                            "(default 200, VAT 250).", minimum=1)
     max_checkpoints: int = setting(3, "max_checkpoints", "Recent checkpoints kept.", minimum=1)
@@ -260,7 +273,8 @@ class LoopSettings:
                                        minimum=1)
     log_every: int = setting(100, "log_every", "Console line interval when stdout is not a "
                              "terminal.", minimum=1)
-    seed: int = setting(0, "seed", "Seed of initialisation, input pipeline and training noise.")
+    seed: int = setting(0, "seed", "Seed of initialisation, input pipeline and training noise.",
+                        minimum=0, below=2**32)
     deterministic: bool = setting(False, "deterministic",
                                   "Deterministic TF ops (reproducible, slower).")
     precision: str = setting(
@@ -423,13 +437,32 @@ def check_field(leaf: Leaf, value) -> None:
     choices = leaf.meta.get("choices")
     if choices is not None and value not in choices:
         raise ValueError(f"unknown {leaf.label} {value!r} ({names}); expected one of {choices}")
-    low, below = leaf.meta.get("minimum"), leaf.meta.get("below")
     items = value if isinstance(value, (tuple, list)) else (value,)
-    if any((low is not None and item < low) or (below is not None and item >= below)
-           for item in items):
-        valid = (f"in [{low:g}, {below:g})" if low is not None and below is not None
-                 else f">= {low:g}" if low is not None else f"< {below:g}")
-        raise ValueError(f"{leaf.label} must be {valid} ({names}), got {value}")
+    if not all(_in_range(leaf.meta, item) for item in items):
+        raise ValueError(f"{leaf.label} must be {_range_text(leaf.meta)} ({names}), got {value}")
+
+
+def _in_range(meta, number) -> bool:
+    """Whether ``number`` is within the bounds of a field's metadata (:func:`setting`)."""
+    minimum, above, maximum, below = (meta.get(k) for k in ("minimum", "above", "maximum", "below"))
+    return ((minimum is None or number >= minimum) and (above is None or number > above)
+            and (maximum is None or number <= maximum) and (below is None or number < below))
+
+
+def _range_text(meta) -> str:
+    """A field's valid range as error messages state it: "in [0, 1)", ">= 1", "> 0"..."""
+    def text(bound):
+        return f"{bound:g}" if isinstance(bound, float) else str(bound)
+
+    low = (f"[{text(meta['minimum'])}" if meta.get("minimum") is not None
+           else f"({text(meta['above'])}" if meta.get("above") is not None else None)
+    high = (f"{text(meta['maximum'])}]" if meta.get("maximum") is not None
+            else f"{text(meta['below'])})" if meta.get("below") is not None else None)
+    if low and high:
+        return f"in {low}, {high}"
+    if low:
+        return (">= " if low[0] == "[" else "> ") + low[1:]
+    return ("<= " if high[-1] == "]" else "< ") + high[:-1]
 
 
 def resolve(settings: TrainSettings) -> TrainSettings:
