@@ -318,7 +318,6 @@ def main(argv):
         print(f"error: {e}", file=sys.stderr)
         return 1
     os.makedirs(output_dir, exist_ok=True)
-    where = "SYNTHETIC data" if data.synthetic else "real data"
     splits, predictors, titles, panels = {}, {}, {}, []
     for dataset, (resolved, report) in runs.items():
         source = sources.resolve_source(
@@ -330,7 +329,7 @@ def main(argv):
             resolved.directory, config.get_spec(dataset), resolved.input_size,
             evaluation.EvalSettings(rule="paper"))
         titles[dataset] = (f"{dataset}: {resolved.model_name} (profile {data.profile.name}, "
-                           f"{where})")
+                           f"{source.label})")
         panels.append(tv_panel(read_tv_report(report), config.get_spec(dataset),
                                titles[dataset]))
     endovis = config.ENDOVIS_SPEC

@@ -203,29 +203,30 @@ def write_outputs(rows, sources, summaries, output_dir: str) -> str:
     return markdown
 
 
-def _describe(root: str, plain: str) -> str:
-    """``plain``, or a SYNTHETIC source line when ``root`` holds the stand-in's marker."""
-    from ssl_pose.data.synthetic import is_synthetic_output
+def _describe(dataset: str, root: str, plain: str) -> str:
+    """``plain``, or a SYNTHETIC source line when ``root`` holds the stand-in's marker
+    (``sources.describe_data``)."""
+    from ssl_pose.data.sources import describe_data
 
-    if is_synthetic_output(root):
-        return f"SYNTHETIC stand-in at {root}, not the real data"
-    return plain
+    synthetic, described = describe_data(dataset, root)
+    return f"{described}, not the real data" if synthetic else plain
 
 
 def _synthetic(dataset: str, profile: str) -> tuple[str, str]:
     from ssl_pose.data.synthetic import ensure_synthetic
 
     root = ensure_synthetic(dataset, profile=profile)
-    return root, f"SYNTHETIC stand-in (profile {profile}) at {root}, not the real data"
+    return root, _describe(dataset, root, root)
 
 
 def load_endovis(labels_dir=None, root=None, synthetic_profile="quick"):
     """({split: records}, [summaries], source description) from the first source given."""
     if labels_dir is not None:
         parent = os.path.dirname(os.path.abspath(labels_dir))
-        source = _describe(parent, f"labels from {labels_dir}")
+        source = _describe(config.ENDOVIS, parent, f"labels from {labels_dir}")
     elif root is not None:
-        labels_dir, source = layout.endovis_labels_dir(root), _describe(root, f"data at {root}")
+        labels_dir = layout.endovis_labels_dir(root)
+        source = _describe(config.ENDOVIS, root, f"data at {root}")
     else:
         root, source = _synthetic(config.ENDOVIS, synthetic_profile)
         labels_dir = layout.endovis_labels_dir(root)
@@ -236,7 +237,7 @@ def load_endovis(labels_dir=None, root=None, synthetic_profile="quick"):
 def load_rmit(root=None, synthetic_profile="quick"):
     """({split: records}, [summaries], source description)."""
     if root is not None:
-        source = _describe(root, f"data at {root}")
+        source = _describe(config.RMIT, root, f"data at {root}")
     else:
         root, source = _synthetic(config.RMIT, synthetic_profile)
     loaded = {s: rmit.load_rmit_split(root, s) for s in SPLITS}

@@ -258,6 +258,23 @@ def test_ensure_synthetic_reuses_and_regenerates(tmp_path, smoke_rmit_root):
         ensure_synthetic("mri", "smoke", root=str(tmp_path / "x"))
 
 
+def test_the_data_say_whether_they_are_synthetic(endovis_root, rmit_root, tmp_path):
+    from ssl_pose.data import sources
+
+    assert sources.describe_data("rmit", rmit_root) == (
+        True, f"SYNTHETIC stand-in (profile smoke, seed 0) at {rmit_root}")
+    # labels only: the marker of the folder holding them
+    labels = layout.endovis_labels_dir(endovis_root)
+    assert sources.describe_data("endovis", None, labels) == (
+        True, f"SYNTHETIC stand-in (profile smoke, seed 0) at {endovis_root}")
+    assert sources.describe_data("rmit", str(tmp_path)) == (False, f"RMIT data at {tmp_path}")
+    assert sources.describe_data("endovis", str(tmp_path)) == (
+        False, f"EndoVis labels at {tmp_path / 'EndoVisPoseAnnotation'}, frames at {tmp_path}")
+    given = sources.resolve_source("rmit", data_root=rmit_root)
+    assert given.synthetic and given.label == "SYNTHETIC data"
+    assert sources.resolve_source("rmit", data_root=str(tmp_path)).label == "real data"
+
+
 def test_make_synthetic_output_check(tmp_path, rmit_root):
     make_synthetic.check_output(str(tmp_path / "new"), overwrite=False)
     make_synthetic.check_output(rmit_root, overwrite=False)

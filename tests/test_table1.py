@@ -110,9 +110,9 @@ def test_synthetic_stand_in_is_the_default_and_named(synthetic_data_dir, monkeyp
     monkeypatch.setenv("SSL_POSE_DATA_DIR", synthetic_data_dir)
     endo, _, endo_source = table1.load_endovis(synthetic_profile="smoke")
     rm, _, rm_source = table1.load_rmit(synthetic_profile="smoke")
-    assert endo_source.startswith("SYNTHETIC stand-in (profile smoke)")
+    assert endo_source.startswith("SYNTHETIC stand-in (profile smoke, seed 0)")
     assert synthetic_data_dir in endo_source
-    assert rm_source.startswith("SYNTHETIC stand-in (profile smoke)")
+    assert rm_source.startswith("SYNTHETIC stand-in (profile smoke, seed 0)")
     rows = table1.build_table1(endo, rm)
     cells = {(r.dataset, r.split, r.sequence): (r.labelled, r.total) for r in rows}
     for split, sizes in ENDOVIS_SIZES["smoke"].items():
@@ -123,6 +123,7 @@ def test_synthetic_stand_in_is_the_default_and_named(synthetic_data_dir, monkeyp
     assert cells[("rmit", "train", 3)] == (3, 4) and cells[("rmit", "test", 3)] == (3, 4)
     # A flag-given root holding the stand-in is named synthetic too.
     root = os.path.join(synthetic_data_dir, "synthetic", "rmit-smoke")
-    assert table1.load_rmit(root)[2] == f"SYNTHETIC stand-in at {root}, not the real data"
+    assert table1.load_rmit(root)[2] == (f"SYNTHETIC stand-in (profile smoke, seed 0) at "
+                                         f"{root}, not the real data")
     md = table1.render_markdown(rows, {"endovis": endo_source, "rmit": rm_source})
     assert md.count("SYNTHETIC") == 2

@@ -598,8 +598,17 @@ def test_paper_profile_needs_the_real_data(tmp_path):
     data = data_config("paper", str(tmp_path), None, None, None)
     assert data.endovis_root == str(tmp_path / "endovis")
     assert data.flags("rmit") == {"data_root": str(tmp_path / "rmit")}
-    assert data.description("rmit").startswith("real data at data_root=")
+    assert data.description("rmit") == f"RMIT data at {tmp_path / 'rmit'}"
     data.check({"endovis", "rmit"})
+
+
+def test_a_stand_in_given_as_real_data_is_labelled_synthetic(smoke_rmit_root, tmp_path):
+    data = runs.DataConfig(profiles.get_profile("paper"), rmit_root=smoke_rmit_root)
+    assert data.is_synthetic("rmit")
+    assert data.description("rmit") == (f"SYNTHETIC stand-in (profile smoke, seed 0) at "
+                                        f"{smoke_rmit_root}")
+    assert not runs.DataConfig(profiles.get_profile("paper"),
+                               rmit_root=str(tmp_path)).is_synthetic("rmit")
 
 
 def test_header_names_the_sweep_scale_and_its_sizes(tmp_path):

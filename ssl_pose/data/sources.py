@@ -3,7 +3,10 @@
 Every command that reads data (train, evaluate, pseudo_label, tables, figures) resolves its
 flags through ``resolve_source`` so that "no data root given" means the same thing everywhere:
 the synthetic stand-in of the chosen profile, generated on first use and labelled as synthetic
-in every output.
+in every output. Whether data are synthetic is read from the data, not from the flags: a folder
+holding the stand-in's marker (written by ``experiments.make_synthetic`` and on first use) is
+labelled SYNTHETIC also when given as a data root (:func:`describe_data`, the one labelling of a
+data source that logs, results headers and tables use).
 
 A source may hold out a validation split (``validation_fraction``, ``records.split_validation``):
 then ``load_split(source, "train")`` leaves those labelled frames out, so every reader of the
@@ -13,6 +16,7 @@ training split (labelled stream, random-swap partners, unlabelled stream) goes w
 from __future__ import annotations
 
 import dataclasses
+import os
 
 from ssl_pose import config
 from ssl_pose.data import layout
@@ -46,6 +50,40 @@ class DataSource:
         if self.validation_fraction:
             check_validation_fraction(self.validation_fraction)
 
+    @property
+    def label(self) -> str:
+        """"SYNTHETIC data" or "real data", for results headers."""
+        return data_label(self.synthetic)
+
+
+def data_label(synthetic: bool) -> str:
+    """How results headers name their data: "SYNTHETIC data" or "real data"."""
+    return "SYNTHETIC data" if synthetic else "real data"
+
+
+def describe_data(dataset: str, root: str | None, labels_dir: str | None = None
+                  ) -> tuple[bool, str]:
+    """``(synthetic, description)`` of the data of ``dataset`` at ``root`` (frames; None for
+    labels only) and ``labels_dir`` (EndoVis labels; default ``<root>/EndoVisPoseAnnotation``).
+
+    ``synthetic`` is whether ``root`` (without frames: the folder above ``labels_dir``) holds
+    the synthetic stand-in's marker; the description then names its profile and seed
+    ("SYNTHETIC stand-in (profile smoke, seed 0) at ROOT"), else the folders ("RMIT data at
+    ROOT", "EndoVis labels at LABELS, frames at ROOT").
+    """
+    from ssl_pose.data.synthetic import read_marker
+
+    marked = root if root is not None else os.path.dirname(os.path.abspath(labels_dir))
+    marker = read_marker(marked) if os.path.isdir(marked) else None
+    if marker is not None:
+        return True, (f"SYNTHETIC stand-in (profile {marker.get('profile')}, seed "
+                      f"{marker.get('seed')}) at {marked}")
+    if dataset == config.RMIT:
+        return False, f"RMIT data at {root}"
+    labels = labels_dir or layout.endovis_labels_dir(root)
+    where = f"frames at {root}" if root else "no frames"
+    return False, f"EndoVis labels at {labels}, {where}"
+
 
 def resolve_source(dataset: str, data_root: str | None = None, labels_dir: str | None = None,
                    profile: str = "quick", seed: int = 0) -> DataSource:
@@ -60,18 +98,13 @@ def resolve_source(dataset: str, data_root: str | None = None, labels_dir: str |
     if data_root is None and labels_dir is None:
         from ssl_pose.data.synthetic import ensure_synthetic
 
-        root = ensure_synthetic(dataset, profile=profile, seed=seed)
-        labels = layout.endovis_labels_dir(root) if dataset == config.ENDOVIS else None
-        return DataSource(dataset, root, labels, True,
-                          f"SYNTHETIC stand-in (profile {profile}, seed {seed}) at {root}")
-    if dataset == config.RMIT:
-        if data_root is None:
-            raise ValueError("RMIT needs --data_root (its labels live beside the frames); "
-                             "see data/README.md")
-        return DataSource(dataset, data_root, None, False, f"RMIT data at {data_root}")
-    labels = labels_dir or layout.endovis_labels_dir(data_root)
-    where = f"frames at {data_root}" if data_root else "no frames"
-    return DataSource(dataset, data_root, labels, False, f"EndoVis labels at {labels}, {where}")
+        data_root = ensure_synthetic(dataset, profile=profile, seed=seed)
+    if dataset == config.RMIT and data_root is None:
+        raise ValueError("RMIT needs --data_root (its labels live beside the frames); "
+                         "see data/README.md")
+    labels = (labels_dir or layout.endovis_labels_dir(data_root)
+              if dataset == config.ENDOVIS else None)
+    return DataSource(dataset, data_root, labels, *describe_data(dataset, data_root, labels))
 
 
 def load_split(source: DataSource, split: str) -> tuple[list[FrameRecord], object]:

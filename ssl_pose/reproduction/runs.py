@@ -206,12 +206,23 @@ class DataConfig:
         return {"real": self.flags(dataset)}
 
     def description(self, dataset: str) -> str:
-        """One line for table headers: says SYNTHETIC for the stand-in."""
+        """One line for table headers: says SYNTHETIC for the stand-in, the profile's or a
+        folder given as real data that holds its marker (``sources.describe_data``)."""
         if self.synthetic:
             return (f"SYNTHETIC stand-in (profile {self.profile.synthetic_profile}), "
                     "not the real data")
-        flags = self.flags(dataset)
-        return "real data at " + ", ".join(f"{k}={v}" for k, v in flags.items())
+        return self._described(dataset)[1]
+
+    def is_synthetic(self, dataset: str) -> bool:
+        """Whether the data of ``dataset`` are the synthetic stand-in: the profile's, or a
+        folder given as real data that holds its marker (``sources.describe_data``)."""
+        return self.synthetic or self._described(dataset)[0]
+
+    def _described(self, dataset: str) -> tuple[bool, str]:
+        from ssl_pose.data import sources
+
+        labels = self.endovis_labels if dataset == config.ENDOVIS else None
+        return sources.describe_data(dataset, self.root(dataset), labels)
 
 
 @dataclasses.dataclass(frozen=True)

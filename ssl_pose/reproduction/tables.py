@@ -490,7 +490,7 @@ class TableBuilder:
                     f"{main.input_size[1]} inputs, {main.iterations} iterations) so that the "
                     "table fits the profile's time budget; compare its rows with each other.")
             lines.append(f"Data ({dataset}): {data.description(dataset)}.")
-        if data.synthetic:
+        if any(data.is_synthetic(d) for d in {s.dataset for s in table.runs()}):
             lines.append("SYNTHETIC data: our numbers are not comparable with the paper's.")
         lines.append(FINAL_CHECKPOINT)
         lines.append(f"Code: commit {git_commit()}.")
