@@ -29,7 +29,13 @@ Gaussian noise of standard deviation S to those maps first.
 ``--split=validation`` evaluates the labelled training frames a run held out for checkpoint
 selection (``ssl_pose.data.records.split_validation``; the train command's --best_split).
 
-Without --data_root / --endovis_labels the synthetic stand-in (--profile) is used. The paper's
+Before reading a frame the command checks the flags, the model (a checkpoint in the folder, a
+readable model_config.json, a depth that takes the input size) and, for a training run's model,
+that --input_height / --input_width, when given, are the size it trained at.
+
+Without --data_root / --endovis_labels the synthetic stand-in (--profile) is used. The results
+header says SYNTHETIC data whenever the data hold the stand-in's marker, a --data_root written
+by ``experiments.make_synthetic`` included (``ssl_pose.data.sources.describe_data``). The paper's
 metric rule does not reproduce the EndoVis numbers the original code computed; use
 --metric_rule=original to compare with those (README.md, "Metric rules").
 """
@@ -84,8 +90,10 @@ def define_flags() -> None:
                       "'paper' (each candidate joint in at most one instrument) or 'extended' "
                       "(touching instruments may share a joint; a lone joint is an instrument).")
     flags.DEFINE_integer("input_height", None, "Network input height; default: the model's run "
-                         "settings, else the paper's size for the dataset.")
-    flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
+                         "settings (a run's model is evaluated at that size only), else the "
+                         "paper's size for the dataset.", lower_bound=1)
+    flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).",
+                         lower_bound=1)
     flags.DEFINE_integer("batch_size", 8, "Frames per network batch.")
     flags.DEFINE_string("output_dir", None, "Where metrics.json / metrics.csv / tv_report.csv go; "
                         "default <checkpoint dir>/eval_<split>, or results/eval for --oracle.")
@@ -125,6 +133,27 @@ def _recorded_run():
                 run_dataset(FLAGS.checkpoint, FLAGS.dataset, config.ENDOVIS))
     except ValueError as e:
         raise app.UsageError(str(e)) from None
+
+
+def _input_size(run, spec) -> tuple[int, int]:
+    """The network input (height, width), pixels: --input_height / --input_width, else the size
+    ``run`` (the --checkpoint run's ``RecordedRun``, or None) trained at, else the paper's for
+    ``spec``. UsageError when only one of the two flags is given or they differ from the size
+    the run recorded (its network was trained at that size)."""
+    from ssl_pose.run_dir import SETTINGS_FILE
+
+    given = (FLAGS.input_height, FLAGS.input_width)
+    if given == (None, None):
+        return run.input_size if run is not None else spec.input_size
+    if None in given:
+        raise app.UsageError("give both --input_height and --input_width, or neither")
+    if run is not None and given != run.input_size:
+        raise app.UsageError(
+            f"--input_height={given[0]} --input_width={given[1]} differ from the input size "
+            f"{run.input_size[0]} x {run.input_size[1]} the model of {FLAGS.checkpoint} was "
+            f"trained at ({os.path.join(run.directory, SETTINGS_FILE)}); omit them or give "
+            "that size")
+    return given
 
 
 def _validation_fraction(run) -> float:
@@ -281,9 +310,9 @@ def main(argv):
     _check_flags()
     from ssl_pose import config, evaluation
     from ssl_pose.data import pipeline, sources
-    from ssl_pose.training.progress import Progress
-
     from ssl_pose.data.records import select_joints
+    from ssl_pose.postprocess import PostprocessSettings
+    from ssl_pose.training.progress import Progress
 
     run, dataset = _recorded_run()
     joints = FLAGS.joints or (run.joints if run is not None else None)
@@ -291,6 +320,10 @@ def main(argv):
     spec = config.with_joints(full_spec, joints) if joints else full_spec
     if FLAGS.rmit_crops and spec.name != config.RMIT:
         raise app.UsageError("--rmit_crops exists for --dataset=rmit only")
+    input_size = _input_size(run, spec)
+    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost,
+                                       postprocess=PostprocessSettings(parse=FLAGS.parse))
+    predictor, described = _predictor(spec, input_size, settings)
     source = sources.resolve_source(dataset, FLAGS.data_root, FLAGS.endovis_labels,
                                     FLAGS.profile)
     if source.root is None and not FLAGS.oracle:
@@ -304,14 +337,6 @@ def main(argv):
     records, summary = sources.load_split(source, FLAGS.split)
     records = select_joints([r for r in records if r.labelled], full_spec, spec)
     print(f"{spec.name} {FLAGS.split}: {len(records)} labelled frames from {source.description}")
-    input_size = (FLAGS.input_height, FLAGS.input_width)
-    if None in input_size:
-        input_size = run.input_size if run is not None else spec.input_size
-    from ssl_pose.postprocess import PostprocessSettings
-
-    settings = evaluation.EvalSettings(rule=FLAGS.metric_rule, tv_boost=FLAGS.tv_boost,
-                                       postprocess=PostprocessSettings(parse=FLAGS.parse))
-    predictor, described = _predictor(spec, input_size, settings)
     crop = pipeline.CropSettings() if FLAGS.rmit_crops else None
     table = pipeline.make_frame_table(records, spec, input_size, f"{FLAGS.split} frames",
                                       scan=not FLAGS.oracle, crop=crop)
@@ -324,8 +349,7 @@ def main(argv):
 
     result = predictor.evaluate(table, on_batch=on_batch)
     progress.close()
-    print(f"\n{spec.name} {FLAGS.split}, {described}, rule '{result.rule}', "
-          f"{'SYNTHETIC data' if source.synthetic else 'real labels'}:")
+    print(f"\n{spec.name} {FLAGS.split}, {described}, rule '{result.rule}', {source.label}:")
     print(format_table(result, spec))
     print(f"map MSE {result.map_mse:.6f}; frames skipped {result.skipped}; parse "
           f"'{FLAGS.parse}', joints shared by two instruments {result.shared_joints}")

@@ -2,6 +2,7 @@
 runs it, the oracle's and the refusals of bad flags in this process (``run_in_process``)."""
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -90,6 +91,75 @@ def test_bad_flags_fail_before_work_with_the_reason(evaluate, tmp_path):
     assert proc.returncode != 0 and "exactly one of --checkpoint" in proc.stderr
     proc = evaluate([f"--checkpoint={tmp_path / 'nope'}"], expect_ok=False)
     assert proc.returncode != 0 and "no such checkpoint" in proc.stderr
+
+
+def _truncated_copy(run, folder):
+    """A copy of the run directory ``run`` whose model_config.json lost its second half."""
+    shutil.copytree(run, folder)
+    path = folder / "model_config.json"
+    text = path.read_text()
+    path.write_text(text[:len(text) // 2])
+    return folder
+
+
+def _evaluate_here(run_in_process, *args):
+    """The evaluate command in this process, expected to refuse ARGS."""
+    return run_in_process("evaluate", *args, expect_ok=False)
+
+
+def test_model_and_size_faults_are_one_line_before_the_data_are_read(tiny_endovis_run,
+                                                                     run_in_process, tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    truncated = _truncated_copy(tiny_endovis_run, tmp_path / "truncated")
+    # a --data_root that does not exist: reading the data first would fail on it instead
+    data = f"--data_root={tmp_path / 'no_data'}"
+    run = f"--checkpoint={tiny_endovis_run}"
+    settings_json = os.path.join(tiny_endovis_run, "settings.json")
+    cases = [
+        ([f"--checkpoint={empty}"], f"no checkpoint in directory '{empty}': expected a "
+                                    "'checkpoint' state file"),
+        ([f"--checkpoint={truncated}"], f"{truncated / 'model_config.json'} is not valid JSON"),
+        ([run, "--input_height=30", "--input_width=40"],
+         "--input_height=30 --input_width=40 differ from the input size 32 x 40 the model of "
+         f"{tiny_endovis_run} was trained at ({settings_json})"),
+        ([run, "--input_height=64", "--input_width=80"], "differ from the input size 32 x 40"),
+        ([run, "--input_height=32"], "give both --input_height and --input_width, or neither"),
+    ]
+    for args, message in cases:
+        proc = _evaluate_here(run_in_process, *args, data, f"--output_dir={tmp_path / 'out'}")
+        assert proc.returncode == 1, (args, proc.stdout, proc.stderr)
+        (line,) = proc.stderr.strip().splitlines()
+        assert line.startswith("experiments.evaluate: ") and message in line, (args, line)
+        assert "labelled frames" not in proc.stdout
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_depth_that_cannot_take_the_input_size_is_refused_before_the_data(tiny_endovis_run,
+                                                                           run_in_process,
+                                                                           tmp_path):
+    # without settings.json (a converted checkpoint's folder) any size may be asked for
+    converted = tmp_path / "converted"
+    shutil.copytree(tiny_endovis_run, converted)
+    (converted / "settings.json").unlink()
+    proc = _evaluate_here(run_in_process, f"--checkpoint={converted}", "--input_height=30",
+                          "--input_width=40", f"--data_root={tmp_path / 'no_data'}")
+    assert proc.returncode == 1 and "labelled frames" not in proc.stdout
+    assert ("input size 30x40 (height x width) is not divisible by 4 = 2**(depth-1) for depth 3"
+            in proc.stderr)
+
+
+@pytest.mark.slow
+def test_a_stand_in_given_as_data_root_is_labelled_synthetic(smoke_endovis_root, evaluate,
+                                                             tmp_path):
+    out = tmp_path / "eval"
+    proc = evaluate(["--oracle", f"--data_root={smoke_endovis_root}", "--input_height=32",
+                     "--input_width=40", f"--output_dir={out}"])
+    assert (f"labelled frames from SYNTHETIC stand-in (profile smoke, seed 0) at "
+            f"{smoke_endovis_root}") in proc.stdout
+    assert "rule 'paper', SYNTHETIC data:" in proc.stdout and "real" not in proc.stdout
+    summary = json.loads((out / "metrics.json").read_text())
+    assert summary["synthetic"] is True and summary["source"].startswith("SYNTHETIC stand-in")
 
 
 def test_tv_gating_switch_hands_the_parser_the_tv_or_none(monkeypatch):
