@@ -7,6 +7,7 @@ Expected values are computed from the TF1 graph's own output maps and from the l
 import csv
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -241,6 +242,12 @@ def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root,
     assert error(ours, original, "--oracle") == (
         "--oracle is an experiments.evaluate flag that compare_checkpoints does not use")
     assert error(ours, original, "--disagreements=0") == "--disagreements=0: expected >= 1"
+    truncated = tmp_path / "truncated"
+    shutil.copytree(models["ours"], truncated)
+    (truncated / "model_config.json").write_text('{"base_features": ')
+    assert error(f"--checkpoint={truncated}", original).startswith(
+        f"--checkpoint={truncated} (side A) does not load: {truncated / 'model_config.json'} "
+        "is not valid JSON")
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     assert error(ours, original, f"--output_dir={blocker / 'out'}").startswith(

@@ -88,6 +88,18 @@ def test_export_rejects_bad_arguments_before_work(tmp_path):
         _parse(export_command, "--checkpoint=x", "--output=y", "--input_width=0")
 
 
+def test_a_truncated_model_config_is_one_line_naming_it(tmp_path, run_in_process):
+    _model_dir(tmp_path / "model")
+    config_file = tmp_path / "model" / "model_config.json"
+    config_file.write_text(config_file.read_text()[:30])
+    proc = run_in_process("export", f"--checkpoint={tmp_path / 'model'}",
+                          f"--output={tmp_path / 'saved'}", expect_ok=False)
+    assert proc.returncode == 1
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"experiments.export: {config_file} is not valid JSON"), line
+    assert not (tmp_path / "saved").exists()
+
+
 @pytest.mark.slow
 def test_convert_checkpoint_command_writes_a_model_directory(tmp_path):
     original = str(tmp_path / "original" / "model.ckpt-50000")

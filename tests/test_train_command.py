@@ -3,6 +3,7 @@ process), resumed through a flagfile, and every bad input refused with its reaso
 training; the pseudo-label command that feeds it."""
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -172,6 +173,21 @@ def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(tiny_endovis_ru
     stored = [pseudo_labels.decode_maps((folder / label.file).read_bytes(), (32, 40, 9))
               for label in labels]
     assert any(np.array_equal(batch["targets"][4].numpy(), m) for m in stored)
+
+
+def test_pseudo_label_names_a_truncated_model_config(tiny_endovis_run, tmp_path,
+                                                     run_in_process):
+    model_dir = tmp_path / "run"
+    shutil.copytree(tiny_endovis_run, model_dir)
+    config_file = model_dir / "model_config.json"
+    config_file.write_text(config_file.read_text()[:40])
+    proc = run_in_process("pseudo_label", f"--checkpoint={model_dir}",
+                          f"--output={tmp_path / 'pseudo'}",
+                          f"--data_root={tmp_path / 'no_data'}", expect_ok=False)
+    assert proc.returncode == 1
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"experiments.pseudo_label: {config_file} is not valid JSON"), line
+    assert not (tmp_path / "pseudo").exists()
 
 
 @pytest.mark.parametrize("value, message", [
