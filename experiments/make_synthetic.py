@@ -1,15 +1,16 @@
 """Writes the synthetic stand-in of EndoVis or RMIT and a contact sheet of labelled frames.
 
     python -m experiments.make_synthetic --dataset=endovis --output=data/synthetic/endovis-quick \
-        [--profile=quick] [--seed=0] [--contact_sheet=PATH] [--overwrite]
+        [--profile=quick] [--seed=0] [--contact_sheet=PATH]
 
 The data are written in the real datasets' layouts (data/README.md), so every loader and
 command reads them like the real ones; profiles: smoke (a few frames per sequence), quick
 (CPU training runs), paper (the real frame counts of Table 1). Prints the labelled / total
 frames per sequence (read back through the dataset loaders) and the time taken, and saves a
 contact sheet (default <output>/contact_sheet.png) of sample labelled frames with their
-keypoints drawn (Fig. 7 colours). A non-empty --output that is not a previous synthetic
-output is refused unless --overwrite.
+keypoints drawn (Fig. 7 colours). --output must be new, empty, or a previous synthetic output
+(its marker file says so), which is replaced; anything else is refused before work starts, so
+the command never deletes or overwrites a folder it did not write.
 """
 from __future__ import annotations
 
@@ -18,11 +19,12 @@ import time
 
 import cv2
 import numpy as np
-from absl import flags
+from absl import app, flags
 
 from ssl_pose import cli, config, viz
 from ssl_pose.data import layout
-from ssl_pose.data.synthetic import PROFILES, generate_atomically, is_synthetic_output
+from ssl_pose.data.synthetic import (MARKER_FILE, PROFILES, generate_atomically,
+                                     is_synthetic_output)
 
 FLAGS = flags.FLAGS
 
@@ -37,21 +39,20 @@ def define_flags():
     flags.DEFINE_integer("seed", 0, "Seed; the same seed gives identical data.")
     flags.DEFINE_string("contact_sheet", None,
                         "Contact sheet PNG (default <output>/contact_sheet.png).")
-    flags.DEFINE_bool("overwrite", False, "Replace a non-empty --output that is not synthetic data.")
     flags.DEFINE_integer("workers", None, "Rendering processes (default 2; 1 for tiny profiles).")
     flags.mark_flags_as_required(["dataset", "output"])
 
 
-def check_output(path: str, overwrite: bool) -> None:
-    """Raises ValueError when ``path`` is a file, or a non-empty folder that is neither a
-    previous synthetic output nor allowed by ``overwrite``."""
+def check_output(path: str) -> None:
+    """Raises ValueError when ``path`` is a file, or a non-empty folder that is not a previous
+    synthetic output (one holding the marker the generator writes last)."""
     if os.path.exists(path) and not os.path.isdir(path):
         raise ValueError(f"--output={path} is a file; expected a folder (or a new path)")
-    if (os.path.isdir(path) and os.listdir(path) and not is_synthetic_output(path)
-            and not overwrite):
+    if os.path.isdir(path) and os.listdir(path) and not is_synthetic_output(path):
         raise ValueError(
-            f"--output={path} is not empty and is not a previous synthetic output; pass "
-            "--overwrite to replace it or choose another folder (see data/README.md)")
+            f"--output={path} is not empty and is not a previous synthetic output (it has no "
+            f"{MARKER_FILE}); refusing to replace it: choose a new or empty folder (see "
+            "data/README.md)")
 
 
 def load_records(dataset: str, root: str):
@@ -114,7 +115,10 @@ def make_contact_sheet(dataset: str, records, path: str) -> None:
 def main(argv):
     del argv
     output = os.path.abspath(FLAGS.output)
-    check_output(output, FLAGS.overwrite)
+    try:
+        check_output(output)
+    except ValueError as e:
+        raise app.UsageError(str(e)) from None
     started = time.monotonic()
     generate_atomically(FLAGS.dataset, output, FLAGS.profile, FLAGS.seed, workers=FLAGS.workers)
     elapsed = time.monotonic() - started

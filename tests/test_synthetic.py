@@ -276,14 +276,33 @@ def test_the_data_say_whether_they_are_synthetic(endovis_root, rmit_root, tmp_pa
 
 
 def test_make_synthetic_output_check(tmp_path, rmit_root):
-    make_synthetic.check_output(str(tmp_path / "new"), overwrite=False)
-    make_synthetic.check_output(rmit_root, overwrite=False)
+    make_synthetic.check_output(str(tmp_path / "new"))
+    make_synthetic.check_output(rmit_root)
     (tmp_path / "f.txt").write_text("x")
     with pytest.raises(ValueError, match="not a previous synthetic output"):
-        make_synthetic.check_output(str(tmp_path), overwrite=False)
-    make_synthetic.check_output(str(tmp_path), overwrite=True)
+        make_synthetic.check_output(str(tmp_path))
     with pytest.raises(ValueError, match="is a file"):
-        make_synthetic.check_output(str(tmp_path / "f.txt"), overwrite=True)
+        make_synthetic.check_output(str(tmp_path / "f.txt"))
+
+
+@pytest.mark.parametrize("target, message", [
+    ("user", "is not empty and is not a previous synthetic output (it has no "
+             ".ssl_pose_synthetic.json); refusing to replace it"),
+    ("user/notes.txt", "is a file; expected a folder"),
+])
+def test_make_synthetic_refuses_a_folder_it_did_not_write(tmp_path, run_in_process, target,
+                                                          message):
+    user = tmp_path / "user"
+    user.mkdir()
+    (user / "notes.txt").write_text("the user's")
+    output = tmp_path / target
+    proc = run_in_process("make_synthetic", "--dataset=rmit", "--profile=smoke",
+                          f"--output={output}", expect_ok=False)
+    assert proc.returncode == 1
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"experiments.make_synthetic: --output={output} {message}"), line
+    assert sorted(os.listdir(tmp_path)) == ["user"]  # no partial or set-aside folder
+    assert os.listdir(user) == ["notes.txt"] and (user / "notes.txt").read_text() == "the user's"
 
 
 def test_loaders_read_the_output(endovis_root, rmit_root):
