@@ -22,6 +22,11 @@ The whole challenge download (see data/README.md):
 
 An output folder that already holds frame images is left alone unless --overwrite is given, in
 which case those frames are deleted first.
+
+Each video's frames written are reported against the frame count its container announces
+(OpenCV's ``CAP_PROP_FRAME_COUNT``). When they differ (a truncated or damaged file: the decoder
+stops early) the command stops with exit status 1 after that video, keeping the frames it
+wrote, unless --allow_partial accepts such a video with a warning.
 """
 from __future__ import annotations
 
@@ -56,6 +61,8 @@ def define_flags():
         "endovis_labels", None,
         "Optional label folder to check frame counts against (--endovis_videos).")
     flags.DEFINE_bool("overwrite", False, "Delete and replace frames already in the output folder.")
+    flags.DEFINE_bool("allow_partial", False, "Accept a video that decodes to a frame count other "
+                      "than its container announces (e.g. a truncated file), with a warning.")
 
 
 SPLIT_SEQUENCES = {"train": config.ENDOVIS_SPEC.train_sequences,
@@ -122,17 +129,25 @@ def open_video(video_path: str) -> cv2.VideoCapture:
     return capture
 
 
+class PartialVideoError(OSError):
+    """A video decoded to another number of frames than its container announces."""
+
+
 def extract_video(video_path: str, output_dir: str, split: str, first: int = 1,
-                  label: str = "") -> int:
+                  label: str = "", allow_partial: bool = False) -> int:
     """Writes every frame of ``video_path`` to ``output_dir`` as PNG; returns the count.
 
     Frame k (1-based) becomes ``layout.endovis_frame_name(split, first + k - 1)``. Pixels are
-    written as decoded (BGR, as OpenCV reads and writes them). A progress line goes to stderr.
-    Call ``check_output`` first: this function overwrites files of the same name.
+    written as decoded (BGR, as OpenCV reads and writes them). A progress line goes to stderr,
+    ending with the frames written against the count the container announces
+    (``CAP_PROP_FRAME_COUNT``; 0 or less: unknown). Call ``check_output`` first: this function
+    overwrites files of the same name.
 
     Raises:
       FileNotFoundError / OSError: the video is missing or OpenCV cannot open or decode it, or
         a frame cannot be written.
+      PartialVideoError: the frames decoded are not the announced count (the frames written are
+        kept); with ``allow_partial`` a warning is logged instead.
     """
     capture = open_video(video_path)
     os.makedirs(output_dir, exist_ok=True)
@@ -153,10 +168,28 @@ def extract_video(video_path: str, output_dir: str, split: str, first: int = 1,
                 sys.stderr.flush()
     finally:
         capture.release()
-    sys.stderr.write(f"\r{label}: {count} frames written to {output_dir}\n")
+    announced = f" (its container announces {expected})" if expected > 0 else ""
+    sys.stderr.write(f"\r{label}: {count} frames written to {output_dir}{announced}\n")
     if count == 0:
         raise OSError(f"OpenCV opened {video_path} but decoded no frame ({README_HINT})")
+    if expected > 0 and count != expected:
+        check_frame_count(video_path, output_dir, count, expected, allow_partial)
     return count
+
+
+def check_frame_count(video_path: str, output_dir: str, count: int, expected: int,
+                      allow_partial: bool) -> None:
+    """PartialVideoError for ``count`` frames decoded of ``expected`` announced, or with
+    ``allow_partial`` a logged warning."""
+    message = (f"{video_path} decoded to {count} frames but its container announces "
+               f"{expected} (a truncated or damaged file?)")
+    if allow_partial:
+        logging.warning("%s; --allow_partial keeps the %d frames in %s", message, count,
+                        output_dir)
+        return
+    raise PartialVideoError(f"{message}; the {count} frames written to {output_dir} are kept: "
+                            "pass --overwrite --allow_partial to accept them, or replace the "
+                            "video")
 
 
 def label_entry_count(labels_dir: str, split: str, sequence: int) -> int:
@@ -184,7 +217,8 @@ def run():
     if FLAGS.video is not None:
         open_video(FLAGS.video).release()
         check_output(FLAGS.output, FLAGS.split, FLAGS.overwrite)
-        extract_video(FLAGS.video, FLAGS.output, FLAGS.split, FLAGS.first)
+        extract_video(FLAGS.video, FLAGS.output, FLAGS.split, FLAGS.first,
+                      allow_partial=FLAGS.allow_partial)
         return
     videos = find_endovis_videos(FLAGS.endovis_videos, FLAGS.split, FLAGS.video_glob)
     missing = [s for s in SPLIT_SEQUENCES[FLAGS.split] if s not in videos]
@@ -198,7 +232,8 @@ def run():
         check_output(out, FLAGS.split, FLAGS.overwrite)
     for sequence, video in videos.items():
         count = extract_video(video, targets[sequence], FLAGS.split,
-                              label=f"{FLAGS.split} Dataset{sequence}")
+                              label=f"{FLAGS.split} Dataset{sequence}",
+                              allow_partial=FLAGS.allow_partial)
         if FLAGS.endovis_labels:
             entries = label_entry_count(FLAGS.endovis_labels, FLAGS.split, sequence)
             if entries != count:

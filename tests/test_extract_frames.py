@@ -63,6 +63,46 @@ def test_refuses_to_overwrite_unless_asked(tmp_path, video):
     assert os.listdir(out) == ["notes.txt"]
 
 
+def _decodable_frames(path):
+    """How many frames OpenCV decodes from ``path`` before it stops."""
+    capture = cv2.VideoCapture(path)
+    count = 0
+    while capture.read()[0]:
+        count += 1
+    capture.release()
+    return count
+
+
+def test_a_truncated_video_fails_unless_partial_frames_are_allowed(tmp_path, run_in_process,
+                                                                   caplog):
+    video = tmp_path / "Video.avi"
+    write_video(str(video), frames() * 4)  # 20 frames announced
+    data = video.read_bytes()
+    video.write_bytes(data[:len(data) * 11 // 20])
+    decodable = _decodable_frames(str(video))
+    assert 0 < decodable < 20
+    out = tmp_path / "raw"
+    proc = run_in_process("extract_frames", f"--video={video}", f"--output={out}", "--split=test",
+                          expect_ok=False)
+    assert proc.returncode == 1
+    assert (f"{decodable} frames written to {out} (its container announces 20)"
+            in proc.stderr)
+    assert proc.stderr.strip().splitlines()[-1] == (
+        f"error: {video} decoded to {decodable} frames but its container announces 20 (a "
+        f"truncated or damaged file?); the {decodable} frames written to {out} are kept: pass "
+        "--overwrite --allow_partial to accept them, or replace the video")
+    assert len(os.listdir(out)) == decodable
+    accepted = run_in_process("extract_frames", f"--video={video}", f"--output={out}",
+                              "--split=test", "--overwrite", "--allow_partial")
+    assert len(os.listdir(out)) == decodable and "error" not in accepted.stderr
+    assert f"--allow_partial keeps the {decodable} frames in {out}" in caplog.text
+
+
+def test_a_whole_video_passes_the_frame_count_check(tmp_path, video):
+    out = tmp_path / "raw"
+    assert extract_frames.extract_video(video, str(out), "test") == 5  # announces 5 too
+
+
 def test_unopenable_video_is_a_clear_error(tmp_path):
     bad = tmp_path / "Video.avi"
     bad.write_text("not a video")
