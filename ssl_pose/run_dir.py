@@ -86,10 +86,10 @@ def load_model_config(directory: str) -> dict:
     if not os.path.isfile(path):
         raise ValueError(f"no {MODEL_CONFIG_FILE} in {directory!r}: expected a model directory "
                          f"written by training or experiments.convert_checkpoint ({_DOC})")
-    with open(path) as f:
+    with open(path, encoding="utf-8") as f:
         try:
             config = json.load(f)
-        except json.JSONDecodeError as e:
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise ValueError(f"{path} is not valid JSON ({e}); {_DOC}") from None
     if not isinstance(config, dict) or set(config) - set(_BUILD_ARGS):
         raise ValueError(f"{path} must hold a JSON object with keys among {_BUILD_ARGS}, "

@@ -11,8 +11,8 @@ from ssl_pose import config
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.model import build_dau_net
 from ssl_pose.run_dir import (AVERAGED_DIR, BEST_DIR, CONVERSION_FILE, SETTINGS_FILE,
-                              model_depth, recorded_run, run_dataset, run_dir_of,
-                              save_model_config, write_settings)
+                              load_model_config, model_depth, recorded_run, run_dataset,
+                              run_dir_of, save_model_config, write_settings)
 from ssl_pose.training import settings as S
 from ssl_pose.training.loop import model_config
 
@@ -85,6 +85,14 @@ def test_model_depth_reads_the_config_or_the_builder_default(tmp_path):
     assert model_depth(str(tmp_path / "no_depth")) == 3  # build_dau_net's default
     with pytest.raises(ValueError, match=r"no model_config\.json in"):
         model_depth(str(tmp_path))
+
+
+@pytest.mark.parametrize("content", [b'{"base_features": 4, "dep', b"", b"\xff\xfe\x00garbage"])
+def test_an_unreadable_model_config_is_one_error_naming_the_file(tmp_path, content):
+    (tmp_path / "model_config.json").write_bytes(content)
+    with pytest.raises(ValueError) as caught:
+        load_model_config(str(tmp_path))
+    assert str(caught.value).startswith(f"{tmp_path / 'model_config.json'} is not valid JSON (")
 
 
 def test_write_json_replaces_whole_files_only(tmp_path):
