@@ -318,7 +318,7 @@ def main(argv):
         print(f"error: {e}", file=sys.stderr)
         return 1
     os.makedirs(output_dir, exist_ok=True)
-    splits, predictors, titles, panels = {}, {}, {}, []
+    splits, predictors, titles, labels, panels = {}, {}, {}, {}, []
     for dataset, (resolved, report) in runs.items():
         source = sources.resolve_source(
             dataset, data.root(dataset),
@@ -328,6 +328,7 @@ def main(argv):
         predictors[dataset] = Predictor.from_run_dir(
             resolved.directory, config.get_spec(dataset), resolved.input_size,
             evaluation.EvalSettings(rule="paper"))
+        labels[dataset] = source.label
         titles[dataset] = (f"{dataset}: {resolved.model_name} (profile {data.profile.name}, "
                            f"{source.label})")
         panels.append(tv_panel(read_tv_report(report), config.get_spec(dataset),
@@ -343,10 +344,10 @@ def main(argv):
             f"Fig. 4 analogue: attention gates, {titles['endovis']}"),
         "fig6_random_swap.png": lambda: swap_figure(
             splits["endovis"]["train"], endovis, FLAGS.seed,
-            f"Fig. 6 analogue: random swapping, EndoVis training frames ({where})"),
+            f"Fig. 6 analogue: random swapping, EndoVis training frames ({labels['endovis']})"),
         "fig7_labels.png": lambda: labels_figure(
             splits["rmit"]["train"], splits["endovis"]["train"],
-            f"Fig. 7 analogue: training labels ({where})"),
+            f"Fig. 7 analogue: training labels ({' / '.join(sorted(set(labels.values())))})"),
         "fig_predictions_endovis.png": lambda: predictions_figure(
             predictors["endovis"], splits["endovis"]["test"], FLAGS.frames,
             f"Predictions (discs) and labels (crosses), {titles['endovis']}"),

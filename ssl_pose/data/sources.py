@@ -52,13 +52,8 @@ class DataSource:
 
     @property
     def label(self) -> str:
-        """"SYNTHETIC data" or "real data", for results headers."""
-        return data_label(self.synthetic)
-
-
-def data_label(synthetic: bool) -> str:
-    """How results headers name their data: "SYNTHETIC data" or "real data"."""
-    return "SYNTHETIC data" if synthetic else "real data"
+        """How results headers name the data: "SYNTHETIC data" or "real data"."""
+        return "SYNTHETIC data" if self.synthetic else "real data"
 
 
 def describe_data(dataset: str, root: str | None, labels_dir: str | None = None
