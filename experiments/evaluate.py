@@ -29,9 +29,9 @@ Gaussian noise of standard deviation S to those maps first.
 ``--split=validation`` evaluates the labelled training frames a run held out for checkpoint
 selection (``ssl_pose.data.records.split_validation``; the train command's --best_split).
 
-Before reading a frame the command checks the flags, the model (a checkpoint in the folder, a
-readable model_config.json, a depth that takes the input size) and, for a training run's model,
-that --input_height / --input_width, when given, are the size it trained at.
+Before reading a frame the command checks the flags (for a training run's model:
+--input_height / --input_width, when given, are the size it trained at) and loads the model (a
+checkpoint in the folder, a readable model_config.json, a depth that takes the input size).
 
 Without --data_root / --endovis_labels the synthetic stand-in (--profile) is used. The results
 header says SYNTHETIC data whenever the data hold the stand-in's marker, a --data_root written

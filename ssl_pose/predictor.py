@@ -130,9 +130,8 @@ class Predictor:
         its dataset with its joints, its input size; for a converted original checkpoint: the
         dataset of its conversion.json, all joints, the paper's input size). ValueError when
         ``spec`` is of another dataset than the recorded one, ``path`` holds no checkpoint, its
-        model_config.json is missing or unreadable, the network's depth cannot take the input
-        size (these three before the model is built), or its outputs do not hold ``spec``'s
-        maps.
+        model_config.json is missing or unreadable (the message names the file), the network's
+        depth cannot take the input size, or its outputs do not hold ``spec``'s maps.
         """
         run = run_dir.recorded_run(path)
         dataset = run_dir.run_dataset(path, None if spec is None else spec.name, config.ENDOVIS)
@@ -141,9 +140,8 @@ class Predictor:
             if run is not None and run.joints:
                 spec = config.with_joints(spec, run.joints)
         size = input_size or (run.input_size if run is not None else spec.input_size)
-        run_dir.resolve_checkpoint(path)
-        check_input_size(size[0], size[1], run_dir.model_depth(path))
         model, prefix = run_dir.load_model(path)
+        check_input_size(size[0], size[1], run_dir.model_depth(path))
         return cls(model, spec, size, settings, batch_size, checkpoint=prefix)
 
     @property
