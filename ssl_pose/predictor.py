@@ -129,8 +129,9 @@ class Predictor:
         ``spec`` and ``input_size`` default to what the run recorded (``run_dir.recorded_run``:
         its dataset with its joints, its input size; for a converted original checkpoint: the
         dataset of its conversion.json, all joints, the paper's input size). ValueError when
-        ``spec`` is of another dataset than the recorded one, the network's depth cannot take
-        the input size, or its outputs do not hold ``spec``'s maps.
+        ``spec`` is of another dataset than the recorded one, ``path`` holds no checkpoint, its
+        model_config.json is missing or unreadable (the message names the file), the network's
+        depth cannot take the input size, or its outputs do not hold ``spec``'s maps.
         """
         run = run_dir.recorded_run(path)
         dataset = run_dir.run_dataset(path, None if spec is None else spec.name, config.ENDOVIS)

@@ -3,6 +3,7 @@ process), resumed through a flagfile, and every bad input refused with its reaso
 training; the pseudo-label command that feeds it."""
 import json
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -106,14 +107,29 @@ def test_bad_inputs_fail_before_training_with_the_reason(sup_run, synthetic_data
         (["--input_height=31"], "expected multiples of 2"),
         (["--validation_fraction=0"], "validation_fraction must be in (0, 1)"),
         (["--validation_fraction=1"], "validation_fraction must be in (0, 1)"),
+        (["--dropout=1.5"], "dropout must be in [0, 1) (model.dropout, --dropout), got 1.5"),
+        (["--dropout=-0.1"], "dropout must be in [0, 1) (model.dropout, --dropout), got -0.1"),
+        (["--base_features=0"], "base_features must be >= 1 (model.base_features, "
+                                "--base_features), got 0"),
+        (["--depth=0"], "depth must be >= 1 (model.depth, --depth), got 0"),
+        (["--input_height=-32"], "input_size must be >= 1 (data.input_size, --input_height, "
+                                 "--input_width), got (-32, 40)"),
+        (["--labelled_fraction=1.5"], "labelled_fraction must be in (0, 1) "
+                                      "(data.labelled_fraction, --labelled_fraction), got 1.5"),
+        (["--loss_scale_factor=-1"], "loss_scale_factor must be > 0"),
         (["--eval_every=1", "--best_metric=unseen/f1"],
          "--best_metric=unseen/f1 is not among the results of evaluating the validation split"),
     ]
-    env = {**_env(synthetic_data_dir), "TF_CONFIG": None}
-    for args, expected in cases:
+    multi_worker = ["--distribute=multi_worker"]
+    cases += [(multi_worker, "TF_CONFIG is not JSON", "{cluster"),
+              (multi_worker, "task index 1 is not in 0..0",
+               '{"cluster": {"worker": ["a:1"]}, "task": {"type": "worker", "index": 1}}')]
+    for args, expected, *tf_config in cases:
+        env = {**_env(synthetic_data_dir), "TF_CONFIG": tf_config[0] if tf_config else None}
         proc = run_in_process("train", *TINY, f"--model_dir={fresh}", "--iterations=1", *args,
                               env=env, expect_ok=False)
         assert proc.returncode == 1 and expected in proc.stderr, (args, proc.stderr[-2000:])
+        assert proc.stderr.count("\n") == 1, proc.stderr  # one line
     assert not os.path.exists(fresh)  # nothing was trained or written
     assert not (model_dir / "ckpt-5.index").exists()
 
@@ -157,6 +173,21 @@ def test_pseudo_label_command_writes_a_folder_the_pipeline_reads(tiny_endovis_ru
     stored = [pseudo_labels.decode_maps((folder / label.file).read_bytes(), (32, 40, 9))
               for label in labels]
     assert any(np.array_equal(batch["targets"][4].numpy(), m) for m in stored)
+
+
+def test_pseudo_label_names_a_truncated_model_config(tiny_endovis_run, tmp_path,
+                                                     run_in_process):
+    model_dir = tmp_path / "run"
+    shutil.copytree(tiny_endovis_run, model_dir)
+    config_file = model_dir / "model_config.json"
+    config_file.write_text(config_file.read_text()[:40])
+    proc = run_in_process("pseudo_label", f"--checkpoint={model_dir}",
+                          f"--output={tmp_path / 'pseudo'}",
+                          f"--data_root={tmp_path / 'no_data'}", expect_ok=False)
+    assert proc.returncode == 1
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"experiments.pseudo_label: {config_file} is not valid JSON"), line
+    assert not (tmp_path / "pseudo").exists()
 
 
 @pytest.mark.parametrize("value, message", [
