@@ -40,7 +40,7 @@ import dataclasses
 import os
 import sys
 
-from absl import app, flags, logging
+from absl import app, flags
 
 from ssl_pose import cli
 from ssl_pose.jsonfile import write_json
@@ -145,8 +145,6 @@ def _validation_fraction(run) -> float:
 def _predictor(spec, input_size, settings):
     """The ``Predictor`` of --checkpoint, --original_checkpoint or --oracle, and its
     description; UsageError when the model does not suit ``spec`` or ``input_size``."""
-    from ssl_pose.model import build_dau_net, check_input_size, load_original_checkpoint
-    from ssl_pose.model.original_checkpoint import infer_original_config
     from ssl_pose.predictor import Predictor
 
     if FLAGS.oracle:
@@ -159,12 +157,9 @@ def _predictor(spec, input_size, settings):
             predictor = Predictor.from_run_dir(FLAGS.checkpoint, spec, input_size, settings,
                                                FLAGS.batch_size)
             return predictor, f"checkpoint {predictor.checkpoint}"
-        cfg = infer_original_config(FLAGS.original_checkpoint)
-        model = build_dau_net(**cfg)
-        report = load_original_checkpoint(model, FLAGS.original_checkpoint, FLAGS.original_ema)
-        logging.info("%s", report.summary())
-        check_input_size(input_size[0], input_size[1], cfg["depth"])
-        return (Predictor(model, spec, input_size, settings, FLAGS.batch_size),
+        return (Predictor.from_original_checkpoint(FLAGS.original_checkpoint, spec, input_size,
+                                                   settings, FLAGS.batch_size,
+                                                   FLAGS.original_ema),
                 f"original checkpoint {FLAGS.original_checkpoint}")
     except ValueError as e:
         raise app.UsageError(str(e)) from None
@@ -238,26 +233,21 @@ def _write_outputs(result, spec, source, described, output_dir, report):
 
 
 def _write_predictions(result, spec, path):
-    import numpy as np
+    from ssl_pose.predictions import instrument_entry, predictions_file
 
     frames = []
     for fr in result.frames:
-        instruments = []
-        for kp, score in zip(fr.instruments, fr.scores):
-            joints = {n: (None if np.isnan(kp[j]).any() else [float(kp[j, 0]), float(kp[j, 1])])
-                      for j, n in enumerate(spec.joint_names)}
-            instruments.append({"joints": joints, "score": float(score)})
+        instruments = [instrument_entry(kp, score, spec)
+                       for kp, score in zip(fr.instruments, fr.scores)]
         frames.append({"split": fr.record.split, "sequence": fr.record.sequence,
                        "frame": fr.record.frame_index, "image_path": fr.record.image_path,
                        "tv": fr.tv, "instruments": instruments})
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    write_json(path, {"dataset": spec.name, "coordinates": "(x, y) original-frame pixels",
-                      "frames": frames}, indent=1)
+    write_json(path, predictions_file(spec, frames), indent=1)
 
 
 def _write_overlays(result, spec, folder):
     import cv2
-    import numpy as np
 
     from ssl_pose import viz
 
@@ -268,9 +258,8 @@ def _write_overlays(result, spec, folder):
         if image is None:
             missing += 1
             continue
-        rgb = viz.draw_skeleton(image[..., ::-1].copy(), fr.instruments, spec)
         name = f"{fr.record.split}{fr.record.sequence}_{fr.record.frame_index:06d}.png"
-        cv2.imwrite(os.path.join(folder, name), np.ascontiguousarray(rgb[..., ::-1]))
+        cv2.imwrite(os.path.join(folder, name), viz.draw_prediction(image, fr.instruments, spec))
         written += 1
     print(f"overlays: {written} frames written to {folder}"
           + (f" ({missing} frames had no readable image)" if missing else ""))

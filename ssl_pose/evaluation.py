@@ -58,15 +58,16 @@ class ParsedFrame:
 
 def parse_maps(maps: np.ndarray, tv: float, spec: config.DatasetSpec,
                post: PostprocessSettings, tv_boost: bool, input_size,
-               window=None) -> ParsedFrame:
+               window=None, frame_size=None) -> ParsedFrame:
     """Parses one frame's raw ``(H, W, C)`` output maps at ``input_size`` into frame pixels.
 
     ``post``: the settings at ``input_size`` (``scaled_postprocess``); ``tv``: the maps' total
     variation, which gates the connection-map high-boost when ``tv_boost`` (the multi parse
     only); ``window``: the (x0, y0, x1, y1) frame-pixel crop the maps cover, None for the
-    whole frame (``spec.frame_size``).
+    whole frame; ``frame_size``: (height, width) of that whole frame, None for the dataset's
+    (``spec.frame_size``).
     """
-    frame_size, offset = spec.frame_size, np.zeros(2)
+    frame_size, offset = frame_size or spec.frame_size, np.zeros(2)
     if window is not None:
         x0, y0, x1, y1 = window
         frame_size, offset = (y1 - y0, x1 - x0), np.array([x0, y0], np.float64)

@@ -12,7 +12,9 @@ pseudo-labelling (``ssl_pose.pseudo_labelling``) and the figures:
   ``evaluation.evaluate`` consumes; ``predictions(table)`` the same batches parsed;
 - ``evaluate(table)``: ``evaluation.evaluate`` of a frame table;
 - ``Predictor.from_run_dir(path)``: the model of a run or model directory with the dataset,
-  joints and input size its run recorded (``ssl_pose.run_dir``).
+  joints and input size its run recorded (``ssl_pose.run_dir``);
+  ``Predictor.from_original_checkpoint(path, spec)`` the network of a TF1 checkpoint of the
+  original code.
 
 Maps are the raw network output at the input size (no activation), float32 ``(B, H, W, C)``
 with ``C = spec.num_maps``; instruments are (x, y) original-frame pixels. The parse is chosen
@@ -27,6 +29,7 @@ from typing import Callable, Iterator
 import keras
 import numpy as np
 import tensorflow as tf
+from absl import logging
 
 from ssl_pose import config, confidence, evaluation, run_dir
 from ssl_pose.data import pipeline
@@ -143,6 +146,26 @@ class Predictor:
         check_input_size(size[0], size[1], run_dir.model_depth(path))
         return cls(model, spec, size, settings, batch_size, checkpoint=prefix)
 
+    @classmethod
+    def from_original_checkpoint(cls, path: str, spec: config.DatasetSpec, input_size=None,
+                                 settings: evaluation.EvalSettings = evaluation.EvalSettings(),
+                                 batch_size: int = 8, ema: bool = False) -> "Predictor":
+        """The network of a TF1 checkpoint of the original code (a prefix or its folder),
+        its architecture read from the checkpoint (``infer_original_config``), its EMA
+        weights with ``ema``; ``input_size`` defaults to the paper's (``spec.input_size``).
+        ValueError when it is no such checkpoint, its tensors do not fit, the network's depth
+        cannot take the input size or its outputs do not hold ``spec``'s maps."""
+        from ssl_pose.model import build_dau_net, load_original_checkpoint
+        from ssl_pose.model.original_checkpoint import infer_original_config
+
+        cfg = infer_original_config(path)
+        model = build_dau_net(**cfg)
+        report = load_original_checkpoint(model, path, ema)
+        logging.info("%s", report.summary())
+        size = input_size or spec.input_size
+        check_input_size(size[0], size[1], cfg["depth"])
+        return cls(model, spec, size, settings, batch_size, checkpoint=path)
+
     @property
     def is_oracle(self) -> bool:
         return self.model is None
@@ -167,20 +190,23 @@ class Predictor:
         maps = tf.cast(self._forward(images), tf.float32).numpy()
         return maps[..., self.channels]
 
-    def parse(self, maps: np.ndarray, tvs: np.ndarray, windows=None) -> list:
+    def parse(self, maps: np.ndarray, tvs: np.ndarray, windows=None, frame_sizes=None) -> list:
         """``evaluation.ParsedFrame`` of each of the ``(B, H, W, C)`` maps with TVs ``(B,)``;
-        ``windows``: ``(B, 4)`` frame-pixel crops the maps cover, None for whole frames."""
+        ``windows``: ``(B, 4)`` frame-pixel crops the maps cover, None for whole frames;
+        ``frame_sizes``: ``(B, 2)`` (height, width) of whole frames, None for the dataset's."""
         post = self.postprocess_settings(crops=windows is not None)
         return [evaluation.parse_maps(m, tv, self.spec, post, self.settings.tv_boost,
-                                      self.input_size, None if windows is None else windows[i])
+                                      self.input_size, None if windows is None else windows[i],
+                                      None if frame_sizes is None else tuple(frame_sizes[i]))
                 for i, (m, tv) in enumerate(zip(maps, tvs))]
 
-    def predict(self, images) -> Prediction:
+    def predict(self, images, frame_sizes=None) -> Prediction:
         """Maps, TV and parsed instruments (original-frame pixels) of a batch of whole-frame
-        network inputs (float32 ``(B, H, W, 3)`` in [-1, 1])."""
+        network inputs (float32 ``(B, H, W, 3)`` in [-1, 1]); ``frame_sizes``: ``(B, 2)``
+        (height, width) of the frames they were resized from, None for the dataset's."""
         maps = self.maps(images)
         tvs = confidence.total_variation_np(maps)
-        return Prediction(maps, tvs, self.parse(maps, tvs))
+        return Prediction(maps, tvs, self.parse(maps, tvs, frame_sizes=frame_sizes))
 
     def batches(self, table: pipeline.FrameTable, with_targets: bool = True
                 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:

@@ -74,6 +74,18 @@ def draw_skeleton(
     return out
 
 
+def draw_prediction(image_bgr: np.ndarray, instruments: np.ndarray, spec: DatasetSpec,
+                    caption: str | None = None) -> np.ndarray:
+    """A decoded OpenCV frame (uint8 ``(H, W, 3)`` BGR) with its parsed instruments' skeletons
+    (``(n, J, 2)`` frame pixels, ``draw_skeleton``) and, if given, ``caption`` at its top left:
+    the overlays of ``evaluate --overlays`` and ``predict --overlay_video``. Returns a new
+    contiguous BGR image."""
+    out = draw_skeleton(image_bgr, instruments, spec, bgr=True)
+    if caption:
+        draw_caption(out, caption, (8, 24))
+    return out
+
+
 def contact_sheet(
     images: list[np.ndarray],
     columns: int,

@@ -83,6 +83,12 @@ def _decoded(path, input_size, window=None) -> tf.Tensor:
     return _to_uint8(resize(image, input_size))
 
 
+def network_input(image, input_size: tuple[int, int]) -> tf.Tensor:
+    """Decoded uint8 RGB ``(..., h, w, 3)`` frames -> float32 network inputs at ``input_size``
+    in [-1, 1], as ``load_frame`` makes them from a file (resize, round to 8 bits, normalise)."""
+    return normalise(_to_uint8(resize(image, input_size)))
+
+
 def resize(image: tf.Tensor, input_size: tuple[int, int]) -> tf.Tensor:
     """Bilinear resize of ``(..., h, w, c)`` to ``input_size`` (height, width), float32."""
     return tf.image.resize(image, input_size, method="bilinear", antialias=False)
