@@ -28,16 +28,18 @@ class Progress:
     """Reports training progress from ``start`` to ``total`` steps on ``stream``.
 
     ``is_tty=None`` asks the stream. Speed is measured from the first update of this run (so a
-    resumed run's ETA ignores the steps done before).
+    resumed run's ETA ignores the steps done before). ``unit`` names what is counted in the
+    speed (``it/s``) and ``label`` starts each plain line (``step 10/100 ...``).
     """
 
     def __init__(self, total: int, start: int = 0, stream=None, log_every: int = 100,
-                 is_tty: bool | None = None, width: int = 24):
+                 is_tty: bool | None = None, width: int = 24, unit: str = "it",
+                 label: str = "step"):
         self.total, self.start = total, start
         self.stream = stream or sys.stdout
         self.log_every = max(int(log_every), 1)
         self.is_tty = self.stream.isatty() if is_tty is None else is_tty
-        self.width = width
+        self.width, self.unit, self.label = width, unit, label
         self._t0 = None
         self._step0 = start
         self._last_draw = 0.0
@@ -54,7 +56,7 @@ class Progress:
             self._t0, self._step0 = now, step
         rate = self._rate(step, now)
         eta = (self.total - step) / rate if rate == rate and rate > 0 else float("nan")
-        speed = f"{rate:.2f} it/s" if rate == rate else "? it/s"
+        speed = f"{rate:.2f} {self.unit}/s" if rate == rate else f"? {self.unit}/s"
         return f"{step}/{self.total} {speed} ETA {format_duration(eta)} {format_losses(losses)}"
 
     def update(self, step: int, losses: dict) -> None:
@@ -70,7 +72,7 @@ class Progress:
             self.stream.write(f"\r[{bar[:self.width]}] {text}\x1b[K")
             self.stream.flush()
         elif step % self.log_every == 0 or step == self.total:
-            self.stream.write(f"step {text}\n")
+            self.stream.write(f"{self.label} {text}\n")
             self.stream.flush()
 
     def message(self, text: str) -> None:

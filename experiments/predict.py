@@ -1,0 +1,286 @@
+"""Pose estimation on your own video, frame folder or glob of frames.
+
+    python -m experiments.predict --checkpoint=RUN --input=VIDEO_OR_FOLDER --output=DIR \
+        [--dataset=endovis|rmit] [--batch_size=8] [--overlay_video=FILE.mp4] [--smooth=N] \
+        [--resume | --overwrite]
+    python -m experiments.predict --original_checkpoint=PREFIX [--original_ema] ...
+
+Every frame is resized to the network's input size (the run's, or --input_height /
+--input_width; the paper's for --original_checkpoint), predicted in batches, and its maps are
+parsed as the dataset's evaluation parses them (--dataset: RMIT single instrument, EndoVis
+multi-instrument; default the run's) into instruments in the frame's own pixels (the one pixel
+mapping of ``ssl_pose.coords``). Decoding, inference and parsing run at once
+(``ssl_pose.video_prediction``); a progress line gives frames per second.
+
+Writes into --output (``ssl_pose.pose_output`` describes the folder): ``poses.json`` (the
+schema of ``evaluate --predictions``, plus each frame's TV band and each joint's map value),
+``poses.csv`` (one row per frame, instrument and joint: x, y in frame pixels and the joint's
+map value, with the frame's TV and its band: confident / uncertain / low, the bands of
+``ssl_pose.video_prediction``), ``skipped.csv`` (frames that could not be decoded: skipped,
+counted in the summary line and listed there), and ``chunks/``, the per-chunk results the pose
+files are assembled from. --overlay_video writes the parsed skeletons drawn on the frames, at
+their own size, with the frame's TV and band (``viz.draw_prediction``, as evaluate's
+--overlays); it has one frame per decoded frame and shows the per-frame poses.
+
+An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
+written. An existing output folder is refused unless --resume or --overwrite is given, and only
+a folder this command wrote (its ``predict.json``): --overwrite removes only this command's
+files there.
+
+--smooth=N (odd, off by default) replaces each joint by its median over N frames along its
+instrument's track (identities kept across frames by Hungarian matching, ``ssl_pose.tracking``)
+when the pose files are assembled; the per-frame positions stay in ``joints_raw`` (JSON) and
+``x_raw``, ``y_raw`` (CSV). The paper estimates every frame on its own and has no temporal
+smoothing.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+
+from absl import app, flags
+
+from ssl_pose import cli
+
+FLAGS = flags.FLAGS
+MAX_BATCH = 256
+
+
+def define_flags() -> None:
+    """Defines the command's flags; run() calls it, so importing the module defines none."""
+    from ssl_pose import config
+
+    flags.DEFINE_string("checkpoint", None, "Our checkpoint: a run or model dir, or a prefix.")
+    flags.DEFINE_string("original_checkpoint", None, "A TF1 checkpoint of the original code.")
+    flags.DEFINE_bool("original_ema", False, "With --original_checkpoint: load the EMA weights.")
+    flags.DEFINE_string("input", None, "A video file (anything OpenCV reads), a folder of frame "
+                        "images or a glob of them (quote it).")
+    flags.DEFINE_string("output", None, "Output folder (poses.csv, poses.json, skipped.csv).")
+    flags.DEFINE_enum("dataset", None, list(config.DATASETS), "Post-processing: rmit (single "
+                      "instrument) or endovis (multi-instrument); default: the --checkpoint "
+                      "run's, else endovis.")
+    flags.DEFINE_integer("batch_size", 8, f"Frames per network batch (1 to {MAX_BATCH}).")
+    flags.DEFINE_integer("chunk_size", 100, "Frames per chunk written (the unit of --resume).")
+    flags.DEFINE_integer("input_height", None, "Network input height; default: the run's, "
+                         "else the paper's size for the dataset.")
+    flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
+    flags.DEFINE_string("overlay_video", None, "Write the frames with the skeletons drawn to "
+                        "this .mp4 file.")
+    flags.DEFINE_integer("smooth", 0, "Median over this odd number of frames along each "
+                         "instrument's track; 0: off (the paper has no smoothing).")
+    flags.DEFINE_bool("resume", False, "Continue the run in --output after its last chunk.")
+    flags.DEFINE_bool("overwrite", False, "Replace the files of an earlier run in --output.")
+
+
+def _check_flags() -> None:
+    chosen = [n for n in ("checkpoint", "original_checkpoint") if getattr(FLAGS, n)]
+    if len(chosen) != 1:
+        raise app.UsageError("give exactly one of --checkpoint, --original_checkpoint "
+                             f"(got {chosen or 'none'})")
+    for name in ("input", "output"):
+        if not getattr(FLAGS, name):
+            raise app.UsageError(f"--{name} is required")
+    if not 1 <= FLAGS.batch_size <= MAX_BATCH:
+        raise app.UsageError(f"--batch_size={FLAGS.batch_size}: expected 1 to {MAX_BATCH}")
+    if FLAGS.chunk_size < 1:
+        raise app.UsageError(f"--chunk_size={FLAGS.chunk_size}: expected >= 1")
+    if FLAGS.smooth and (FLAGS.smooth < 3 or FLAGS.smooth % 2 == 0):
+        raise app.UsageError(f"--smooth={FLAGS.smooth}: expected 0 (off) or an odd number of "
+                             "frames >= 3")
+    if (FLAGS.input_height is None) != (FLAGS.input_width is None):
+        raise app.UsageError("give both --input_height and --input_width, or neither")
+    if FLAGS.resume and FLAGS.overwrite:
+        raise app.UsageError("give --resume or --overwrite, not both")
+    if FLAGS.overlay_video:
+        _check_overlay_path(FLAGS.overlay_video)
+
+
+def _check_overlay_path(path: str) -> None:
+    if not path.lower().endswith(".mp4"):
+        raise app.UsageError(f"--overlay_video={path}: expected a .mp4 file name")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder) or not os.access(folder, os.W_OK | os.X_OK):
+        raise app.UsageError(f"--overlay_video={path}: {folder} is not a writable folder")
+
+
+def _predictor():
+    """The ``Predictor`` of --checkpoint or --original_checkpoint; ValueError when it does not
+    load or does not suit the dataset or input size."""
+    from ssl_pose import config
+    from ssl_pose.predictor import Predictor
+    from ssl_pose.run_dir import run_dataset
+
+    size = None if FLAGS.input_height is None else (FLAGS.input_height, FLAGS.input_width)
+    path = FLAGS.checkpoint or FLAGS.original_checkpoint
+    if not (os.path.exists(path) or os.path.exists(path + ".index")):
+        flag = "checkpoint" if FLAGS.checkpoint else "original_checkpoint"
+        raise ValueError(f"--{flag}={path}: no such checkpoint directory or prefix")
+    if FLAGS.checkpoint:
+        spec = config.get_spec(run_dataset(FLAGS.checkpoint, FLAGS.dataset, config.ENDOVIS))
+        return Predictor.from_run_dir(FLAGS.checkpoint, spec, size, batch_size=FLAGS.batch_size)
+    spec = config.get_spec(FLAGS.dataset or config.ENDOVIS)
+    return Predictor.from_original_checkpoint(FLAGS.original_checkpoint, spec, size,
+                                              batch_size=FLAGS.batch_size,
+                                              ema=FLAGS.original_ema)
+
+
+def _settings(predictor) -> dict:
+    """What fixes the poses of a folder, recorded in its marker and compared by --resume."""
+    absolute = lambda p: None if p is None else os.path.abspath(p)  # noqa: E731
+    return {"input": absolute(FLAGS.input), "checkpoint": absolute(FLAGS.checkpoint),
+            "original_checkpoint": absolute(FLAGS.original_checkpoint),
+            "original_ema": FLAGS.original_ema, "dataset": predictor.spec.name,
+            "input_size": list(predictor.input_size), "chunk_size": FLAGS.chunk_size,
+            "overlay_video": absolute(FLAGS.overlay_video)}
+
+
+def _prepare_folder(settings: dict) -> int:
+    """Readies --output for the run and returns the first frame to predict: after the last
+    chunk written with --resume (UsageError when the settings differ), else 0."""
+    from ssl_pose import pose_output
+
+    folder = FLAGS.output
+    if FLAGS.resume and pose_output.is_marked(folder):
+        changed = pose_output.changed_settings(folder, settings)
+        if changed:
+            listed = "; ".join(f"{k}: {a!r} then, {b!r} now" for k, (a, b) in changed.items())
+            raise app.UsageError(f"--resume: {folder} was written with other settings ({listed}); "
+                                 "give the same flags, or --overwrite to start again")
+        pose_output.remove_leftovers(folder)
+        chunks = pose_output.written_chunks(folder)
+        return chunks[-1][1] + 1 if chunks else 0
+    if FLAGS.overwrite and pose_output.is_marked(folder):
+        removed = pose_output.remove_own_files(folder)
+        print(f"--overwrite: removed {removed} files of the earlier run in {folder}")
+    pose_output.write_marker(folder, settings)
+    return 0
+
+
+class _Interrupted(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C's KeyboardInterrupt."""
+
+
+def _raise_interrupted(signum, frame):
+    raise _Interrupted()
+
+
+def _predict(source, predictor, start: int):
+    """Runs the pipeline from frame ``start`` into the chunks; returns the frames done."""
+    from ssl_pose import pose_output, video, video_prediction, viz
+    from ssl_pose.training.progress import Progress
+
+    fps = video.video_fps(source) if FLAGS.overlay_video else None
+    writer = pose_output.ChunkWriter(FLAGS.output, FLAGS.chunk_size, start, fps)
+    total = source.announced or 0
+    progress = Progress(total, start, log_every=max(total // 10, FLAGS.batch_size),
+                        unit="frames", label="frame")
+    done = [0]
+
+    def sink(frame, entry):
+        if entry is None:
+            writer.add(frame.index, None, {"frame": frame.index, "image_path": frame.path,
+                                           "reason": frame.problem})
+        else:
+            overlay = None if fps is None else viz.draw_prediction(
+                frame.image, pose_output.keypoints_of(entry, predictor.spec), predictor.spec,
+                f"TV {entry['tv']:.0f} {entry['tv_band']}")
+            writer.add(frame.index, entry, overlay=overlay)
+        done[0] += 1
+        progress.update(frame.index + 1, {})
+
+    video_prediction.run(source, start, predictor, sink, FLAGS.batch_size)
+    writer.finish()
+    progress.close()
+    return done[0]
+
+
+def _write_overlay(segments: list[str]) -> int:
+    """Joins the chunks' overlay segments into --overlay_video (written beside, then
+    renamed); returns its frame count."""
+    from ssl_pose import video
+
+    tmp = f"{FLAGS.overlay_video}.partial.mp4"
+    writer = video.VideoWriter(tmp, video.video_fps(video.open_frames(FLAGS.input)))
+    count = video.copy_frames(segments, writer)
+    writer.close()
+    os.replace(tmp, FLAGS.overlay_video)
+    return count
+
+
+def _header(source, predictor, read: int) -> dict:
+    """The head of poses.json: input, model, sizes, TV band thresholds, smoothing, counts."""
+    from ssl_pose.video_prediction import TVBands
+
+    bands = TVBands.of(predictor)
+    return {"input": os.path.abspath(FLAGS.input), "input_kind": source.kind,
+            "model": predictor.checkpoint, "input_size": list(predictor.input_size),
+            "tv_bands": {"confident_multi": bands.rule.multi_threshold,
+                         "confident_single": bands.rule.single_threshold,
+                         "uncertain_above": bands.uncertain_above},
+            "smooth": FLAGS.smooth, "frames_announced": source.announced, "frames_read": read}
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise app.UsageError(f"unexpected arguments {argv[1:]}")
+    _check_flags()
+    from ssl_pose import pose_output, video
+
+    try:
+        source = video.open_frames(FLAGS.input)
+        pose_output.check_folder(FLAGS.output, FLAGS.overwrite, FLAGS.resume)
+        predictor = _predictor()
+    except (ValueError, OSError) as e:
+        raise app.UsageError(str(e)) from None
+    start = _prepare_folder(_settings(predictor))
+    print(f"{source.kind} {FLAGS.input}: {source.announced or '?'} frames"
+          + (f", resuming after frame {start - 1}" if start else "")
+          + f"; {predictor.spec.name} poses at {predictor.input_size[0]}x"
+            f"{predictor.input_size[1]} from {predictor.checkpoint}")
+    previous = signal.signal(signal.SIGTERM, _raise_interrupted)
+    began = time.monotonic()
+    try:
+        done = _predict(source, predictor, start)
+    except KeyboardInterrupt:
+        chunks = pose_output.written_chunks(FLAGS.output)
+        last = chunks[-1][1] if chunks else -1
+        print(f"\ninterrupted: frames 0 to {last} are written; run again with --resume to "
+              f"continue after frame {last}", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    seconds = time.monotonic() - began
+    return _finish(source, predictor, done, seconds)
+
+
+def _finish(source, predictor, done: int, seconds: float) -> int:
+    """Assembles the pose files and the overlay video and prints the summary line."""
+    from ssl_pose import pose_output
+
+    frames, skipped, segments = pose_output.read_chunks(FLAGS.output)
+    read = len(frames) + len(skipped)
+    pose_output.assemble(FLAGS.output, predictor.spec, FLAGS.smooth,
+                         _header(source, predictor, read))
+    if FLAGS.overlay_video:
+        print(f"overlay: {_write_overlay(segments)} frames written to {FLAGS.overlay_video}")
+    if source.kind == "video" and source.announced is not None and read != source.announced:
+        print(f"note: the container of {FLAGS.input} announced {source.announced} frames; "
+              f"{read} were read")
+    listed = ", ".join(str(s["frame"]) for s in skipped[:10]) + (" ..." if len(skipped) > 10
+                                                                 else "")
+    print(f"{len(frames)} frames predicted, {len(skipped)} skipped"
+          + (f" (frames {listed}; {pose_output.SKIPPED_CSV})" if skipped else "")
+          + f"; {done / seconds if seconds > 0 else float('nan'):.1f} frames/s this run; "
+            f"wrote {FLAGS.output}/{pose_output.POSES_CSV}, {pose_output.POSES_JSON}")
+    return 0
+
+
+def run():
+    define_flags()
+    cli.run(main)
+
+
+if __name__ == "__main__":
+    sys.exit(run())
