@@ -196,13 +196,13 @@ def _predict(source, predictor, start: int):
     return done[0]
 
 
-def _write_overlay(segments: list[str]) -> int:
-    """Joins the chunks' overlay segments into --overlay_video (written beside, then
-    renamed); returns its frame count."""
+def _write_overlay(segments: list[str], source) -> int:
+    """Joins the chunks' overlay segments into --overlay_video at ``source``'s frame rate
+    (written beside, then renamed); returns its frame count."""
     from ssl_pose import video
 
     tmp = f"{FLAGS.overlay_video}.partial.mp4"
-    writer = video.VideoWriter(tmp, video.video_fps(video.open_frames(FLAGS.input)))
+    writer = video.VideoWriter(tmp, video.video_fps(source))
     count = video.copy_frames(segments, writer)
     writer.close()
     os.replace(tmp, FLAGS.overlay_video)
@@ -264,7 +264,7 @@ def _finish(source, predictor, done: int, seconds: float) -> int:
     pose_output.assemble(FLAGS.output, predictor.spec, FLAGS.smooth,
                          _header(source, predictor, read))
     if FLAGS.overlay_video:
-        print(f"overlay: {_write_overlay(segments)} frames written to {FLAGS.overlay_video}")
+        print(f"overlay: {_write_overlay(segments, source)} frames written to {FLAGS.overlay_video}")
     if source.kind == "video" and source.announced is not None and read != source.announced:
         print(f"note: the container of {FLAGS.input} announced {source.announced} frames; "
               f"{read} were read")

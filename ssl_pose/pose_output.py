@@ -38,6 +38,7 @@ import numpy as np
 from ssl_pose import config
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.predictions import joint_values, predictions_file
+from ssl_pose.video import VideoWriter
 
 MARKER = "predict.json"
 COMMAND = "experiments.predict"
@@ -151,10 +152,7 @@ class ChunkWriter:
 
     def __init__(self, folder: str, chunk_size: int, start: int,
                  overlay_fps: float | None = None):
-        from ssl_pose import video
-
         self.folder, self.chunk_size, self.overlay_fps = folder, chunk_size, overlay_fps
-        self._video = video
         self.chunks = os.path.join(folder, CHUNKS)
         self._first, self._last = start, start - 1
         self._frames, self._skipped, self._writer = [], [], None
@@ -170,7 +168,7 @@ class ChunkWriter:
             self._skipped.append(skipped)
         if overlay is not None and self.overlay_fps is not None:
             if self._writer is None:
-                self._writer = self._video.VideoWriter(
+                self._writer = VideoWriter(
                     os.path.join(self.chunks, f"{self._first:06d}.partial.avi"),
                     self.overlay_fps, "MJPG")
             self._writer.write(overlay)

@@ -1,0 +1,364 @@
+"""The predict command: poses of a video, frame folder or glob in the frames' own pixels.
+
+The inputs are the labelled frames of the EndoVis smoke stand-in (576 x 720) resized to
+300 x 200 (width x height), so their keypoints are known in the resized frames' pixels: a
+bilinear resize aligns pixel centres, x' = (x + 0.5) * 300 / 720 - 0.5, y' = (y + 0.5) *
+200 / 576 - 0.5."""
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+from scipy import optimize
+
+from ssl_pose import config, pose_output
+from ssl_pose.data import sources
+from ssl_pose.data.targets import render_targets
+from ssl_pose.predictor import Predictor
+from ssl_pose.video_prediction import TVBands, map_values
+
+WIDTH, HEIGHT = 300, 200
+CSV_HEADER = ["frame", "image_path", "tv", "tv_band", "instrument", "score", "joint", "x", "y",
+              "map_value"]
+
+
+@pytest.fixture(scope="module")
+def known_frames(smoke_endovis_root):
+    """(12 BGR frames of 200 x 300, their keypoints ``(I, 5, 2)`` in those frames' pixels)."""
+    source = sources.resolve_source(config.ENDOVIS, data_root=smoke_endovis_root)
+    records = [r for split in ("train", "test") for r in sources.load_split(source, split)[0]
+               if r.labelled][:12]
+    assert len(records) == 12
+    frames = []
+    for r in records:
+        image = cv2.imread(r.image_path)
+        assert image.shape[:2] == (576, 720)
+        frames.append(cv2.resize(image, (WIDTH, HEIGHT), interpolation=cv2.INTER_LINEAR))
+    keypoints = [(r.keypoints.astype(np.float64) + 0.5) * [WIDTH / 720, HEIGHT / 576] - 0.5
+                 for r in records]
+    return frames, keypoints
+
+
+def write_video(path, frames, fps=10):
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (WIDTH, HEIGHT))
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    return str(path)
+
+
+def read_video(path):
+    """(frame count read, (width, height) of the frames) of a video file."""
+    capture = cv2.VideoCapture(str(path))
+    count, size = 0, None
+    ok, image = capture.read()
+    while ok:
+        count, size = count + 1, (image.shape[1], image.shape[0])
+        ok, image = capture.read()
+    capture.release()
+    return count, size
+
+
+def poses(folder):
+    return json.loads((folder / "poses.json").read_text())
+
+
+def as_array(instruments, field="joints"):
+    names = config.ENDOVIS_SPEC.joint_names
+    return np.array([[np.nan, np.nan] if inst[field][n] is None else inst[field][n]
+                     for inst in instruments for n in names]).reshape(-1, len(names), 2)
+
+
+# Where the parse cannot give a joint back whatever the pixel mapping: within the blur's half
+# width (8 input px of 192 x 288 for the 21-px kernel at 256 x 320, about 8 frame px here) of
+# the border, where the zero border pulls the blurred peak inwards; and two joints of a type
+# closer than 2 sigma (sigma 20 px of the 576 x 720 frame, 8.3 px here), whose peaks merge.
+BORDER, MERGE = 8.0, 2 * 20 * WIDTH / 720
+
+
+def _clear_of_the_border(keypoints):
+    x, y = keypoints[..., 0], keypoints[..., 1]
+    return (x >= BORDER) & (x <= WIDTH - 1 - BORDER) & (y >= BORDER) & (y <= HEIGHT - 1 - BORDER)
+
+
+def _merging(keypoints):
+    """Whether two instruments of ``(I, J, 2)`` hold joints of one type closer than MERGE."""
+    d = np.linalg.norm(keypoints[:, None] - keypoints[None], axis=-1)  # (I, I, J)
+    return bool((d[~np.eye(len(keypoints), dtype=bool)] < MERGE).any())
+
+
+INPUT = (192, 288)  # network input (height, width): about one input pixel per frame pixel
+
+
+def render_in_order(monkeypatch, keypoints):
+    """Replaces the network's maps by the maps rendered at INPUT from ``keypoints`` (one
+    ``(I, J, 2)`` array per decoded frame, frame pixels), taken in order, with peaks as wide
+    as the network learnt them (sigma 20 px of the 576 x 720 frames)."""
+    pending = iter(keypoints)
+
+    def rendered_maps(self, images):
+        assert images.shape[1:] == (*INPUT, 3)
+        maps = []
+        for _ in range(len(images)):
+            at_input = (next(pending) + 0.5) * [INPUT[1] / WIDTH, INPUT[0] / HEIGHT] - 0.5
+            maps.append(render_targets(at_input.astype(np.float32), config.ENDOVIS_SPEC,
+                                       INPUT).numpy())
+        return np.stack(maps)
+
+    monkeypatch.setattr(Predictor, "maps", rendered_maps)
+
+
+def assert_found_where_known(frames, keypoints):
+    """Each frame entry's instruments are the known ``(I, J, 2)`` keypoints within a pixel
+    (joints near the border and frames whose peaks merge aside); most frames are compared."""
+    compared = 0
+    for frame, known in zip(frames, keypoints, strict=True):
+        assert frame["frame_size"] == [HEIGHT, WIDTH]
+        if _merging(known):
+            continue
+        found = as_array(frame["instruments"])
+        assert found.shape == known.shape
+        error = np.nanmean(np.linalg.norm(known[:, None] - found[None], axis=-1), axis=-1)
+        rows, cols = optimize.linear_sum_assignment(error)
+        distance = np.linalg.norm(known[rows] - found[cols], axis=-1)
+        assert np.all(distance[_clear_of_the_border(known[rows])] < 1.0), (frame["frame"],
+                                                                           distance)
+        compared += 1
+    assert compared >= 0.8 * len(frames)
+
+
+@pytest.mark.slow
+def test_poses_of_a_resized_video_are_its_known_keypoints_and_csv_equals_json(
+        tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
+    # The parse of the maps rendered from the known keypoints at the input size must give the
+    # keypoints back in the 300 x 200 frames' pixels.
+    frames, keypoints = known_frames
+    video = write_video(tmp_path / "clip.avi", frames)
+    render_in_order(monkeypatch, keypoints)
+    out = tmp_path / "out"
+    proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", f"--input={video}",
+                          f"--output={out}", f"--input_height={INPUT[0]}",
+                          f"--input_width={INPUT[1]}", "--batch_size=5", "--chunk_size=5")
+    assert "12 frames predicted, 0 skipped" in proc.stdout
+    result = poses(out)
+    assert [f["frame"] for f in result["frames"]] == list(range(12))
+    assert all(f["image_path"] is None and f["tv_band"] in ("confident", "uncertain", "low")
+               for f in result["frames"])
+    assert_found_where_known(result["frames"], keypoints)
+    assert sorted(os.listdir(out / "chunks")) == ["000000-000004.json", "000005-000009.json",
+                                                  "000010-000011.json"]
+
+    with open(out / "poses.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    assert rows[0] == CSV_HEADER
+    names = config.ENDOVIS_SPEC.joint_names
+    expected = [(fr["frame"], i, n) for fr in result["frames"]
+                for i, _ in enumerate(fr["instruments"]) for n in names]
+    assert [(int(r[0]), int(r[4]), r[6]) for r in rows[1:]] == expected
+    by_key = {(fr["frame"], i): (fr, inst) for fr in result["frames"]
+              for i, inst in enumerate(fr["instruments"])}
+    for r in rows[1:]:
+        frame, inst = by_key[int(r[0]), int(r[4])]
+        xy, value = inst["joints"][r[6]], inst["map_value"][r[6]]
+        assert float(r[2]) == frame["tv"] and r[3] == frame["tv_band"]
+        assert float(r[5]) == inst["score"]
+        if xy is None:
+            assert r[7:10] == ["", "", ""] and value is None
+        else:
+            assert [float(r[7]), float(r[8])] == xy and float(r[9]) == value
+            assert value > 0.5  # a joint found at a peak of its rendered map (peak value 1)
+
+
+def test_tv_bands_are_the_papers_thresholds_moved_to_the_input_size():
+    # 32 x 40 is an eighth of EndoVis's 256 x 320 per side: 1000 -> 125, 400 -> 50, 700 -> 87.5.
+    bands = TVBands.of(Predictor.oracle(config.ENDOVIS_SPEC, (32, 40)))
+    assert (bands.rule.multi_threshold, bands.rule.single_threshold,
+            bands.uncertain_above) == (125.0, 50.0, 87.5)
+    assert [bands.band(tv, 2) for tv in (126, 125, 88, 87.5)] == [
+        "confident", "uncertain", "uncertain", "low"]
+    assert [bands.band(tv, n) for tv, n in ((51, 1), (50, 1), (51, 0), (100, 1))] == [
+        "confident", "low", "confident", "confident"]
+
+
+def test_map_value_is_the_joints_map_at_the_nearest_input_pixel():
+    maps = np.zeros((4, 5, 3), np.float32)
+    maps[1, 3, 0], maps[2, 0, 1] = 0.7, 0.4
+    # A 40 x 50 frame on a 4 x 5 input: frame (x, y) = (35, 15) is input ((35.5 / 10) - 0.5,
+    # (15.5 / 10) - 0.5) = (3.05, 1.05) -> pixel (row 1, col 3); (2, 24) -> (-0.3, 1.95) ->
+    # (row 2, col 0).
+    instruments = np.array([[[35.0, 15.0], [2.0, 24.0], [np.nan, np.nan]]])
+    values = map_values(maps, instruments, (40, 50), (4, 5))
+    assert values.shape == (1, 3)
+    assert values[0, 0] == pytest.approx(0.7) and values[0, 1] == pytest.approx(0.4)
+    assert np.isnan(values[0, 2])
+
+
+def _entry(index, xs):
+    """A frame entry whose instruments have only a Head, at (x, 50) for each x of ``xs``."""
+    names = config.ENDOVIS_SPEC.joint_names
+    instruments = [{"joints": {n: ([x, 50.0] if n == "Head" else None) for n in names},
+                    "score": 1.0, "map_value": {n: (0.9 if n == "Head" else None)
+                                                for n in names}} for x in xs]
+    return {"frame": index, "image_path": None, "frame_size": [HEIGHT, WIDTH], "tv": 10.0,
+            "tv_band": "low", "instruments": instruments}
+
+
+def test_smoothing_is_a_median_along_each_track_and_keeps_the_raw_poses(tmp_path):
+    # Instrument A at x = 10, 12, 30, 14 and B at x = 200, 210, 205, 190; B comes first in
+    # frame 2. Medians over 3 frames (cut at the ends): A 11, 12, 14, 22; B 205, 205, 205, 197.5.
+    pose_output.write_marker(str(tmp_path), {})
+    writer = pose_output.ChunkWriter(str(tmp_path), 3, 0)
+    for t, xs in enumerate([(10, 200), (12, 210), (205, 30), (14, 190)]):
+        writer.add(t, _entry(t, xs))
+    writer.finish()
+    pose_output.assemble(str(tmp_path), config.ENDOVIS_SPEC, 3, {})
+    frames = poses(tmp_path)["frames"]
+    heads = [[inst["joints"]["Head"][0] for inst in f["instruments"]] for f in frames]
+    assert heads == [[11, 205], [12, 205], [205, 14], [22, 197.5]]
+    raw = [[inst["joints_raw"]["Head"][0] for inst in f["instruments"]] for f in frames]
+    assert raw == [[10, 200], [12, 210], [205, 30], [14, 190]]
+    tracks = [[inst["track"] for inst in f["instruments"]] for f in frames]
+    assert tracks[0] == tracks[1] == tracks[3] == tracks[2][::-1]
+    with open(tmp_path / "poses.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == CSV_HEADER + ["track", "x_raw", "y_raw"]
+    head = [(int(r["frame"]), float(r["x"]), float(r["x_raw"])) for r in rows
+            if r["joint"] == "Head"]
+    assert head[4:6] == [(2, 205.0, 205.0), (2, 14.0, 30.0)]
+
+
+@pytest.mark.slow
+def test_a_killed_run_resumes_after_its_last_chunk_and_gives_the_same_poses(
+        tiny_endovis_run, known_frames, tmp_path, repo_root, run_in_process):
+    frames, _ = known_frames
+    video = write_video(tmp_path / "loop.avi", frames * 4)  # 48 frames
+    model = [f"--checkpoint={tiny_endovis_run}", f"--input={video}", "--chunk_size=4",
+             "--batch_size=2"]
+    killed = tmp_path / "killed"
+    overlay = tmp_path / "killed.mp4"
+    child = subprocess.Popen([sys.executable, "-m", "experiments.predict", *model,
+                              f"--output={killed}", f"--overlay_video={overlay}"],
+                             cwd=repo_root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    first = killed / "chunks" / "000000-000003.json"
+    deadline = time.monotonic() + 300
+    while not first.exists():
+        assert child.poll() is None, child.stderr.read().decode()[-3000:]
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    child.stderr.close()
+    written = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
+               for p in (killed / "chunks").glob("*-*.*")}
+    chunks = sorted(n for n in written if n.endswith(".json"))
+    assert 1 <= len(chunks) < 12 and not (killed / "poses.json").exists()
+
+    proc = run_in_process("predict", *model, f"--output={killed}",
+                          f"--overlay_video={overlay}", "--resume")
+    assert f"resuming after frame {4 * len(chunks) - 1}" in proc.stdout
+    assert "48 frames predicted, 0 skipped" in proc.stdout
+    assert {n: written[n] for n in written} == {
+        p.name: (p.stat().st_ino, p.stat().st_mtime_ns) for p in (killed / "chunks").iterdir()
+        if p.name in written}
+    assert read_video(overlay) == (48, (WIDTH, HEIGHT))
+
+    whole = tmp_path / "whole"
+    run_in_process("predict", *model, f"--output={whole}", "--smooth=3")
+    resumed, reference = poses(killed)["frames"], poses(whole)["frames"]
+    assert [f["frame"] for f in resumed] == [f["frame"] for f in reference] == list(range(48))
+    for a, b in zip(resumed, reference):
+        assert a["tv"] == pytest.approx(b["tv"], rel=1e-5)
+        np.testing.assert_allclose(as_array(a["instruments"]),
+                                   as_array(b["instruments"], "joints_raw"), atol=1e-3)
+
+
+@pytest.mark.slow
+def test_an_undecodable_frame_is_skipped_counted_and_listed(tiny_endovis_run, known_frames,
+                                                            tmp_path, monkeypatch,
+                                                            run_in_process):
+    frames, keypoints = known_frames
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(frames[:5]):
+        cv2.imwrite(str(folder / f"f{i}.png"), frame)
+    (folder / "f2.png").write_bytes(b"not a png at all")
+    render_in_order(monkeypatch, keypoints[:2] + keypoints[3:5])
+    proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", "--batch_size=2",
+                          f"--input_height={INPUT[0]}", f"--input_width={INPUT[1]}",
+                          f"--input={folder}", f"--output={tmp_path / 'out'}")
+    assert "4 frames predicted, 1 skipped (frames 2; skipped.csv)" in proc.stdout
+    with open(tmp_path / "out" / "skipped.csv", newline="") as f:
+        assert list(csv.reader(f)) == [["frame", "image_path", "reason"],
+                                       ["2", str(folder / "f2.png"),
+                                        "OpenCV cannot decode the file"]]
+    result = poses(tmp_path / "out")
+    assert [s["frame"] for s in result["skipped"]] == [2]
+    assert [(f["frame"], f["image_path"]) for f in result["frames"]] == [
+        (i, str(folder / f"f{i}.png")) for i in (0, 1, 3, 4)]
+    # the frames after the skipped one keep their own poses
+    assert_found_where_known(result["frames"], keypoints[:2] + keypoints[3:5])
+
+
+@pytest.mark.slow
+def test_an_output_folder_is_refused_unless_ours_and_overwrite_removes_only_our_files(
+        tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
+    frames, keypoints = known_frames
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(frames[:2]):
+        cv2.imwrite(str(folder / f"f{i}.jpg"), frame)
+    render_in_order(monkeypatch, keypoints[:2] * 2)  # two runs
+    args = [f"--checkpoint={tiny_endovis_run}", f"--input={folder / '*.jpg'}",
+            f"--input_height={INPUT[0]}", f"--input_width={INPUT[1]}"]
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    proc = run_in_process("predict", *args, f"--output={foreign}", "--overwrite",
+                          expect_ok=False)
+    assert proc.returncode == 1 and "holds files but no predict.json" in proc.stderr
+    assert os.listdir(foreign) == ["notes.txt"]
+
+    out = tmp_path / "out"
+    run_in_process("predict", *args, f"--output={out}")
+    (out / "notes.txt").write_text("mine")
+    stale = out / "chunks" / "000100-000199.json"
+    stale.write_text("{}")
+    proc = run_in_process("predict", *args, f"--output={out}", expect_ok=False)
+    assert proc.returncode == 1 and "pass --resume to continue it or --overwrite" in proc.stderr
+    proc = run_in_process("predict", *args, f"--output={out}", "--overwrite")
+    assert "removed 6 files of the earlier run" in proc.stdout  # marker, 3 pose files, 2 chunks
+    assert (out / "notes.txt").read_text() == "mine" and not stale.exists()
+    assert sorted(os.listdir(out)) == ["chunks", "notes.txt", "poses.csv", "poses.json",
+                                       "predict.json", "skipped.csv"]
+    assert [f["image_path"] for f in poses(out)["frames"]] == [str(folder / "f0.jpg"),
+                                                               str(folder / "f1.jpg")]
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--batch_size=0"], "--batch_size=0: expected 1 to 256"),
+    (["--smooth=4"], "--smooth=4: expected 0 (off) or an odd number of frames >= 3"),
+    (["--input={tmp}/missing.mp4"], "no such video file, frame folder or glob"),
+    (["--input={tmp}/notes.txt"], "OpenCV cannot open"),
+    (["--dataset=rmit"], "--dataset=rmit but the model of"),
+    (["--overlay_video={tmp}/overlay.avi"], "expected a .mp4 file name"),
+    (["--resume", "--overwrite"], "give --resume or --overwrite, not both"),
+])
+def test_bad_flags_are_one_usage_error_before_any_frame(tiny_endovis_run, known_frames,
+                                                        tmp_path, run_in_process, flags,
+                                                        message):
+    video = write_video(tmp_path / "clip.avi", known_frames[0][:2])
+    (tmp_path / "notes.txt").write_text("not a video")
+    given = [f.format(tmp=tmp_path) for f in flags]
+    base = [f"--checkpoint={tiny_endovis_run}", f"--output={tmp_path / 'out'}"]
+    if not any(f.startswith("--input=") for f in given):
+        base.append(f"--input={video}")
+    proc = run_in_process("predict", *base, *given, expect_ok=False)
+    assert proc.returncode == 1 and message in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert not (tmp_path / "out").exists()
