@@ -362,3 +362,46 @@ def test_bad_flags_are_one_usage_error_before_any_frame(tiny_endovis_run, known_
     assert proc.returncode == 1 and message in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_an_original_checkpoint_predicts_with_its_network(known_frames, tmp_path,
+                                                          run_in_process):
+    from original_tf1 import original_arrays, save_tf1
+
+    from ssl_pose.model import build_dau_net, load_original_checkpoint
+
+    prefix = str(tmp_path / "original" / "model.ckpt-100")
+    save_tf1(prefix, original_arrays(4, 3, 9, seed=3))
+    video = write_video(tmp_path / "clip.avi", known_frames[0][:3])
+    run_in_process("predict", f"--original_checkpoint={prefix}", f"--input={video}",
+                   f"--output={tmp_path / 'out'}", "--input_height=32", "--input_width=40")
+    result = poses(tmp_path / "out")
+    assert result["model"] == prefix and len(result["frames"]) == 3
+    # Each frame's TV, computed here: the decoded frame resized by OpenCV (bilinear, pixel
+    # centres aligned), (v - 127.5) / 127.5, the original network, the anisotropic TV.
+    model = build_dau_net(base_features=4, depth=3, num_outputs=9)
+    load_original_checkpoint(model, prefix)
+    capture = cv2.VideoCapture(video)
+    for frame in result["frames"]:
+        ok, image = capture.read()
+        x = cv2.resize(image[..., ::-1], (40, 32), interpolation=cv2.INTER_LINEAR)
+        maps = model((x[None].astype(np.float32) - 127.5) / 127.5, training=False).numpy()[0]
+        tv = np.abs(np.diff(maps, axis=0)).sum() + np.abs(np.diff(maps, axis=1)).sum()
+        assert frame["tv"] == pytest.approx(tv, rel=1e-2)
+    capture.release()
+
+
+def test_progress_counts_frames_per_second_in_its_own_words():
+    import io
+
+    from ssl_pose.training.progress import Progress
+
+    out = io.StringIO()
+    progress = Progress(10, stream=out, log_every=5, is_tty=False, unit="frames",
+                        label="frame")
+    for step in range(1, 11):
+        progress.update(step, {})
+    lines = out.getvalue().splitlines()
+    assert [line.split()[:2] for line in lines] == [["frame", "5/10"], ["frame", "10/10"]]
+    assert all(line.split()[3] == "frames/s" for line in lines)
