@@ -19,6 +19,7 @@ import numpy as np
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 GLOB_CHARACTERS = "*?["
+MAX_FAILED_GRABS = 25  # failed grabs in a row that end a video (``_read_video``)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,16 +72,30 @@ def open_capture(path: str) -> cv2.VideoCapture:
 
 def _read_video(path: str, start: int) -> Iterator[Frame]:
     """Frames of a video in decoding order from ``start``: the frames before it are grabbed
-    (demuxed) and not decoded. A frame the container holds (``grab`` succeeds) whose decoding
-    fails (``retrieve``) is yielded without an image; the video ends where ``grab`` fails."""
+    (demuxed) and not decoded. A frame that OpenCV cannot grab or decode is yielded without an
+    image; the next grab reads the frame after it. The video ends at the first failed grab at
+    or past the frame count the container announces, or after ``MAX_FAILED_GRABS`` failed
+    grabs in a row (failed grabs with no frame read after them are not frames of the video)."""
     capture = open_capture(path)
+    announced = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     try:
-        index = 0
-        while capture.grab():
+        index, failed = 0, []
+        while True:
+            if not capture.grab():
+                if index >= announced or len(failed) >= MAX_FAILED_GRABS:
+                    return
+                failed.append(index)
+                index += 1
+                continue
+            for i in failed:
+                if i >= start:
+                    yield Frame(i, None, None, "OpenCV cannot read the frame")
+            failed = []
             if index >= start:
                 ok, image = capture.retrieve()
-                yield Frame(index, image if ok and image is not None else None, None,
-                            "" if ok and image is not None else "OpenCV cannot decode the frame")
+                decoded = ok and image is not None
+                yield Frame(index, image if decoded else None, None,
+                            "" if decoded else "OpenCV cannot decode the frame")
             index += 1
     finally:
         capture.release()

@@ -305,6 +305,34 @@ def test_an_undecodable_frame_is_skipped_counted_and_listed(tiny_endovis_run, kn
     assert_found_where_known(result["frames"], keypoints[:2] + keypoints[3:5])
 
 
+def corrupt_mjpg_frame(path, index):
+    """Overwrites 1000 bytes inside the JPEG of frame ``index`` of an MJPG video with zeros."""
+    data = bytearray(open(path, "rb").read())
+    starts = [i for i in range(len(data) - 2) if data[i:i + 3] == b"\xff\xd8\xff"]
+    data[starts[index] + 200:starts[index] + 1200] = bytes(1000)
+    open(path, "wb").write(bytes(data))
+
+
+@pytest.mark.slow
+def test_a_corrupted_video_frame_is_skipped_and_the_frames_after_it_kept(
+        tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
+    frames, keypoints = known_frames
+    video = write_video(tmp_path / "clip.avi", frames)
+    corrupt_mjpg_frame(video, 5)
+    kept = keypoints[:5] + keypoints[6:]
+    render_in_order(monkeypatch, kept)
+    proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", f"--input={video}",
+                          f"--input_height={INPUT[0]}", f"--input_width={INPUT[1]}",
+                          f"--output={tmp_path / 'out'}")
+    assert "11 frames predicted, 1 skipped (frames 5; skipped.csv)" in proc.stdout
+    result = poses(tmp_path / "out")
+    assert [(s["frame"], s["reason"]) for s in result["skipped"]] == [
+        (5, "OpenCV cannot read the frame")]
+    assert [f["frame"] for f in result["frames"]] == [0, 1, 2, 3, 4, 6, 7, 8, 9, 10, 11]
+    assert (result["frames_announced"], result["frames_read"]) == (12, 12)
+    assert_found_where_known(result["frames"], kept)
+
+
 @pytest.mark.slow
 def test_an_output_folder_is_refused_unless_ours_and_overwrite_removes_only_our_files(
         tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
