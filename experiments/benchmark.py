@@ -17,6 +17,11 @@ postprocess: maps -> instruments for one frame, on realistic stand-ins of networ
 
 pipeline: images per second of the labelled EndoVis training stream (see ``bench_pipeline``).
 
+predict: end-to-end frames per second of ``experiments.predict``'s pipeline (decoding, resizing,
+  batched inference, parsing; ``ssl_pose.video_prediction``) on --predict_input with the model
+  of --predict_checkpoint, writing no files: a first pass (tracing included) and a second one.
+  It runs only when both flags are given (``all`` leaves it out otherwise).
+
 model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mixed_bfloat16:
   inference at batch 1 and 8, and one step of the training loop's supervised Trainer at batch 5
   (slope draw, forward with dropout, MSE, backward, Adam), each with its first call (tracing
@@ -61,6 +66,9 @@ def define_flags():
     flags.DEFINE_integer("model_depth", 3, "model: DAU-Net resolution levels.", lower_bound=2)
     flags.DEFINE_integer("model_height", 256, "model: input height.", lower_bound=1)
     flags.DEFINE_integer("model_width", 320, "model: input width.", lower_bound=1)
+    flags.DEFINE_string("predict_checkpoint", None, "predict: a run or model directory.")
+    flags.DEFINE_string("predict_input", None, "predict: a video, frame folder or glob.")
+    flags.DEFINE_integer("predict_batch_size", 8, "predict: frames per batch.", lower_bound=1)
 
 
 def _noisy_targets(keypoints_frame_px, spec, rng) -> np.ndarray:
@@ -272,17 +280,51 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
     return results
 
 
-BENCHMARKS = {"model": bench_model, "pipeline": bench_pipeline, "postprocess": bench_postprocess}
+def bench_predict(checkpoint: str, input_path: str, batch_size: int = 8) -> dict[str, float]:
+    """Frames per second of the predict pipeline, end to end (module docstring).
+
+    Returns ``{"frames", "first_frames_per_s", "frames_per_s"}`` (first and second pass).
+    """
+    from ssl_pose import video, video_prediction
+    from ssl_pose.predictor import Predictor
+
+    predictor = Predictor.from_run_dir(checkpoint, batch_size=batch_size)
+    source = video.open_frames(input_path)
+    print(f"predict: {source.kind} {input_path}, {predictor.spec.name} at "
+          f"{predictor.input_size[0]} x {predictor.input_size[1]}, batch {batch_size}; load "
+          f"average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+    rates, frames = [], [0]
+    for _ in range(2):
+        frames[0] = 0
+        start = time.perf_counter()
+        video_prediction.run(source, 0, predictor,
+                             lambda frame, entry: frames.__setitem__(0, frames[0] + 1),
+                             batch_size)
+        rates.append(frames[0] / (time.perf_counter() - start))
+    print(f"  {frames[0]} frames: {rates[0]:.1f} frames/s first pass (tracing included), "
+          f"{rates[1]:.1f} frames/s second pass")
+    return {"frames": frames[0], "first_frames_per_s": rates[0], "frames_per_s": rates[1]}
+
+
+BENCHMARKS = {"model": bench_model, "pipeline": bench_pipeline, "postprocess": bench_postprocess,
+              "predict": bench_predict}
 
 
 def main(argv):
     del argv
-    names = sorted(BENCHMARKS) if FLAGS.what == ["all"] else FLAGS.what
+    configured = bool(FLAGS.predict_checkpoint and FLAGS.predict_input)
+    names = ([n for n in sorted(BENCHMARKS) if n != "predict" or configured]
+             if FLAGS.what == ["all"] else FLAGS.what)
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:
         raise app.UsageError(f"unknown benchmark(s) {unknown}; expected all or some of {sorted(BENCHMARKS)}")
+    if "predict" in names and not configured:
+        raise app.UsageError("--what=predict needs --predict_checkpoint and --predict_input")
     for name in names:
-        if name == "model":
+        if name == "predict":
+            bench_predict(FLAGS.predict_checkpoint, FLAGS.predict_input,
+                          FLAGS.predict_batch_size)
+        elif name == "model":
             bench_model(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
                         FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width)
         else:

@@ -40,3 +40,10 @@ def test_counts_and_sizes_out_of_range_are_refused_before_any_benchmark(flag, ru
     proc = run_in_process("benchmark", flag, expect_ok=False)
     assert proc.returncode == 1 and f"flag {flag}" in proc.stderr, proc.stderr
     assert proc.stdout == ""  # nothing was timed
+
+
+def test_the_predict_benchmark_needs_a_checkpoint_and_an_input(run_in_process):
+    proc = run_in_process("benchmark", "--what=predict", "--predict_input=clip.mp4",
+                          expect_ok=False)
+    assert proc.returncode == 1 and proc.stdout == ""
+    assert "--what=predict needs --predict_checkpoint and --predict_input" in proc.stderr
