@@ -20,8 +20,8 @@ output size (``confidence.paper_output_size``) and moved to the network's input 
   with the paper's values only multi-instrument frames with 700 < TV <= 1000 fall here;
 - ``low``: the rest.
 
-The paper bands no frame for a user; these bands only name where a frame's TV lies against
-its thresholds.
+The paper defines no such bands: they name where a frame's TV lies against the thresholds it
+uses for pseudo-labelling and for the post-processing.
 """
 from __future__ import annotations
 
