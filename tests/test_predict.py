@@ -305,6 +305,42 @@ def test_an_undecodable_frame_is_skipped_counted_and_listed(tiny_endovis_run, kn
     assert_found_where_known(result["frames"], keypoints[:2] + keypoints[3:5])
 
 
+@pytest.mark.slow
+def test_sigterm_stops_after_the_chunks_written_and_resume_finishes_the_video(
+        tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
+    frames, keypoints = known_frames
+    video = write_video(tmp_path / "clip.avi", frames)
+    out = tmp_path / "out"
+    render_in_order(monkeypatch, keypoints)
+    rendered, calls = Predictor.maps, [0]
+
+    def terminated_at_the_third_batch(self, images):
+        calls[0] += 1
+        if calls[0] == 3:  # frames 4 and 5, once frames 0 to 3 are written
+            deadline = time.monotonic() + 60
+            while not (out / "chunks" / "000000-000003.json").exists():
+                assert time.monotonic() < deadline
+                time.sleep(0.01)
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises in this (the main) thread at once
+        return rendered(self, images)
+
+    monkeypatch.setattr(Predictor, "maps", terminated_at_the_third_batch)
+    args = [f"--checkpoint={tiny_endovis_run}", f"--input={video}", f"--output={out}",
+            f"--input_height={INPUT[0]}", f"--input_width={INPUT[1]}", "--batch_size=2",
+            "--chunk_size=4"]
+    handler = signal.getsignal(signal.SIGTERM)
+    proc = run_in_process("predict", *args, expect_ok=False)
+    assert proc.returncode == 130
+    assert ("interrupted: frames 0 to 3 are written; run again with --resume to continue "
+            "after frame 3") in proc.stderr
+    assert os.listdir(out / "chunks") == ["000000-000003.json"]
+    assert signal.getsignal(signal.SIGTERM) is handler  # put back
+    proc = run_in_process("predict", *args, "--resume")
+    assert "resuming after frame 3" in proc.stdout and "12 frames predicted" in proc.stdout
+    assert_found_where_known(poses(out)["frames"], keypoints)
+
+
 def corrupt_mjpg_frame(path, index):
     """Overwrites 1000 bytes inside the JPEG of frame ``index`` of an MJPG video with zeros."""
     data = bytearray(open(path, "rb").read())
