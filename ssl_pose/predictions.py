@@ -1,12 +1,13 @@
 """The predictions file: parsed instruments as JSON, for ``evaluate --predictions`` and the
 poses of ``experiments.predict``.
 
-A file is ``{"dataset": name, "coordinates": COORDINATES, "frames": [frame, ...]}``; each
-frame names itself (evaluate: split, sequence, frame, image_path; predict: frame, image_path,
-tv_band) and holds its ``tv`` and ``instruments``, a list of ``instrument_entry``: ``joints``
-maps each joint name to ``[x, y]`` in original-frame pixels or None when the joint was not
-found, ``score`` is the instrument's parse score. ``instrument_entry`` may add per-joint
-fields of the same shape (predict's map values).
+A file is ``{"dataset": name, "coordinates": COORDINATES, "frames": [frame, ...]}`` (predict
+adds fields of its own between the two); each frame names itself (evaluate: split, sequence,
+frame, image_path; predict: frame, image_path, frame_size, tv_band) and holds its ``tv`` and
+``instruments``, a list of ``instrument_entry``: ``joints`` maps each joint name to ``[x, y]``
+in original-frame pixels or None when the joint was not found, ``score`` is the instrument's
+parse score. ``instrument_entry`` may add per-joint fields of the same shape (predict's map
+values).
 """
 from __future__ import annotations
 
