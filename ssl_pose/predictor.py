@@ -200,13 +200,12 @@ class Predictor:
                                       None if frame_sizes is None else tuple(frame_sizes[i]))
                 for i, (m, tv) in enumerate(zip(maps, tvs))]
 
-    def predict(self, images, frame_sizes=None) -> Prediction:
+    def predict(self, images) -> Prediction:
         """Maps, TV and parsed instruments (original-frame pixels) of a batch of whole-frame
-        network inputs (float32 ``(B, H, W, 3)`` in [-1, 1]); ``frame_sizes``: ``(B, 2)``
-        (height, width) of the frames they were resized from, None for the dataset's."""
+        network inputs (float32 ``(B, H, W, 3)`` in [-1, 1])."""
         maps = self.maps(images)
         tvs = confidence.total_variation_np(maps)
-        return Prediction(maps, tvs, self.parse(maps, tvs, frame_sizes=frame_sizes))
+        return Prediction(maps, tvs, self.parse(maps, tvs))
 
     def batches(self, table: pipeline.FrameTable, with_targets: bool = True
                 ) -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray | None]]:
