@@ -469,3 +469,6 @@ def test_progress_counts_frames_per_second_in_its_own_words():
     lines = out.getvalue().splitlines()
     assert [line.split()[:2] for line in lines] == [["frame", "5/10"], ["frame", "10/10"]]
     assert all(line.split()[3] == "frames/s" for line in lines)
+    unknown = Progress(0, stream=out, is_tty=False, log_every=1)  # a video of unknown length
+    assert unknown.line(1, {}, now=0.0) == "1/0 ? it/s ETA ? "
+    assert unknown.line(3, {}, now=1.0).endswith("2.00 it/s ETA ? ")

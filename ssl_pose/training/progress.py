@@ -11,8 +11,9 @@ import time
 
 
 def format_duration(seconds: float) -> str:
-    """``h:mm:ss`` (or ``m:ss`` under an hour) of a non-negative duration; ``?`` if unknown."""
-    if seconds != seconds or seconds == float("inf"):
+    """``h:mm:ss`` (or ``m:ss`` under an hour) of a non-negative duration; ``?`` if unknown
+    (NaN, infinite, or negative: the ETA of a count past an unknown total)."""
+    if seconds != seconds or seconds == float("inf") or seconds < 0:
         return "?"
     seconds = int(round(seconds))
     h, rem = divmod(seconds, 3600)
