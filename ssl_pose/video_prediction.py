@@ -1,9 +1,9 @@
 """Pose estimation on the frames of a video: decoding, inference and parsing as a pipeline.
 
 ``run`` drives three stages at once, joined by bounded queues (at most ``QUEUE_BATCHES``
-batches wait between two stages): a thread decodes the frames (``ssl_pose.video``) and makes
-the network inputs (``images.network_input``: the training pipeline's resize and
-normalisation); the calling thread runs the network on batches (TensorFlow releases the GIL in
+batches, with their decoded frames, wait between two stages, which bounds the memory held):
+a thread decodes the frames (``ssl_pose.video``) and makes the network inputs
+(``images.network_input``: the training pipeline's resize and normalisation); the calling thread runs the network on batches (TensorFlow releases the GIL in
 its ops); a thread parses the maps into instruments in original-frame pixels, each frame at its
 own size (the ``Predictor``'s parse, through ``ssl_pose.coords``' one pixel mapping), makes
 the frame's entry (``frame_entry``) and hands it to a sink, in frame order.
@@ -40,7 +40,7 @@ from ssl_pose.pseudo_labelling import ConfidenceRule
 from ssl_pose.video import Frame, FrameSource
 
 BANDS = ("confident", "uncertain", "low")
-QUEUE_BATCHES = 4
+QUEUE_BATCHES = 2
 _END = object()
 
 
