@@ -16,7 +16,7 @@ from ssl_pose.training import checkpointing, loop
 from ssl_pose.training import settings as S
 
 TINY = ("--input_height=32", "--input_width=40", "--base_features=4", "--depth=2",
-        "--augment=none", "--checkpoint_every=1", "--iterations=3")
+        "--augment=none", "--checkpoint_every=1")
 
 
 def train_tiny(run_in_process, data_root, model_dir, *flags):
@@ -41,11 +41,15 @@ def all_finite(model):
 @pytest.mark.slow
 def test_nan_names_the_checkpoint_before_the_one_that_diverged(run_in_process, tmp_path,
                                                                  smoke_endovis_root):
-    """Step 1 at lr 1e-3, step 2 at 1e27 (step decay x1e30): ckpt-2's weights are finite but
-    make the loss of step 3 NaN, so ckpt-1 is the last good checkpoint, and it evaluates."""
+    """Step 1 at lr 1e-3, then resumed with lr 1e27 (a deliberate change): ckpt-2's weights
+    are finite but make the loss of step 3 NaN, so ckpt-1 is the last good checkpoint, and it
+    evaluates."""
     run = tmp_path / "run"
-    proc = train_tiny(run_in_process, smoke_endovis_root, run, "--learning_rate=1e-3",
-                      "--lr_schedule=step", "--lr_decay_steps=1", "--lr_decay_rate=1e30")
+    first = train_tiny(run_in_process, smoke_endovis_root, run, "--learning_rate=1e-3",
+                       "--iterations=1")
+    assert first.returncode == 0, first.stdout + first.stderr
+    proc = train_tiny(run_in_process, smoke_endovis_root, run, "--learning_rate=1e27",
+                      "--iterations=3", "--allow_changes=optimizer.learning_rate")
     assert proc.returncode == 3, proc.stdout + proc.stderr
     error = proc.stdout.strip().splitlines()[-1]
     assert error.startswith("error: loss term 'supervised' is nan at step 3")

@@ -165,3 +165,33 @@ def test_more_iterations_need_the_flag_only_when_the_schedule_depends_on_them(
         found = resume.check_resume(str(run_copy), longer)
     assert found.records(TINY_STEP) == [
         {"step": TINY_STEP, "setting": "loop.iterations", "old": 3, "new": 5}]
+
+
+def test_an_allowed_learning_rate_and_seed_take_effect_over_the_restored_state(run_copy):
+    """The checkpoint holds the optimizer's constant learning rate and the loop's generator;
+    a change accepted at resumption replaces them, so the record describes what the next steps
+    do. Without a change, both are the restored values."""
+    import tensorflow as tf
+
+    recorded = S.from_dict(json.loads((run_copy / SETTINGS_FILE).read_text()))
+    changed = dataclasses.replace(
+        recorded, optimizer=dataclasses.replace(recorded.optimizer, learning_rate=0.25),
+        loop=dataclasses.replace(recorded.loop, seed=recorded.loop.seed + 5))
+    accepted = resume.check_resume(str(run_copy), changed,
+                                   ["optimizer.learning_rate", "loop.seed"])
+
+    def trainer(settings, accepted):  # as a non-chief worker: restores, writes nothing
+        return loop.Trainer(settings, str(run_copy), tf.distribute.get_strategy(), False,
+                            loop.model_config(settings), None, accepted)
+
+    resumed = trainer(changed, accepted)
+    assert float(resumed.optimizer.learning_rate.numpy()) == 0.25
+    fresh = tf.random.Generator.from_seed(recorded.loop.seed + 5)
+    assert (resumed.generator.state.numpy() == fresh.state.numpy()).all()
+    same = trainer(recorded, resume.check_resume(str(run_copy), recorded, []))
+    assert float(same.optimizer.learning_rate.numpy()) == pytest.approx(
+        recorded.optimizer.learning_rate)
+    assert not (same.generator.state.numpy() == fresh.state.numpy()).all()
+    restored = tf.train.load_checkpoint(tf.train.latest_checkpoint(str(run_copy)))
+    rng_key = next(k for k in restored.get_variable_to_shape_map() if k.startswith("rng/"))
+    assert (same.generator.state.numpy() == restored.get_tensor(rng_key)).all()

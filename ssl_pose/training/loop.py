@@ -367,11 +367,28 @@ class Trainer:
         self.saver = checkpointing.CheckpointSaver(model_dir, self._checkpoint(),
                                                    loop.max_checkpoints, is_chief=chief)
         restored = self.saver.restore_latest()
+        if restored:
+            self._apply_settings_over_restored_state(settings, resume)
         self.start = int(self.step.numpy())
         if chief:
             _write_run_files(model_dir, settings, config,
                              resume.records(self.start) if restored else [])
         self.train_step = tf.function(self._train_step, autograph=False)
+
+    def _apply_settings_over_restored_state(self, settings: TrainSettings,
+                                            resume: Resume) -> None:
+        """After a restore, puts back the settings of this call that the checkpoint also
+        holds, so a change accepted at resumption (``resume``) takes effect from the step
+        resumed from: a constant learning rate (a Keras optimizer variable) and, when
+        ``loop.seed`` changed, the loop's generator, reseeded from the new seed (the step's
+        RLReLU slope, the student's dropout masks and VAT's noise are drawn from it; the
+        teacher's own dropout seed state continues). Without a change both are the values
+        restored."""
+        rate = learning_rate_schedule(settings.optimizer, settings.loop.iterations)
+        if isinstance(rate, float):
+            self.optimizer.learning_rate = rate
+        if any(change.path == "loop.seed" for change in resume.changes):
+            self.generator.reset_from_seed(settings.loop.seed)
 
     def _build(self, settings: TrainSettings, model_fn: Callable) -> None:
         """The variables: student, optimizer, task state, step counter, weight average."""
