@@ -23,7 +23,8 @@ their own size, with the frame's TV and band (``viz.draw_prediction``, as evalua
 --overlays); it has one frame per decoded frame and shows the per-frame poses.
 
 An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
-written. An existing output folder is refused unless --resume or --overwrite is given, and only
+written. Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the
+chunks written are kept; run again with --resume), as for training. An existing output folder is refused unless --resume or --overwrite is given, and only
 a folder this command wrote (its ``predict.json``): --overwrite removes only this command's
 files there.
 
@@ -248,7 +249,7 @@ def main(argv):
         last = chunks[-1][1] if chunks else -1
         print(f"\ninterrupted: frames 0 to {last} are written; run again with --resume to "
               f"continue after frame {last}", file=sys.stderr)
-        return 130
+        return 2
     finally:
         signal.signal(signal.SIGTERM, previous)
     seconds = time.monotonic() - began

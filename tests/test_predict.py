@@ -331,7 +331,7 @@ def test_sigterm_stops_after_the_chunks_written_and_resume_finishes_the_video(
             "--chunk_size=4"]
     handler = signal.getsignal(signal.SIGTERM)
     proc = run_in_process("predict", *args, expect_ok=False)
-    assert proc.returncode == 130
+    assert proc.returncode == 2
     assert ("interrupted: frames 0 to 3 are written; run again with --resume to continue "
             "after frame 3") in proc.stderr
     assert os.listdir(out / "chunks") == ["000000-000003.json"]
