@@ -35,7 +35,7 @@ import numpy as np
 from ssl_pose import config, confidence
 from ssl_pose.data import pipeline, pseudo_labels
 from ssl_pose.data.sources import DataSource
-from ssl_pose.folders import replace_folder
+from ssl_pose.folders import partial_folder, remove_dead_leftovers, replace_folder
 from ssl_pose.postprocess import parses_multi
 from ssl_pose.predictor import Predictor
 
@@ -126,15 +126,18 @@ def write_pseudo_labels(predictor: Predictor, table: pipeline.FrameTable, rule: 
     checkpoint (``predictor.checkpoint``) and ``source``. ``on_batch(frames, kept)`` is called
     after each batch with its size and the frames kept so far (progress).
 
-    The folder is written as ``<folder>.partial-<pid>`` and renamed to ``folder`` when
-    complete, replacing an earlier pseudo-label folder there (``check_output_folder`` first).
+    The folder is written as ``ssl_pose.folders.partial_folder(folder)`` and renamed to
+    ``folder`` when complete, replacing an earlier pseudo-label folder there
+    (``check_output_folder`` first); what a killed earlier writer left beside ``folder`` is
+    removed first (``folders.remove_dead_leftovers``) and named on stdout.
     NoConfidentFrames, with nothing written, when no frame is confident: the TV distribution
     and the thresholds at this size name why.
     """
     folder = os.path.abspath(folder)
     check_output_folder(folder)
-    partial = f"{folder}.partial-{os.getpid()}"
-    shutil.rmtree(partial, ignore_errors=True)
+    for path in remove_dead_leftovers(folder):
+        print(f"removed {path}, left by a pseudo-labelling run that was killed")
+    partial = partial_folder(folder)
     try:
         result = _write(predictor, table, rule, partial, source, on_batch)
     except BaseException:

@@ -157,7 +157,7 @@ def test_an_interrupted_write_leaves_the_earlier_folder_and_no_partial_one(tmp_p
     before = (folder / pseudo_labels.INDEX_NAME).read_bytes()
 
     def interrupted(predictor, table, rule, partial, source, on_batch):
-        os.makedirs(partial)
+        assert os.path.isdir(partial) and not os.listdir(partial)  # made empty for the writer
         with open(os.path.join(partial, "half-written"), "w") as f:
             f.write("x")
         raise KeyboardInterrupt
@@ -166,6 +166,50 @@ def test_an_interrupted_write_leaves_the_earlier_folder_and_no_partial_one(tmp_p
     with pytest.raises(KeyboardInterrupt):
         write_pseudo_labels(None, None, ConfidenceRule(), str(folder), None)
     assert (folder / pseudo_labels.INDEX_NAME).read_bytes() == before
+    assert sorted(os.listdir(tmp_path)) == ["pseudo"]
+
+
+@pytest.mark.slow
+def test_a_killed_overwrite_leaves_the_earlier_folder_whole(tiny_endovis_run, synthetic_data_dir,
+                                                           tmp_path, repo_root):
+    """SIGKILL of ``pseudo_label --overwrite`` while it writes maps: the earlier folder is as
+    it was (index and files), the new maps sit only in the dead writer's partial sibling, and
+    that sibling is what the next writer removes."""
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from ssl_pose import folders
+
+    folder = tmp_path / "pseudo"
+    folder.mkdir()
+    earlier = pseudo_labels.PseudoLabel("endovis", "train", 1, 3, "/x.png", 900.0,
+                                        pseudo_labels.map_file_name("train", 1, 3))
+    pseudo_labels.write_index(str(folder), [earlier], (8, 10, 9), (8, 10), {"rule": "paper"})
+    def contents():
+        return {str(p.relative_to(folder)): p.read_bytes()
+                for p in folder.rglob("*") if p.is_file()}
+
+    before = contents()
+    child = subprocess.Popen(
+        [sys.executable, "-m", "experiments.pseudo_label", f"--checkpoint={tiny_endovis_run}",
+         f"--output={folder}", "--overwrite", "--profile=smoke", "--batch_size=1",
+         "--multi_threshold=0", "--single_threshold=0"],
+        cwd=repo_root, env={**os.environ, "SSL_POSE_DATA_DIR": synthetic_data_dir},
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    partial = tmp_path / f"pseudo.partial-{socket.gethostname()}-{child.pid}"
+    deadline = time.monotonic() + 300
+    while not (partial.is_dir() and any(partial.glob("maps/*/*.f16.zlib"))):
+        assert child.poll() is None, child.stderr.read().decode()[-3000:]
+        assert time.monotonic() < deadline
+        time.sleep(0.002)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    child.stderr.close()
+    assert contents() == before
+    assert folders.remove_dead_leftovers(str(folder)) == [str(partial)]
     assert sorted(os.listdir(tmp_path)) == ["pseudo"]
 
 

@@ -13,7 +13,7 @@ import time
 
 from ssl_pose.config import ENDOVIS, RMIT, get_spec
 from ssl_pose.data import layout
-from ssl_pose.folders import replace_folder
+from ssl_pose.folders import partial_folder, remove_dead_leftovers, replace_folder
 from ssl_pose.data.synthetic.profiles import check_profile
 from ssl_pose.data.synthetic.writer import (
     generate_endovis, generate_rmit, marker_content, read_marker)
@@ -29,7 +29,9 @@ def is_synthetic_output(path: str) -> bool:
 
 def generate_atomically(dataset: str, root: str, profile: str, seed: int,
                         workers: int | None = None) -> str:
-    """Generates into ``<root>.partial-<pid>`` and then replaces ``root`` by it.
+    """Generates into ``ssl_pose.folders.partial_folder(root)`` and then replaces ``root`` by
+    it, after removing what a killed earlier writer left beside ``root``
+    (``folders.remove_dead_leftovers``, logged).
 
     Whatever was at ``root`` is removed once the new data are complete (callers decide
     whether that is allowed). Returns ``root``.
@@ -37,9 +39,9 @@ def generate_atomically(dataset: str, root: str, profile: str, seed: int,
     get_spec(dataset)
     check_profile(profile)
     root = os.path.abspath(root)
-    tmp = f"{root}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    os.makedirs(tmp)
+    for path in remove_dead_leftovers(root):
+        _log.warning("removed %s, left by a synthetic-data writer that was killed", path)
+    tmp = partial_folder(root)
     started = time.monotonic()
     try:
         _GENERATORS[dataset](tmp, profile=profile, seed=seed, workers=workers)
