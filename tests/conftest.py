@@ -86,6 +86,26 @@ def run_command():
 
 
 @pytest.fixture(scope="session")
+def kill_when():
+    """``kill(child, ready, timeout=300)``: polls ``ready()`` every 2 ms while the
+    ``subprocess.Popen`` ``child`` runs (failing with its stderr if it ends first, or after
+    ``timeout`` s), then SIGKILLs it and reaps it: a real kill at a chosen point of its work."""
+    import signal
+    import time
+
+    def kill(child, ready, timeout=COMMAND_TIMEOUT):
+        deadline = time.monotonic() + timeout
+        while not ready():
+            assert child.poll() is None, child.stderr.read().decode()[-3000:]
+            assert time.monotonic() < deadline, f"not ready after {timeout} s"
+            time.sleep(0.002)
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+        child.stderr.close()
+    return kill
+
+
+@pytest.fixture(scope="session")
 def run_script():
     """``run_script(source, *args, env=None, expect_ok=True, timeout=COMMAND_TIMEOUT)``: runs
     ``python -c SOURCE ARGS`` in a child process (see ``_run_python``), for checks that need a

@@ -235,7 +235,7 @@ def test_smoothing_is_a_median_along_each_track_and_keeps_the_raw_poses(tmp_path
 
 @pytest.mark.slow
 def test_a_killed_run_resumes_after_its_last_chunk_and_gives_the_same_poses(
-        tiny_endovis_run, known_frames, tmp_path, repo_root, run_in_process):
+        tiny_endovis_run, known_frames, tmp_path, repo_root, run_in_process, kill_when):
     frames, _ = known_frames
     video = write_video(tmp_path / "loop.avi", frames * 4)  # 48 frames
     model = [f"--checkpoint={tiny_endovis_run}", f"--input={video}", "--chunk_size=4",
@@ -246,14 +246,7 @@ def test_a_killed_run_resumes_after_its_last_chunk_and_gives_the_same_poses(
                               f"--output={killed}", f"--overlay_video={overlay}"],
                              cwd=repo_root, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     first = killed / "chunks" / "000000-000003.json"
-    deadline = time.monotonic() + 300
-    while not first.exists():
-        assert child.poll() is None, child.stderr.read().decode()[-3000:]
-        assert time.monotonic() < deadline
-        time.sleep(0.002)
-    child.send_signal(signal.SIGKILL)
-    child.wait()
-    child.stderr.close()
+    kill_when(child, first.exists)
     written = {p.name: (p.stat().st_ino, p.stat().st_mtime_ns)
                for p in (killed / "chunks").glob("*-*.*")}
     chunks = sorted(n for n in written if n.endswith(".json"))

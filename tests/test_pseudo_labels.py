@@ -171,15 +171,13 @@ def test_an_interrupted_write_leaves_the_earlier_folder_and_no_partial_one(tmp_p
 
 @pytest.mark.slow
 def test_a_killed_overwrite_leaves_the_earlier_folder_whole(tiny_endovis_run, synthetic_data_dir,
-                                                           tmp_path, repo_root):
+                                                           tmp_path, repo_root, kill_when):
     """SIGKILL of ``pseudo_label --overwrite`` while it writes maps: the earlier folder is as
     it was (index and files), the new maps sit only in the dead writer's partial sibling, and
     that sibling is what the next writer removes."""
-    import signal
     import socket
     import subprocess
     import sys
-    import time
 
     from ssl_pose import folders
 
@@ -200,14 +198,7 @@ def test_a_killed_overwrite_leaves_the_earlier_folder_whole(tiny_endovis_run, sy
         cwd=repo_root, env={**os.environ, "SSL_POSE_DATA_DIR": synthetic_data_dir},
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     partial = tmp_path / f"pseudo.partial-{socket.gethostname()}-{child.pid}"
-    deadline = time.monotonic() + 300
-    while not (partial.is_dir() and any(partial.glob("maps/*/*.f16.zlib"))):
-        assert child.poll() is None, child.stderr.read().decode()[-3000:]
-        assert time.monotonic() < deadline
-        time.sleep(0.002)
-    child.send_signal(signal.SIGKILL)
-    child.wait()
-    child.stderr.close()
+    kill_when(child, lambda: partial.is_dir() and any(partial.glob("maps/*/*.f16.zlib")))
     assert contents() == before
     assert folders.remove_dead_leftovers(str(folder)) == [str(partial)]
     assert sorted(os.listdir(tmp_path)) == ["pseudo"]
