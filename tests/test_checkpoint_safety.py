@@ -15,15 +15,6 @@ from ssl_pose.run_dir import load_model_config
 from ssl_pose.training import checkpointing, loop
 from ssl_pose.training import settings as S
 
-TINY = ("--input_height=32", "--input_width=40", "--base_features=4", "--depth=2",
-        "--augment=none", "--checkpoint_every=1")
-
-
-def train_tiny(run_in_process, data_root, model_dir, *flags):
-    """The train command, in this process, with the tiny settings; returns the process."""
-    return run_in_process("train", f"--data_root={data_root}", f"--model_dir={model_dir}",
-                          *TINY, *flags, expect_ok=False)
-
 
 def forward(prefix):
     """The inference-mode output of ``prefix``'s weights (a model rebuilt from its folder's
@@ -40,28 +31,29 @@ def all_finite(model):
 
 @pytest.mark.slow
 def test_nan_names_the_checkpoint_before_the_one_that_diverged(run_in_process, tmp_path,
-                                                                 smoke_endovis_root):
-    """Step 1 at lr 1e-3, then resumed with lr 1e27 (a deliberate change): ckpt-2's weights
-    are finite but make the loss of step 3 NaN, so ckpt-1 is the last good checkpoint, and it
-    evaluates."""
-    run = tmp_path / "run"
-    first = train_tiny(run_in_process, smoke_endovis_root, run, "--learning_rate=1e-3",
-                       "--iterations=1")
-    assert first.returncode == 0, first.stdout + first.stderr
-    proc = train_tiny(run_in_process, smoke_endovis_root, run, "--learning_rate=1e27",
-                      "--iterations=3", "--allow_changes=optimizer.learning_rate")
+                                                                 smoke_endovis_root,
+                                                                 tiny_endovis_run):
+    """The tiny run (3 steps at lr 1e-3, ckpt-3) resumed with lr 1e27 (a deliberate change):
+    ckpt-4's weights are finite but make the loss of step 5 NaN, so ckpt-3 is the last good
+    checkpoint, and it evaluates."""
+    run = shutil.copytree(tiny_endovis_run, tmp_path / "run")
+    proc = run_in_process(
+        "train", f"--data_root={smoke_endovis_root}", f"--model_dir={run}", "--input_height=32",
+        "--input_width=40", "--base_features=4", "--augment=none", "--checkpoint_every=1",
+        "--iterations=5", "--learning_rate=1e27", "--allow_changes=optimizer.learning_rate",
+        expect_ok=False)
     assert proc.returncode == 3, proc.stdout + proc.stderr
     error = proc.stdout.strip().splitlines()[-1]
-    assert error.startswith("error: loss term 'supervised' is nan at step 3")
-    assert f"the last good checkpoint is {run}/ckpt-1 ({run}/ckpt-2, whose weights" in error
-    assert tf.train.latest_checkpoint(str(run)) == f"{run}/ckpt-1"
+    assert error.startswith("error: loss term 'supervised' is nan at step 5")
+    assert f"the last good checkpoint is {run}/ckpt-3 ({run}/ckpt-4, whose weights" in error
+    assert tf.train.latest_checkpoint(str(run)) == f"{run}/ckpt-3"
     assert tf.train.get_checkpoint_state(str(run)).all_model_checkpoint_paths == [
-        f"{run}/ckpt-1"]
-    good, good_out = forward(f"{run}/ckpt-1")
-    diverged, diverged_out = forward(f"{run}/ckpt-2")
+        f"{run}/ckpt-3"]
+    good, good_out = forward(f"{run}/ckpt-3")
+    diverged, diverged_out = forward(f"{run}/ckpt-4")
     assert all_finite(good) and np.isfinite(good_out).all()
     assert all_finite(diverged) and not np.isfinite(diverged_out).all()
-    run_in_process("evaluate", f"--checkpoint={run}/ckpt-1", f"--data_root={smoke_endovis_root}",
+    run_in_process("evaluate", f"--checkpoint={run}/ckpt-3", f"--data_root={smoke_endovis_root}",
                    f"--output_dir={tmp_path / 'eval'}")
     assert (tmp_path / "eval" / "metrics.json").is_file()
 
