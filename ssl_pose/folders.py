@@ -42,13 +42,17 @@ def replace_folder(new: str, target: str) -> None:
         os.rename(new, target)
 
 
-def _running(pid: int) -> bool:
+def pid_running(pid) -> bool:
+    """Whether a process ``pid`` (an int > 0) exists on this host (one of another user's
+    counts)."""
+    if isinstance(pid, bool) or not isinstance(pid, int) or pid <= 0:
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
-    except PermissionError:  # a process of another user
-        return True
+    except PermissionError:  # another user's process
+        pass
     return True
 
 
@@ -66,7 +70,7 @@ def remove_dead_leftovers(target: str) -> list[str]:
         match = pattern.fullmatch(name)
         path = os.path.join(parent, name)
         if (match and match.group(1) == host and int(match.group(2)) != os.getpid()
-                and not _running(int(match.group(2))) and os.path.isdir(path)
+                and not pid_running(int(match.group(2))) and os.path.isdir(path)
                 and not os.path.islink(path)):
             shutil.rmtree(path)
             removed.append(path)

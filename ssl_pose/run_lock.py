@@ -38,6 +38,8 @@ import socket
 import sys
 import tempfile
 
+from ssl_pose.folders import pid_running
+
 LOCK_FILE = "train.lock"
 PROBE_PREFIX = ".write-probe-"
 
@@ -67,19 +69,6 @@ def describe(holder: dict | None) -> str:
         return "a run that has not recorded itself yet"
     return (f"pid {holder.get('pid')} on host {holder.get('host')} since "
             f"{holder.get('since')} ({holder.get('command')})")
-
-
-def _pid_running(pid) -> bool:
-    """Whether a process ``pid`` exists on this host (one of another user's counts)."""
-    if not isinstance(pid, int) or pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # another user's process
-        pass
-    return True
 
 
 def _same_file(fd: int, path: str) -> bool:
@@ -135,7 +124,7 @@ class RunLock:
         self._fd = fd
         if previous is None:
             return None
-        state = ("is no longer running" if not _pid_running(previous.get("pid"))
+        state = ("is no longer running" if not pid_running(previous.get("pid"))
                  else "is running but no longer holds the lock (a reused pid)")
         return (f"took over the stale lock {self.path} of {describe(previous)}: that process "
                 f"{state}")
