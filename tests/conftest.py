@@ -42,9 +42,19 @@ def pytest_configure(config):
         "processes, trains a model, goes end to end (a whole command in-process, a whole real "
         "test split) or traces large TensorFlow graphs (Jacobians, augmentation policies, "
         "SavedModel export); left out by make test-fast")
+    # pytest-xdist's scheduler (in the controller, which collects nothing) keeps the modules in
+    # the order the workers collected them (_modules_with_most_slow_tests_first).
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False
 
 
+@pytest.hookimpl(trylast=True)  # after ``-m`` and ``-k`` have deselected: the tests to run
 def pytest_collection_modifyitems(items):
+    _refuse_unmarked_child_process_tests(items)
+    _modules_with_most_slow_tests_first(items)
+
+
+def _refuse_unmarked_child_process_tests(items):
     """A test that starts a child process through the runners below must be marked slow, so
     that ``-m "not slow"`` stays free of them; one error names every test that is not."""
     unmarked = [item.nodeid for item in items
@@ -53,6 +63,17 @@ def pytest_collection_modifyitems(items):
     if unmarked:
         raise pytest.UsageError("tests using " + " / ".join(CHILD_PROCESS_FIXTURES)
                                 + " must be marked @pytest.mark.slow: " + ", ".join(unmarked))
+
+
+def _modules_with_most_slow_tests_first(items):
+    """Runs the modules with the most tests marked slow first (otherwise in file order, each
+    module's tests in their own order), so that the long modules start early and the short
+    ones fill both workers at the end of a parallel run, instead of one long module running
+    alone. Under pytest-xdist this order replaces its own (``--loadscope-reorder``: modules
+    with the most tests first, which puts the modules of a few long tests last)."""
+    slow = collections.Counter(item.module.__name__ for item in items
+                               if item.get_closest_marker("slow") is not None)
+    items.sort(key=lambda item: -slow[item.module.__name__])
 
 
 @pytest.fixture(scope="session")
