@@ -1,4 +1,5 @@
-"""What the machine computes fast: the ``precision="auto"`` choice of a Keras dtype policy.
+"""What the machine computes fast: the ``precision="auto"`` choice of a Keras dtype policy, and
+TensorFlow's oneDNN CPU kernels (``use_onednn_kernels``, run by ``import ssl_pose``).
 
 ``auto`` resolves to ``mixed_float16`` (with loss scaling in the training loop) when TensorFlow
 sees a GPU, to ``mixed_bfloat16`` when the CPU computes bfloat16 natively (AMX-BF16 or
@@ -8,6 +9,11 @@ than a float32 one (README.md, "Speed").
 """
 from __future__ import annotations
 
+import os
+import sys
+import warnings
+
+ONEDNN_ENV = "TF_ENABLE_ONEDNN_OPTS"
 AUTO = "auto"
 CONCRETE_PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 BFLOAT16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -51,3 +57,23 @@ def resolve_precision(precision: str, gpu: bool | None = None,
     if has_native_bfloat16() if native_bfloat16 is None else native_bfloat16:
         return "mixed_bfloat16"
     return "float32"
+
+
+def use_onednn_kernels(environ=os.environ) -> None:
+    """Asks TensorFlow for its oneDNN CPU kernels (``TF_ENABLE_ONEDNN_OPTS=1``) unless ``environ``
+    already says yes or no.
+
+    TensorFlow turns them on by itself only on CPUs it deems recent (with AVX512-VNNI or newer);
+    on older x86 CPUs its default Eigen kernels make a DAU-Net training step much slower (the
+    gradients of the convolutions above all; README.md, "Speed"). TensorFlow reads the variable
+    once, when it loads, so ``import ssl_pose`` runs this before TensorFlow is imported; when
+    TensorFlow was imported first, it warns that the setting comes too late.
+    """
+    if ONEDNN_ENV in environ:
+        return
+    environ[ONEDNN_ENV] = "1"
+    if "tensorflow" in sys.modules:
+        warnings.warn(
+            f"tensorflow was imported before ssl_pose, so {ONEDNN_ENV}=1 comes too late for "
+            "its oneDNN CPU kernels; import ssl_pose first, or set the variable in the shell "
+            "(README.md, 'Speed')", stacklevel=3)

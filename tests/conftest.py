@@ -24,6 +24,8 @@ import sys
 
 import pytest
 
+import ssl_pose  # noqa: F401  (before TensorFlow: the CPU kernels users get, ssl_pose.hardware)
+
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 if os.environ.get("PYTEST_XDIST_WORKER"):  # set before TensorFlow is imported; inherited
     os.environ.setdefault("TF_NUM_INTRAOP_THREADS", "1")

@@ -51,3 +51,30 @@ def test_settings_and_profiles_record_the_resolved_policy(monkeypatch):
     assert quick.train_flags("DAU-Net-64-3")["precision"] == "float32"
     monkeypatch.setattr(hardware, "has_native_bfloat16", lambda flags=None: True)
     assert quick.train_flags("DAU-Net-64-3")["precision"] == "mixed_bfloat16"
+
+
+@pytest.mark.parametrize("choice", ["0", "1"])
+def test_a_users_onednn_choice_is_kept(choice):
+    environ = {"TF_ENABLE_ONEDNN_OPTS": choice}
+    hardware.use_onednn_kernels(environ)
+    assert environ == {"TF_ENABLE_ONEDNN_OPTS": choice}
+
+
+def test_onednn_asked_for_after_tensorflow_loaded_is_set_with_a_warning_that_it_is_late():
+    import tensorflow  # noqa: F401
+
+    environ = {}
+    with pytest.warns(UserWarning, match="imported before ssl_pose.*import ssl_pose first"):
+        hardware.use_onednn_kernels(environ)
+    assert environ == {"TF_ENABLE_ONEDNN_OPTS": "1"}
+
+
+ONEDNN_PROBE = ("import os, ssl_pose; from tensorflow.python.util import _pywrap_util_port as p; "
+                "print(os.environ['TF_ENABLE_ONEDNN_OPTS'], p.IsMklEnabled())")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("preset, expected", [(None, "1 True"), ("0", "0 False")])
+def test_importing_ssl_pose_gives_tensorflow_its_onednn_kernels(run_script, preset, expected):
+    proc = run_script(ONEDNN_PROBE, env={"TF_ENABLE_ONEDNN_OPTS": preset})
+    assert proc.stdout.split()[-2:] == expected.split()

@@ -3,8 +3,9 @@
 Layout ("depth" = number of resolution levels, so ``depth - 1`` max-pools, as in the original
 code; the paper's text says 3 downsamplings, but its 2.1M parameter count is the code's):
 
-- down level l (f = base * 2**l): twice [3x3 conv SAME with bias -> dropout -> group norm ->
-  activation], then a 2x2 max-pool (SAME) after every level but the last;
+- down level l (f = base * 2**l): twice [3x3 conv SAME with bias -> dropout -> group norm
+  (``GroupNorm``, Keras' layer computed by one XLA function) -> activation], then a 2x2
+  max-pool (SAME) after every level but the last;
 - up level l = depth-2 .. 0 (f = base * 2**(l+1)): 2x2 transposed conv, stride 2, VALID, with
   bias, f -> f/2 -> activation (no norm); concat [skip of down level l, upsampled]; attention
   gate on the concat (3x3 conv to base ch -> act -> dropout -> 3x3 conv to round(sqrt(base)) ch
@@ -37,6 +38,7 @@ import numbers
 
 import keras
 
+from ssl_pose.model.group_norm import GroupNorm
 from ssl_pose.model.layers import (
     ACTIVATIONS,
     RLRELU_MODES,
@@ -121,7 +123,7 @@ class _Builder:
         for i in (1, 2):
             x = self.main_conv(x, channels, init_features, f"{prefix}.conv{i}")
             x = self.drop(x, f"{prefix}.dropout{i}")
-            x = keras.layers.GroupNormalization(
+            x = GroupNorm(
                 groups=min(GROUP_NORM_MAX_GROUPS, channels), epsilon=GROUP_NORM_EPSILON,
                 name=f"{prefix}.norm{i}")(x)
             x = self.act(f"{prefix}.act{i}")(x)

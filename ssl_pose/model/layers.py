@@ -31,13 +31,16 @@ different masks), until it is called again: all forward passes of one step (VAT'
 iteration and adversarial passes) then share their masks. Unlike the RLReLU slope, the holder is
 not a dependency of the model, so model checkpoints and saved model directories keep the
 variables they had (``ssl_pose.run_dir.load_model`` reads older ones); the training loop
-checkpoints it beside the model (``dropout_seed_variables``).
+checkpoints it beside the model (``dropout_seed_variables``). A mask takes 16 random bits per
+element rather than Keras' float (``stateless_dropout``), half the random numbers, so the drop
+probability is the rate rounded up to a multiple of 2**-16.
 
 Leaky ReLU (Table 2's "+ lrelu") uses the fixed slope 0.2, the default of TF1's
 ``tf.nn.leaky_relu`` that the original code would have used (the paper gives no value).
 """
 from __future__ import annotations
 
+import math
 import numbers
 
 import keras
@@ -118,6 +121,13 @@ class RLReLUSlope(tf.Module):
         return self.value.assign(tf.cast(value, tf.float32))
 
 
+@tf.function(jit_compile=True, autograph=False, reduce_retracing=True)
+def _leaky_relu(x, a):
+    """``max(x, a * x)`` for a slope tensor ``a`` in (0, 1) (a scalar or x's shape): equal, bit
+    for bit, to ``relu(x) - a * relu(-x)``, in one XLA-compiled pass and one for its gradient."""
+    return tf.maximum(x, a * x)
+
+
 class RLReLU(keras.layers.Layer):
     """Randomized leaky ReLU ``relu(x) - a * relu(-x)`` (module docstring for the modes).
 
@@ -143,15 +153,15 @@ class RLReLU(keras.layers.Layer):
 
     def call(self, inputs, training=None):
         if not training:
-            a = tf.constant(RLRELU_INFERENCE_SLOPE, dtype=inputs.dtype)
-        elif self.mode == "shared":
+            return tf.nn.leaky_relu(inputs, alpha=RLRELU_INFERENCE_SLOPE)
+        if self.mode == "shared":
             a = tf.cast(self.slope.value, inputs.dtype)
         else:
             u = keras.random.uniform(
                 tf.shape(inputs), RLRELU_LOWER, RLRELU_UPPER, seed=self.seed_generator
             )
             a = tf.cast(1.0 / u, inputs.dtype)
-        return tf.nn.relu(inputs) - a * tf.nn.relu(-inputs)
+        return _leaky_relu(inputs, a)
 
     def compute_output_shape(self, input_shape):
         return input_shape
@@ -194,10 +204,43 @@ class DropoutSeed:
         return tf.random.experimental.stateless_fold_in(seed, replica)
 
 
+DROPOUT_BITS = 16
+
+
+def dropout_threshold(rate: float) -> int:
+    """The least 16-bit draw that keeps a unit: ``ceil(rate * 2**16)``, so a unit is dropped with
+    probability ``threshold / 2**16``, within 2**-16 of ``rate``. Raises ValueError unless
+    ``rate`` is in [0, 1 - 2**-16]."""
+    levels = 2**DROPOUT_BITS
+    if not 0.0 <= rate <= 1.0 - 1.0 / levels:
+        raise ValueError(f"dropout rate must be in [0, 1 - 2**-{DROPOUT_BITS}], got {rate!r}")
+    return math.ceil(rate * levels)
+
+
+def stateless_dropout(inputs: tf.Tensor, rate: float, seed) -> tf.Tensor:
+    """Inverted dropout of ``inputs`` (any shape) with the masks of stateless ``seed`` (int32 (2,)).
+
+    Each element draws 16 random bits (half of one 32-bit Philox output, so half the random
+    numbers of ``tf.nn.experimental.stateless_dropout``, which draws a float per element), is
+    kept when they are at least ``dropout_threshold(rate)``, and is then scaled by
+    ``1 / (1 - rate)``, as in Keras. Output dtype = input dtype.
+    """
+    threshold = dropout_threshold(rate)
+    if threshold == 0:
+        return inputs
+    count = tf.size(inputs)
+    words = tf.random.stateless_uniform([(count + 1) // 2], seed, minval=None, maxval=None,
+                                        dtype=tf.uint32)
+    bits = tf.reshape(tf.bitcast(words, tf.uint16), [-1])[:count]
+    keep = tf.reshape(bits, tf.shape(inputs)) >= tf.constant(threshold, tf.uint16)
+    scaled = inputs * tf.cast(1.0 / (1.0 - rate), inputs.dtype)
+    return tf.where(keep, scaled, tf.zeros_like(inputs))
+
+
 class SeededDropout(keras.layers.Dropout):
-    """Keras ``Dropout`` (rate, scaling by 1 / (1 - rate)) whose masks follow ``dropout_seed``
-    when it is active (module docstring), otherwise the next seed of the layer's own Keras
-    ``SeedGenerator`` (which advances on every training call, seeded or not).
+    """Keras ``Dropout`` whose masks (``stateless_dropout``: 16 random bits per element) follow
+    ``dropout_seed`` when it is active (module docstring), otherwise the next seed of the layer's
+    own Keras ``SeedGenerator`` (which advances on every training call, seeded or not).
 
     Args:
       rate: fraction of the input units dropped, in (0, 1).
@@ -208,6 +251,7 @@ class SeededDropout(keras.layers.Dropout):
 
     def __init__(self, rate: float, dropout_seed: DropoutSeed | None = None, index: int = 0,
                  **kwargs):
+        dropout_threshold(rate)
         super().__init__(rate, **kwargs)
         self.dropout_seed = dropout_seed if dropout_seed is not None else DropoutSeed()
         self.index = index
@@ -219,7 +263,7 @@ class SeededDropout(keras.layers.Dropout):
         # the seed Keras' Dropout would use.
         own = tf.cast(tf.math.floormod(self.seed_generator.next(), tf.int32.max - 1), tf.int32)
         seed = tf.where(self.dropout_seed.active, self.dropout_seed.layer_seed(self.index), own)
-        return tf.nn.experimental.stateless_dropout(inputs, self.rate, seed=seed)
+        return stateless_dropout(inputs, self.rate, seed)
 
     def get_config(self):
         return {**super().get_config(), "index": self.index}

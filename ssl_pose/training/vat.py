@@ -67,12 +67,16 @@ def normalize(d: tf.Tensor) -> tf.Tensor:
     return tf.math.divide_no_nan(d, tf.norm(d, axis=[1, 2], keepdims=True))
 
 
+@tf.function(autograph=False)
 def gauss_newton_product(model, images, u) -> tf.Tensor:
     """``J^T J u`` for J the input Jacobian of ``model`` (training mode) at ``images``.
 
     ``images`` and ``u`` are float32 (B, H, W, C); returns float32 of that shape. One
     forward-mode product J u, then one backward product J^T (J u); the model's dropout masks
-    and RLReLU slope must be fixed for the call (``set_dropout_seed``).
+    and RLReLU slope must be fixed for the call (``set_dropout_seed``). Always a graph (inlined
+    in the training step's): executed eagerly, TensorFlow's tape fails on a forward-mode product
+    through a ``tf.function`` the model calls more than once, as its XLA-compiled layers are
+    (``ssl_pose.model.group_norm``).
     """
     with tf.GradientTape() as tape:
         tape.watch(images)
