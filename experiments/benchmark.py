@@ -22,14 +22,15 @@ predict: end-to-end frames per second of ``experiments.predict``'s pipeline (dec
   of --predict_checkpoint, writing no files: a first pass (tracing included) and a second one.
   It runs only when both flags are given (``all`` leaves it out otherwise).
 
-model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mixed_bfloat16:
+model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mixed_bfloat16
+  (--model_precisions picks some):
   inference at batch 1 and 8, and one step of the training loop's supervised Trainer at batch 5
   (slope draw, forward with dropout, MSE, backward, Adam), each with its first call (tracing
   included), median and least time; the forward GFLOP per frame (``ssl_pose.model.flops``),
   the GFLOP/s each figure implies, and its ratio to the GFLOP/s of a single 3 x 3 convolution
   (64 -> 64 channels, same size and precision) timed in the same run, the rate this CPU
-  attains; and the process's peak resident memory. Only ratios within one run compare well on
-  a shared host.
+  attains; the process's peak resident memory; and whether TensorFlow's oneDNN kernels are
+  on (``ssl_pose.hardware``). Only ratios within one run compare well on a shared host.
 """
 from __future__ import annotations
 
@@ -41,7 +42,7 @@ import time
 import numpy as np
 from absl import app, flags
 
-from ssl_pose import cli
+from ssl_pose import cli, hardware
 
 FLAGS = flags.FLAGS
 
@@ -66,6 +67,12 @@ def define_flags():
     flags.DEFINE_integer("model_depth", 3, "model: DAU-Net resolution levels.", lower_bound=2)
     flags.DEFINE_integer("model_height", 256, "model: input height.", lower_bound=1)
     flags.DEFINE_integer("model_width", 320, "model: input width.", lower_bound=1)
+    flags.DEFINE_list("model_precisions", list(MODEL_PRECISIONS),
+                      f"model: the precisions timed, some of {list(MODEL_PRECISIONS)} (on a CPU "
+                      "without native bfloat16, mixed_bfloat16 times TensorFlow's emulation).")
+    flags.register_validator(
+        "model_precisions", lambda names: bool(names) and set(names) <= set(MODEL_PRECISIONS),
+        f"expected one or more of {','.join(MODEL_PRECISIONS)}")
     flags.DEFINE_string("predict_checkpoint", None, "predict: a run or model directory.")
     flags.DEFINE_string("predict_input", None, "predict: a video, frame folder or glob.")
     flags.DEFINE_integer("predict_batch_size", 8, "predict: frames per batch.", lower_bound=1)
@@ -264,7 +271,8 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
     results: dict[str, dict[str, float]] = {}
     gflop = None
     print(f"model: DAU-Net-{base_features}-{depth} at {height} x {width}, {repeats} timed calls; "
-          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs; TensorFlow's oneDNN "
+          f"kernels {'on' if hardware.onednn_kernels_on() else 'off'}")
     for precision in precisions:
         with tempfile.TemporaryDirectory(prefix="ssl-pose-bench-") as run_dir:
             fns, model = _model_step_fns(precision, base_features, depth, height, width, seed,
@@ -326,7 +334,8 @@ def main(argv):
                           FLAGS.predict_batch_size)
         elif name == "model":
             bench_model(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
-                        FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width)
+                        FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width,
+                        tuple(FLAGS.model_precisions))
         else:
             BENCHMARKS[name](repeats=FLAGS.repeats, seed=FLAGS.seed)
 

@@ -59,6 +59,13 @@ def resolve_precision(precision: str, gpu: bool | None = None,
     return "float32"
 
 
+def onednn_kernels_on() -> bool:
+    """Whether the loaded TensorFlow runs its oneDNN CPU kernels (imports TensorFlow)."""
+    from tensorflow.python.util import _pywrap_util_port
+
+    return bool(_pywrap_util_port.IsMklEnabled())
+
+
 def use_onednn_kernels(environ=os.environ) -> None:
     """Asks TensorFlow for its oneDNN CPU kernels (``TF_ENABLE_ONEDNN_OPTS=1``) unless ``environ``
     already says yes or no.

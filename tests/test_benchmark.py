@@ -32,6 +32,8 @@ def test_model_figures_derive_gflop_rates_from_the_median_times(capsys):
     assert results["model"]["peak_rss_mb"] > 0
     printed = capsys.readouterr().out
     assert "DAU-Net-4-3 at 32 x 40" in printed and "float32        training step b5" in printed
+    # The test process imported ssl_pose first, as the commands do.
+    assert "TensorFlow's oneDNN kernels on" in printed
 
 
 @pytest.mark.parametrize("flag", ["--repeats=0", "--model_repeats=0", "--model_depth=1",
@@ -40,6 +42,15 @@ def test_counts_and_sizes_out_of_range_are_refused_before_any_benchmark(flag, ru
     proc = run_in_process("benchmark", flag, expect_ok=False)
     assert proc.returncode == 1 and f"flag {flag}" in proc.stderr, proc.stderr
     assert proc.stdout == ""  # nothing was timed
+
+
+@pytest.mark.parametrize("value", ["float64", ""])
+def test_an_unknown_or_empty_precision_list_is_refused_before_any_benchmark(value,
+                                                                             run_in_process):
+    proc = run_in_process("benchmark", f"--model_precisions={value}", expect_ok=False)
+    assert proc.returncode == 1 and proc.stdout == ""
+    assert "flag --model_precisions=" in proc.stderr
+    assert "expected one or more of float32,mixed_bfloat16" in proc.stderr
 
 
 def test_the_predict_benchmark_needs_a_checkpoint_and_an_input(run_in_process):

@@ -69,8 +69,8 @@ def test_onednn_asked_for_after_tensorflow_loaded_is_set_with_a_warning_that_it_
     assert environ == {"TF_ENABLE_ONEDNN_OPTS": "1"}
 
 
-ONEDNN_PROBE = ("import os, ssl_pose; from tensorflow.python.util import _pywrap_util_port as p; "
-                "print(os.environ['TF_ENABLE_ONEDNN_OPTS'], p.IsMklEnabled())")
+ONEDNN_PROBE = ("import os, ssl_pose.hardware as h; "
+                "print(os.environ['TF_ENABLE_ONEDNN_OPTS'], h.onednn_kernels_on())")
 
 
 @pytest.mark.slow
