@@ -54,6 +54,12 @@ def test_a_usage_error_is_one_line_and_a_pointer_to_help(run_command):
     proc = run_command("train", "--method=bogus", expect_ok=False,
                        env={"TF_CPP_MIN_LOG_LEVEL": "3"})
     assert proc.returncode == 1
-    assert proc.stderr.strip().splitlines() == [
+    # TensorFlow's C++ log says "oneDNN custom operations are on" when it loads, whatever
+    # TF_CPP_MIN_LOG_LEVEL says, on every CPU where those kernels run: the command's own lines
+    # are the rest.
+    tensorflow_log = re.compile(r"^(WARNING: All log messages before absl::InitializeLog\(\)|"
+                                r"[IWEF]\d{4} [\d:.]+ +\d+ [\w/.-]+\.cc:\d+\] )")
+    assert [line for line in proc.stderr.strip().splitlines()
+            if not tensorflow_log.match(line)] == [
         "experiments.train: unknown method 'bogus' (method, --method); expected one of "
         "('supervised', 'mean_teacher', 'vat', 'pseudo_label')", cli.HELP_POINTER]
