@@ -46,14 +46,15 @@ def test_rlrelu_gradient_is_one_above_zero_and_the_slope_below():
 
 
 @pytest.mark.parametrize("rate, threshold", [(0.0, 0), (0.1, 6554), (0.3, 19661), (0.5, 32768),
-                                             (1 - 2**-16, 65535)])
+                                             (1 - 2**-16, 65535), (0.99999, 65535)])
 def test_the_keep_threshold_is_the_rate_rounded_up_to_16_bits(rate, threshold):
     assert dropout_threshold(rate) == threshold
+    assert abs(threshold / 2**16 - rate) < 2**-16
 
 
-@pytest.mark.parametrize("rate", [-0.1, 0.99999, 1.0])
-def test_a_rate_16_bits_cannot_give_is_refused(rate):
-    with pytest.raises(ValueError, match=r"dropout rate must be in \[0, 1 - 2\*\*-16\]"):
+@pytest.mark.parametrize("rate", [-0.1, 1.0])
+def test_a_rate_outside_0_to_1_is_refused(rate):
+    with pytest.raises(ValueError, match=r"dropout rate must be in \[0, 1\), got"):
         SeededDropout(rate)
 
 

@@ -208,13 +208,13 @@ DROPOUT_BITS = 16
 
 
 def dropout_threshold(rate: float) -> int:
-    """The least 16-bit draw that keeps a unit: ``ceil(rate * 2**16)``, so a unit is dropped with
-    probability ``threshold / 2**16``, within 2**-16 of ``rate``. Raises ValueError unless
-    ``rate`` is in [0, 1 - 2**-16]."""
+    """The least 16-bit draw that keeps a unit: ``ceil(rate * 2**16)``, at most ``2**16 - 1``, so
+    a unit is dropped with probability ``threshold / 2**16``, within 2**-16 of ``rate``. Raises
+    ValueError unless ``rate`` is in [0, 1)."""
     levels = 2**DROPOUT_BITS
-    if not 0.0 <= rate <= 1.0 - 1.0 / levels:
-        raise ValueError(f"dropout rate must be in [0, 1 - 2**-{DROPOUT_BITS}], got {rate!r}")
-    return math.ceil(rate * levels)
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"dropout rate must be in [0, 1), got {rate!r}")
+    return min(math.ceil(rate * levels), levels - 1)
 
 
 def stateless_dropout(inputs: tf.Tensor, rate: float, seed) -> tf.Tensor:
