@@ -17,8 +17,7 @@ synthetic stand-in; ``smoke`` tiny ones (tests); ``paper`` the paper's settings 
 data, which it requires: --data_root=DIR holding DIR/endovis/ and DIR/rmit/ in the layouts of
 data/README.md, or --endovis_root / --rmit_root (and --endovis_labels when the EndoVis labels
 live elsewhere). The quick profile trains the many models of Tables 4, 7 and 8 at a smaller
-sweep scale so that each fits an hour on a 2-core CPU; --nosweep_scale trains them at the
-main scale.
+sweep scale (profiles.py); --nosweep_scale trains them at the main scale.
 
 Runs go through the commands a user would type (python -m experiments.train / evaluate /
 pseudo_label), their output streamed through. Trained models are cached in
@@ -55,8 +54,18 @@ def define_flags() -> None:
     flags.DEFINE_string("results_dir", "results", "Where runs/ and tableN/ are written.")
     flags.DEFINE_bool("force", False, "Train and evaluate the requested tables' runs again.")
     flags.DEFINE_bool("sweep_scale", True, "Train Tables 4, 7 and 8 at the profile's smaller "
-                      "sweep scale (quick: EndoVis 64x80, 1000 steps; profiles.py); "
+                      f"sweep scale ({_quick_sweep_sizes()}; profiles.py); "
                       "--nosweep_scale trains them at the main scale of the other tables.")
+
+
+def _quick_sweep_sizes() -> str:
+    """The quick profile's sweep sizes for the flag help, e.g. "quick: EndoVis 96x120, 2000
+    steps"."""
+    from ssl_pose import config
+    from ssl_pose.reproduction.profiles import QUICK, SWEEP, get_profile
+
+    sweep = get_profile(QUICK).dataset(config.ENDOVIS, SWEEP)
+    return f"quick: EndoVis {sweep.input_size[0]}x{sweep.input_size[1]}, {sweep.iterations} steps"
 
 
 def parse_tables(value: str | None) -> list[int]:

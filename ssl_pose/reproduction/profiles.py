@@ -16,11 +16,12 @@
 
     The quick profile has a second, smaller **sweep scale** for the EndoVis tables that train
     many models (Tables 4, 7, 8: five, six and four models, three of them VAT, whose step
-    costs several supervised steps): 64 x 80 inputs and 1,000 iterations, sized for an hour
-    per table on a 2-core CPU (README, "Paper tables", has the times). Its models are compared with each other within
-    their tables; they are not the models of Tables 5, 6, 9, 11, 12 (README, "Quick-profile
-    results"). The paper and smoke profiles have no separate sweep scale: a sweep run there is
-    the main run with the same settings, and shares its cached model. ``Profile.without_sweep``
+    costs several supervised steps): 96 x 120 inputs and 2,000 iterations, the smallest scale
+    measured at which the sweep baseline finds the claspers (README, "Quick-profile results",
+    has the scales tried and the tables' times). Its models are compared with each other within
+    their tables; they are not the models of Tables 5, 6, 9, 11, 12. The paper and smoke
+    profiles have no separate sweep scale: a sweep run there is the main run with the same
+    settings, and shares its cached model. ``Profile.without_sweep``
     (``experiments.tables --nosweep_scale``) does the same for the quick profile, for a machine
     with time to spare.
 ``smoke``
@@ -188,12 +189,12 @@ _TABLE = {
     },
 }
 
-# The quick profile's sweep scale (module docstring): the main quick EndoVis run at a quarter of
-# its pixels and a third of its iterations. Measured here: 5.8 supervised and about 2.3 VAT
-# steps per second.
+# The quick profile's sweep scale (module docstring): the main quick EndoVis run at 56% of its
+# pixels and two thirds of its iterations. At 64 x 80 and 1,000 iterations the sweep models found
+# no clasper (README, "Quick-profile results", has the scales tried and what each reached).
 _QUICK_SWEEP = {
-    config.ENDOVIS: dataclasses.replace(_TABLE[QUICK][config.ENDOVIS], input_size=(64, 80),
-                                        iterations=1000, checkpoint_every=250),
+    config.ENDOVIS: dataclasses.replace(_TABLE[QUICK][config.ENDOVIS], input_size=(96, 120),
+                                        iterations=2000),
 }
 
 PROFILE_TABLE: dict[str, Profile] = {

@@ -19,7 +19,7 @@ Interpretations of the paper (its text is the source; where it is silent, the ch
   noise; "+ dropout" is 30% (the paper's RMIT rate) and replaces L2; the L2 weight is not in
   the paper (``T2_L2``); activations are ReLU until the "lrelu" / "rlrelu" rows.
 - Tables 4, 7, 8 train their models at the profile's sweep scale (``profiles``): at the quick
-  profile smaller than the other tables' models, so that each table fits its hour; their
+  profile smaller than the other tables' models, since these tables train many; their
   pseudo-labelling teacher is Table 4's "Random Swap" run at that scale. At the paper profile
   the sweep scale is the main one, and Table 8's pseudo-labelling is Tables 11 and 12's.
 - Table 4: the paper's cumulative story, each row changing from the one it builds on only
