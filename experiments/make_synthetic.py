@@ -9,8 +9,9 @@ command reads them like the real ones; profiles: smoke (a few frames per sequenc
 frames per sequence (read back through the dataset loaders) and the time taken, and saves a
 contact sheet (default <output>/contact_sheet.png) of sample labelled frames with their
 keypoints drawn (Fig. 7 colours). --output must be new, empty, or a previous synthetic output
-(its marker file says so), which is replaced; anything else is refused before work starts, so
-the command never deletes or overwrites a folder it did not write.
+holding only what was written for it (its marker file lists those files), which is replaced;
+anything else is refused before work starts, so the command never deletes or overwrites a file
+it did not write.
 """
 from __future__ import annotations
 
@@ -23,8 +24,8 @@ from absl import app, flags
 
 from ssl_pose import cli, config, viz
 from ssl_pose.data import layout
-from ssl_pose.data.synthetic import (MARKER_FILE, PROFILES, generate_atomically,
-                                     is_synthetic_output)
+from ssl_pose.data.synthetic import PROFILES, check_replaceable, generate_atomically
+from ssl_pose.data.synthetic.writer import add_to_marker
 
 FLAGS = flags.FLAGS
 
@@ -44,15 +45,10 @@ def define_flags():
 
 
 def check_output(path: str) -> None:
-    """Raises ValueError when ``path`` is a file, or a non-empty folder that is not a previous
-    synthetic output (one holding the marker the generator writes last)."""
-    if os.path.exists(path) and not os.path.isdir(path):
-        raise ValueError(f"--output={path} is a file; expected a folder (or a new path)")
-    if os.path.isdir(path) and os.listdir(path) and not is_synthetic_output(path):
-        raise ValueError(
-            f"--output={path} is not empty and is not a previous synthetic output (it has no "
-            f"{MARKER_FILE}); refusing to replace it: choose a new or empty folder (see "
-            "data/README.md)")
+    """Raises ValueError (naming ``--output``) unless the generator may write ``path``: a new
+    or empty folder, or a previous synthetic output holding only what was written for it
+    (``ssl_pose.data.synthetic.check_replaceable``)."""
+    check_replaceable(path, name=f"--output={path}")
 
 
 def load_records(dataset: str, root: str):
@@ -135,6 +131,8 @@ def main(argv):
     print(f"  generated in {elapsed:.1f} s")
     sheet = FLAGS.contact_sheet or os.path.join(output, "contact_sheet.png")
     make_contact_sheet(FLAGS.dataset, sample_records(FLAGS.dataset, splits), sheet)
+    if os.path.abspath(sheet).startswith(output + os.sep):
+        add_to_marker(output, sheet)  # written for the output, so replacing it may remove it
     print(f"  contact sheet: {sheet}")
 
 

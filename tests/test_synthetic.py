@@ -244,9 +244,14 @@ def test_ensure_synthetic_reuses_and_regenerates(tmp_path, smoke_rmit_root):
     marker["generator_version"] = -1
     with open(marker_path, "w") as f:
         json.dump(marker, f)
+    # A file the generator did not write blocks the regeneration, and nothing is deleted.
+    with pytest.raises(ValueError, match=rf"{root} holds 1 file\(s\) the synthetic-data "
+                                         r"generator did not write \(sentinel\); refusing"):
+        ensure_synthetic("rmit", "smoke", root=root, seed=0)
+    assert os.path.exists(sentinel) and read_marker(root)["generator_version"] == -1
+    os.remove(sentinel)
     ensure_synthetic("rmit", "smoke", root=root, seed=0)
-    assert not os.path.exists(sentinel)  # regenerated
-    assert read_marker(root)["generator_version"] == writer.GENERATOR_VERSION
+    assert read_marker(root)["generator_version"] == writer.GENERATOR_VERSION  # regenerated
     assert sorted(p for p in os.listdir(tmp_path)) == ["rmit-smoke"]  # no partial folders
 
     other = tmp_path / "user-data"
@@ -275,19 +280,60 @@ def test_the_data_say_whether_they_are_synthetic(endovis_root, rmit_root, tmp_pa
     assert sources.resolve_source("rmit", data_root=str(tmp_path)).label == "real data"
 
 
+def test_marker_lists_what_the_generator_wrote(rmit_root):
+    files = read_marker(rmit_root)["files"]
+    walked = sorted(os.path.relpath(os.path.join(d, f), rmit_root).replace(os.sep, "/")
+                    for d, _, fs in os.walk(rmit_root) for f in fs if f != MARKER_FILE)
+    assert files == walked
+    frames = sum(n for n, _, _ in RMIT_SIZES["smoke"].values())
+    assert len([f for f in files if f.endswith(".png")]) == frames
+    assert writer.files_not_written(rmit_root) == []
+
+
+def test_a_marker_without_a_file_list_is_not_replaced(tmp_path, rmit_root):
+    root = tmp_path / "old"
+    shutil.copytree(rmit_root, root)
+    marker = read_marker(str(root))
+    del marker["files"]
+    (root / MARKER_FILE).write_text(json.dumps(marker))
+    assert writer.files_not_written(str(root)) is None
+    with pytest.raises(ValueError, match="whose marker does not list the generator's files"):
+        ensure_synthetic("rmit", "smoke", root=str(root), seed=1)
+    assert read_marker(str(root))["seed"] == 0
+
+
+@pytest.mark.slow
+def test_make_synthetic_replaces_its_own_output_only(tmp_path, run_in_process):
+    output = tmp_path / "rmit"
+    args = ("--dataset=rmit", "--profile=smoke", f"--output={output}")
+    run_in_process("make_synthetic", *args)
+    assert "contact_sheet.png" in read_marker(str(output))["files"]
+    run_in_process("make_synthetic", *args, "--seed=1")  # replaces data and sheet
+    assert read_marker(str(output))["seed"] == 1
+    assert sorted(os.listdir(tmp_path)) == ["rmit"]
+    for name in ("a.txt", "b.txt", "c.txt", "d.txt"):
+        (output / name).write_text("the user's")
+    proc = run_in_process("make_synthetic", *args, expect_ok=False)
+    assert proc.returncode == 1
+    assert (f"--output={output} holds 4 file(s) the synthetic-data generator did not write "
+            "(a.txt, b.txt, c.txt and 1 more); refusing to replace it") in proc.stderr
+    assert read_marker(str(output))["seed"] == 1
+    assert (output / "d.txt").read_text() == "the user's"
+
+
 def test_make_synthetic_output_check(tmp_path, rmit_root):
     make_synthetic.check_output(str(tmp_path / "new"))
     make_synthetic.check_output(rmit_root)
     (tmp_path / "f.txt").write_text("x")
-    with pytest.raises(ValueError, match="not a previous synthetic output"):
+    with pytest.raises(ValueError, match="holds no synthetic-data marker"):
         make_synthetic.check_output(str(tmp_path))
     with pytest.raises(ValueError, match="is a file"):
         make_synthetic.check_output(str(tmp_path / "f.txt"))
 
 
 @pytest.mark.parametrize("target, message", [
-    ("user", "is not empty and is not a previous synthetic output (it has no "
-             ".ssl_pose_synthetic.json); refusing to replace it"),
+    ("user", "is not empty and holds no synthetic-data marker (.ssl_pose_synthetic.json); "
+             "refusing to replace it"),
     ("user/notes.txt", "is a file; expected a folder"),
 ])
 def test_make_synthetic_refuses_a_folder_it_did_not_write(tmp_path, run_in_process, target,

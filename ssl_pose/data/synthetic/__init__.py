@@ -8,13 +8,14 @@ table per dataset (``profiles``).
 
     root = ensure_synthetic("endovis", profile="quick")   # generated once, then reused
 """
-from ssl_pose.data.synthetic.ensure import ensure_synthetic, generate_atomically, is_synthetic_output
+from ssl_pose.data.synthetic.ensure import (
+    check_replaceable, ensure_synthetic, generate_atomically, is_synthetic_output)
 from ssl_pose.data.synthetic.profiles import ENDOVIS_SIZES, PROFILES, RMIT_SIZES
 from ssl_pose.data.synthetic.writer import (
     GENERATOR_VERSION, MARKER_FILE, generate_endovis, generate_rmit, read_marker, rmit_frame_name)
 
 __all__ = [
     "ENDOVIS_SIZES", "GENERATOR_VERSION", "MARKER_FILE", "PROFILES", "RMIT_SIZES",
-    "ensure_synthetic", "generate_atomically", "generate_endovis", "generate_rmit",
-    "is_synthetic_output", "read_marker", "rmit_frame_name",
+    "check_replaceable", "ensure_synthetic", "generate_atomically", "generate_endovis",
+    "generate_rmit", "is_synthetic_output", "read_marker", "rmit_frame_name",
 ]

@@ -140,13 +140,52 @@ def _chunks(dataset, profile, seed, split, sequence, frames, root):
 
 
 def write_marker(root: str, dataset: str, profile: str, seed: int) -> None:
-    """Records (generator version, dataset, profile, seed) in ``root``; written last."""
-    write_json(os.path.join(root, MARKER_FILE), marker_content(dataset, profile, seed),
-               sort_keys=True)
+    """Records (generator version, dataset, profile, seed) in ``root``, and as ``files`` the
+    relative paths ('/'-separated, sorted) of every file under ``root``: what the generator
+    wrote, so that a later replacement can tell them from files someone added. Written last."""
+    marker = dict(marker_content(dataset, profile, seed), files=_files_under(root))
+    write_json(os.path.join(root, MARKER_FILE), marker, sort_keys=True)
+
+
+def add_to_marker(root: str, path: str) -> None:
+    """Adds ``path`` (a file inside ``root`` that a command wrote after the data, such as a
+    contact sheet) to the marker's ``files``, so that replacing ``root`` may remove it."""
+    marker = read_marker(root)
+    relative = os.path.relpath(os.path.abspath(path), os.path.abspath(root)).replace(os.sep, "/")
+    marker["files"] = sorted(set(marker.get("files", [])) | {relative})
+    write_json(os.path.join(root, MARKER_FILE), marker, sort_keys=True)
+
+
+def _files_under(root: str) -> list[str]:
+    """Relative paths ('/'-separated, sorted) of the files and symbolic links under ``root``,
+    the marker excepted."""
+    found = []
+    for folder, dirs, files in os.walk(root):
+        links = [d for d in dirs if os.path.islink(os.path.join(folder, d))]
+        for name in files + links:
+            relative = os.path.relpath(os.path.join(folder, name), root).replace(os.sep, "/")
+            if relative != MARKER_FILE:
+                found.append(relative)
+    return sorted(found)
+
+
+def files_not_written(root: str) -> list[str] | None:
+    """The files under the synthetic output ``root`` that its marker does not list (sorted
+    relative paths), i.e. files the generator did not write; None when the marker lists no
+    files (written by generator version 2 or earlier, before the list was kept)."""
+    listed = read_marker(root).get("files")
+    if listed is None:
+        return None
+    return sorted(set(_files_under(root)) - set(listed))
+
+
+def marker_settings(marker: dict | None) -> dict | None:
+    """The settings part of a marker (``marker_content``'s keys), without its file list."""
+    return None if marker is None else {k: v for k, v in marker.items() if k != "files"}
 
 
 def marker_content(dataset: str, profile: str, seed: int) -> dict:
-    """What the marker of a complete synthetic output with these settings holds."""
+    """The settings the marker of a complete synthetic output with these settings holds."""
     return {"dataset": dataset, "generator_version": GENERATOR_VERSION, "profile": profile,
             "seed": int(seed)}
 
