@@ -10,7 +10,7 @@ import shutil
 
 import pytest
 
-from ssl_pose.run_dir import MODEL_CONFIG_FILE, SETTINGS_FILE, recorded_run
+from ssl_pose.run_dir import MODEL_CONFIG_FILE, SETTINGS_FILE, read_settings, recorded_run
 from ssl_pose.training import loop, resume
 from ssl_pose.training import settings as S
 
@@ -52,8 +52,55 @@ def test_a_changed_method_and_learning_rate_are_refused_before_settings_json_cha
     line = _one_line_error(train("--method=mean_teacher", "--learning_rate=0.5"))
     assert "method (--method): 'supervised' -> 'mean_teacher'" in line
     assert "optimizer.learning_rate (--learning_rate): 0.001 -> 0.5" in line
-    assert "--allow_changes=method,optimizer.learning_rate" in line
+    # the method decides what the checkpoint holds (mean teacher's teacher): no permission
+    # resumes it, so only the learning rate is offered
+    assert ("to change optimizer.learning_rate from that checkpoint on, add "
+            "--allow_changes=optimizer.learning_rate; method cannot change in a resumed run, as "
+            "such settings decide what the checkpoint holds") in line
     assert path.read_bytes() == before and path.stat().st_mtime_ns == mtime
+
+
+def test_allow_changes_refuses_a_setting_that_decides_the_checkpoint(train, run_copy):
+    path = run_copy / SETTINGS_FILE
+    before = path.read_bytes()
+    line = _one_line_error(train("--method=mean_teacher", "--allow_changes=method"))
+    assert ("--allow_changes names method, which a resumed run cannot change: such settings "
+            "decide what the checkpoint holds") in line
+    assert "Train a new run in another --model_dir" in line
+    assert path.read_bytes() == before
+
+
+@pytest.mark.parametrize("names, fixed", [
+    (["model.dropout", "loop.seed"], "model.dropout"),
+    (["dataset"], "dataset"),
+])
+def test_the_network_and_dataset_are_never_allowed_to_change(names, fixed):
+    with pytest.raises(ValueError, match=rf"--allow_changes names {fixed}, which a resumed run "
+                                         "cannot change"):
+        resume.check_allowed_names(names)
+
+
+@pytest.mark.parametrize("section, field, value, refused", [
+    ("loop", "precision", "mixed_float16", True),  # adds the loss scale to the optimizer
+    ("loop", "precision", "mixed_bfloat16", False),  # same variables, float32 weights
+    ("optimizer", "weight_average_decay", 0.999, True),  # adds the average's variables
+])
+def test_a_change_is_refused_only_when_it_changes_what_the_checkpoint_holds(
+        run_copy, section, field, value, refused):
+    values, _ = read_settings(str(run_copy))
+    assert (values["loop"]["precision"], values["optimizer"]["weight_average_decay"]) == (
+        "float32", None)
+    settings = S.from_dict(values)
+    changed = dataclasses.replace(settings, **{section: dataclasses.replace(
+        getattr(settings, section), **{field: value})})
+    name = f"{section}.{field}"
+    if refused:
+        with pytest.raises(resume.SettingsChangedError,
+                           match=rf"{name} cannot change in a resumed run"):
+            resume.check_resume(str(run_copy), changed, [name])
+    else:
+        accepted = resume.check_resume(str(run_copy), changed, [name])
+        assert [(c.path, c.old, c.new) for c in accepted.changes] == [(name, "float32", value)]
 
 
 @pytest.mark.parametrize("flag, expected", [
@@ -90,7 +137,7 @@ def test_allow_changes_resumes_and_records_each_change_at_the_step_resumed_from(
 def test_allow_changes_refuses_an_unknown_name_listing_the_valid_ones(train):
     line = _one_line_error(train("--allow_changes=learning_rate", "--learning_rate=0.002"))
     assert "unknown setting(s) learning_rate (--learning_rate sets optimizer.learning_rate)" in line
-    assert "valid names: dataset, method, model.base_features," in line
+    assert "valid names: optimizer.learning_rate, optimizer.beta_1," in line  # not model.*
 
 
 def test_allow_changes_refuses_a_name_that_did_not_change(train, run_copy):

@@ -16,6 +16,11 @@ each difference as ``name (--flag): old -> new`` and what to do) unless every di
   from the step resumed from on. A named setting must be a known field and must differ, so that
   the record never claims a change that did not happen.
 
+A change that decides what the checkpoint holds is refused even when named
+(``settings.FIXED_ON_RESUME``, the ``model`` section, ``loop.precision`` to or from
+mixed_float16, ``optimizer.weight_average_decay`` to or from None): the checkpoint of the old
+value cannot be restored into the new run, so the message says to train a new run instead.
+
 Folder paths (fields with ``path`` metadata, e.g. ``data.data_root``) compare as absolute
 paths. Every difference, free or allowed, is recorded at the step resumed from
 (:meth:`Resume.records`), so settings.json never claims its current value for the steps before
@@ -72,16 +77,41 @@ class Resume:
         return [*self.history, *(change.record(step) for change in self.changes)]
 
 
+_FIXED_BECAUSE = ("such settings decide what the checkpoint holds (the network, the method's "
+                  "state, the mixed_float16 loss scale, the weight average)")
+
+
+def _fixed_field(path: str) -> bool:
+    """Whether no change of the field at ``path`` can be resumed (module docstring)."""
+    return path in S.FIXED_ON_RESUME or path.split(".")[0] in S.FIXED_SECTIONS_ON_RESUME
+
+
+def _is_fixed(change: Change) -> bool:
+    """Whether ``change`` alters what the checkpoint holds (module docstring)."""
+    if change.path == "loop.precision":
+        return "mixed_float16" in (change.old, change.new)
+    if change.path == "optimizer.weight_average_decay":
+        return (change.old is None) != (change.new is None)
+    return _fixed_field(change.path)
+
+
 def check_allowed_names(names: Iterable[str]) -> tuple[str, ...]:
-    """``names`` as a tuple; ValueError listing the valid field names for an unknown one."""
+    """``names`` as a tuple; ValueError listing the valid field names for an unknown one, and
+    naming a field no resumption may change (``settings.FIXED_ON_RESUME``, ``model.*``)."""
     names = tuple(names)
-    known = [leaf.path for leaf in S.leaves()]
-    unknown = [name for name in names if name not in known]
+    leaves = S.leaves()
+    unknown = [name for name in names if name not in [leaf.path for leaf in leaves]]
     if unknown:
-        by_flag = {flag: leaf.path for leaf in S.leaves() for flag in leaf.flags}
+        by_flag = {flag: leaf.path for leaf in leaves for flag in leaf.flags}
         hints = "".join(f" (--{n} sets {by_flag[n]})" for n in unknown if n in by_flag)
+        valid = [leaf.path for leaf in leaves if not _fixed_field(leaf.path)]
         raise ValueError(f"--allow_changes names unknown setting(s) {', '.join(unknown)}"
-                         f"{hints}; valid names: {', '.join(known)}")
+                         f"{hints}; valid names: {', '.join(valid)}")
+    fixed = [name for name in names if _fixed_field(name)]
+    if fixed:
+        raise ValueError(f"--allow_changes names {', '.join(fixed)}, which a resumed run cannot "
+                         f"change: {_FIXED_BECAUSE}. Train a new run in another --model_dir "
+                         f"({_DOC})")
     return names
 
 
@@ -173,15 +203,21 @@ def check_resume(model_dir: str, settings: S.TrainSettings, allow_changes: Itera
     path = os.path.join(model_dir, SETTINGS_FILE)
     values, history = read_settings(model_dir)
     changes = differences(values, settings, path, unknown)
-    refused = [c for c in changes if c.path not in allowed and not _is_free(c, values, settings)]
+    refused = [c for c in changes if _is_fixed(c)
+               or (c.path not in allowed and not _is_free(c, values, settings))]
     if refused:
-        names = ",".join(c.path for c in refused)
+        fixed = [c.path for c in refused if _is_fixed(c)]
+        names = ",".join(c.path for c in refused if not _is_fixed(c))
+        can_allow = (f"to change {'them' if not fixed else names} from that checkpoint on, add "
+                     f"--allow_changes={names}; " if names else "")
+        cannot = (f"{', '.join(fixed)} cannot change in a resumed run, as "
+                  f"{_FIXED_BECAUSE}; " if fixed else "")
         raise SettingsChangedError(
             f"{model_dir!r} holds a run (latest checkpoint {os.path.basename(checkpoint)}) "
             f"whose {SETTINGS_FILE} records other settings: "
             f"{'; '.join(_describe(c) for c in refused)}. To resume it, give the recorded "
-            f"values (or leave those flags out); to change them from that checkpoint on, add "
-            f"--allow_changes={names}; or train a new run in another --model_dir ({_DOC})")
+            f"values (or leave those flags out); {can_allow}{cannot}or train a new run in "
+            f"another --model_dir ({_DOC})")
     changed = {c.path for c in changes}
     unchanged = [name for name in allowed if name not in changed and name not in unknown]
     if unchanged:

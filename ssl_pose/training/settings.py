@@ -58,6 +58,14 @@ CROP_INPUT_SIZE = config.CROP_INPUT_SIZE
 FREE_ON_RESUME = ("loop.checkpoint_every", "loop.max_checkpoints", "loop.summary_every",
                   "loop.image_summary_every", "loop.log_every")
 ITERATIONS = "loop.iterations"
+# The fields no resumption may change, --allow_changes or not: they decide what the run's
+# checkpoint holds (the network, the method's own state such as mean teacher's teacher), so a
+# checkpoint of the old value cannot be restored into the new run. Two fields do so for some
+# changes only (``ssl_pose.training.resume``): ``loop.precision`` to or from mixed_float16
+# (its loss scale is optimizer state) and ``optimizer.weight_average_decay`` to or from None
+# (the average is checkpoint state).
+FIXED_ON_RESUME = ("dataset", "method")
+FIXED_SECTIONS_ON_RESUME = ("model",)
 
 
 def setting(default, flag: str | tuple[str, ...] | None = None, help: str = "", *,
