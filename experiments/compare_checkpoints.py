@@ -411,7 +411,8 @@ def _report(pair, sides, spec, source, input_size, size_from, output_dir):
               "joints": list(spec.joint_names),
               "rmit_crops": FLAGS.rmit_crops, "input_size": list(input_size),
               "input_size_from": size_from, "frames": len(frames),
-              "skipped_frames": pair.a.skipped}
+              "skipped_frames": pair.a.skipped,
+              "nonfinite_frames": {"a": pair.a.nonfinite, "b": pair.b.nonfinite}}
     text = _markdown(header, rows, stats, worst, spec)
     print("\n" + text)
     summary = {**header, "difference": "B - A", "metrics": rows, "maps_and_tv": stats,

@@ -242,6 +242,7 @@ def _write_outputs(result, spec, source, described, output_dir, report):
                "tv_boost": FLAGS.tv_boost, "joints": list(spec.joint_names),
                "rmit_crops": FLAGS.rmit_crops,
                "frames": len(result.frames), "skipped_frames": result.skipped,
+               "nonfinite_frames": result.nonfinite,
                "map_mse": result.map_mse, "postprocess": postprocess_record(result, spec),
                "shared_joints": result.shared_joints, "groups": result.groups,
                "tv_report": report}
@@ -342,6 +343,10 @@ def main(argv):
     print(format_table(result, spec))
     print(f"map MSE {result.map_mse:.6f}; frames skipped {result.skipped}; parse "
           f"'{FLAGS.parse}', joints shared by two instruments {result.shared_joints}")
+    if result.nonfinite:
+        print(f"warning: {result.nonfinite} of {len(result.frames)} frames had NaN or Inf in "
+              "their output maps (a diverged or overflowing network): parsed as no detection, "
+              "so their labels count as misses and the map MSE is not finite")
     report = evaluation.tv_report(result.frames)
     print("mean error by TV quartile (low TV = low confidence):")
     for row in report:

@@ -48,12 +48,14 @@ class ParsedFrame:
     ``instruments``: float64 ``(n, J, 2)`` (x, y) original-frame pixels, NaN for joints not
     found, best first; ``scores``: ``(n,)``; ``limb_pairs``: the multi parse's
     ``MultiParse.limb_pairs_xy`` (the ``original`` metric rule's fallback), None for the
-    single parse.
+    single parse; ``nonfinite``: the maps held NaN or Inf (a diverged or overflowing
+    network), so nothing was parsed and ``instruments`` is empty.
     """
 
     instruments: np.ndarray
     scores: np.ndarray
     limb_pairs: list | None
+    nonfinite: bool = False
 
 
 def parse_maps(maps: np.ndarray, tv: float, spec: config.DatasetSpec,
@@ -65,8 +67,11 @@ def parse_maps(maps: np.ndarray, tv: float, spec: config.DatasetSpec,
     variation, which gates the connection-map high-boost when ``tv_boost`` (the multi parse
     only); ``window``: the (x0, y0, x1, y1) frame-pixel crop the maps cover, None for the
     whole frame; ``frame_size``: (height, width) of that whole frame, None for the dataset's
-    (``spec.frame_size``).
+    (``spec.frame_size``). Maps holding NaN or Inf give an empty parse marked ``nonfinite``
+    (the caller counts it) instead of an error, so one such frame never ends a long run.
     """
+    if not np.isfinite(maps).all():
+        return ParsedFrame(np.zeros((0, spec.num_joints, 2)), np.zeros(0), None, nonfinite=True)
     frame_size, offset = frame_size or spec.frame_size, np.zeros(2)
     if window is not None:
         x0, y0, x1, y1 = window
@@ -94,7 +99,10 @@ class FrameResult:
 class EvaluationResult:
     """Metrics of a split: ``groups[name]`` is ``metrics.summarize`` of that sequence group;
     ``postprocess`` the settings the frames were parsed with (after ``scaled_postprocess``);
-    ``shared_joints`` the sum of ``shared_joints`` over the frames."""
+    ``shared_joints`` the sum of ``shared_joints`` over the frames; ``skipped`` the frames
+    not evaluated (unreadable, or not in any batch); ``nonfinite`` the evaluated frames whose
+    maps held NaN or Inf, parsed as no detection (their labels count as misses, their maps
+    enter the map MSE, which is then not finite)."""
 
     rule: str
     groups: dict
@@ -103,6 +111,7 @@ class EvaluationResult:
     skipped: int
     postprocess: PostprocessSettings
     shared_joints: int
+    nonfinite: int = 0
 
 
 def scaled_postprocess(settings: PostprocessSettings, spec: config.DatasetSpec, input_size,
@@ -195,13 +204,14 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
                               settings.scale_postprocess_sizes, crops=windows is not None)
     by_index: dict[int, FrameResult] = {}
     fallbacks: dict[int, list] = {}
-    sq_sum, mse_frames = 0.0, 0
+    sq_sum, mse_frames, nonfinite = 0.0, 0, 0
     for index, maps, target_maps in batches:
         tvs = confidence.total_variation_np(maps)
         for i, row in enumerate(np.asarray(index)):
             record = records[int(row)]
             window = None if windows is None else windows[int(row)]
             parsed = parse_maps(maps[i], tvs[i], spec, post, settings.tv_boost, input_size, window)
+            nonfinite += parsed.nonfinite
             if parsed.limb_pairs is not None:
                 fallbacks[int(row)] = parsed.limb_pairs
             error, missed = frame_error(parsed.instruments, record.keypoints)
@@ -227,15 +237,18 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
     skipped += len(records) - len(covered)
     mse = sq_sum / mse_frames if mse_frames else float("nan")
     shared = sum(shared_joints(f.instruments) for f in frames)
-    return EvaluationResult(settings.rule, groups, mse, frames, skipped, post, shared)
+    return EvaluationResult(settings.rule, groups, mse, frames, skipped, post, shared,
+                            nonfinite)
 
 
 def tv_report(frames: list[FrameResult], bins: int = 4) -> list[dict]:
     """Mean frame error and miss count per TV quantile bin, lowest TV first.
 
     The paper's claim is that low TV means low confidence: the error should fall (and misses
-    drop) from the first bin to the last.
+    drop) from the first bin to the last. Frames whose TV is not finite (non-finite maps,
+    ``EvaluationResult.nonfinite``) have no place among the quantiles and are left out.
     """
+    frames = [f for f in frames if np.isfinite(f.tv)]
     if not frames:
         return []
     tv = np.array([f.tv for f in frames])
