@@ -207,11 +207,12 @@ def check_writable(folder: str) -> None:
                           "change its permissions") from None
 
 
-def check_free_space(folder: str, need: int) -> None:
-    """RunDirError naming ``folder`` when its disk has fewer than ``need`` bytes free
+def check_free_space(folder: str, need: int, what: str = "a checkpoint") -> None:
+    """RunDirError naming ``folder`` and ``what`` (the saves ``need`` is for, e.g. "a
+    checkpoint, best/ and averaged/") when its disk has fewer than ``need`` bytes free
     (``shutil.disk_usage``)."""
     free = shutil.disk_usage(_nearest_existing(folder)).free
     if free < need:
-        raise RunDirError(f"not enough free disk space in {folder!r} for a checkpoint: one "
-                          f"needs about {need} bytes, {free} are free; free some space or "
-                          "give a run directory on another disk")
+        raise RunDirError(f"not enough free disk space in {folder!r} for {what}: about "
+                          f"{need} bytes are needed, {free} are free; free some space or give a "
+                          "run directory on another disk")

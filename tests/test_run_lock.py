@@ -252,9 +252,31 @@ def test_free_space_below_the_need_is_refused_with_both_figures(tmp_path, monkey
                         lambda path: usage._replace(free=999))
     run_lock.check_free_space(str(tmp_path), 999)
     with pytest.raises(RunDirError, match=re.escape(
-            f"not enough free disk space in '{tmp_path}' for a checkpoint: one needs about "
-            "1000 bytes, 999 are free")):
+            f"not enough free disk space in '{tmp_path}' for a checkpoint: about 1000 bytes "
+            "are needed, 999 are free")):
         run_lock.check_free_space(str(tmp_path), 1000)
+
+
+@pytest.mark.slow
+def test_the_free_space_needed_counts_best_and_averaged_weights(
+        run_in_process, smoke_endovis_root, tmp_path, monkeypatch):
+    run = tmp_path / "run"
+    usage = run_lock.shutil.disk_usage(tmp_path)
+    monkeypatch.setattr(run_lock.shutil, "disk_usage", lambda path: usage._replace(free=1000))
+    proc = run_in_process("train", *tiny_flags(
+        smoke_endovis_root, run, "--iterations=2", "--eval_every=1", "--best_metric=map_mse",
+        "--best_mode=min", "--weight_average_decay=0.9"), expect_ok=False)
+    assert proc.returncode == 1
+    message = proc.stderr.strip()
+    assert (f"not enough free disk space in '{run}' for a checkpoint, best/ and averaged/: "
+            "about ") in message
+    model = build_dau_net(**load_model_config(str(run)))
+    weights = sum(w.numpy().nbytes for w in model.weights)
+    trainable = sum(w.numpy().nbytes for w in model.trainable_weights)
+    # training state (weights, two Adam moments, the average's shadow) + best/ + averaged/
+    need = int(re.search(r"about (\d+) bytes", message).group(1))
+    assert need >= weights + 2 * trainable + trainable + 2 * weights
+    assert tf.train.latest_checkpoint(str(run)) is None
 
 
 # --- two trainings, one run directory -------------------------------------------------------
@@ -319,7 +341,7 @@ def test_a_live_run_refuses_a_second_and_a_killed_one_is_taken_over(
     assert third.returncode == 1
     message = third.stderr.strip()
     assert re.fullmatch(rf"experiments\.train: not enough free disk space in '{run}' for a "
-                        r"checkpoint: one needs about \d+ bytes, 1000 are free; .*", message)
+                        r"checkpoint: about \d+ bytes are needed, 1000 are free; .*", message)
     model = build_dau_net(**load_model_config(str(run)))
     weights_and_adam_moments = 3 * sum(w.numpy().nbytes for w in model.trainable_weights)
     assert int(re.search(r"about (\d+) bytes", message).group(1)) >= weights_and_adam_moments

@@ -509,16 +509,28 @@ def _run_steps(trainer: Trainer, dataset_fn, end: int, iterations: int,
     return history
 
 
+def _bytes_to_save(trainer: Trainer, best) -> tuple[int, str]:
+    """``(bytes, what)``: the room the run's saves take at once, a training checkpoint plus
+    the model's weights for ``best/`` (when ``best`` keeps it) and ``averaged/`` (when the run
+    averages its weights), and those saves in words."""
+    need = checkpointing.checkpoint_bytes(trainer.saver.checkpoint)
+    model = checkpointing.checkpoint_bytes(tf.train.Checkpoint(model=trainer.model))
+    extra = [name for name, kept in ((f"{BEST_DIR}/", best is not None),
+                                     (f"{AVERAGED_DIR}/", trainer.average is not None)) if kept]
+    names = ["a checkpoint", *extra]
+    what = names[0] if not extra else f"{', '.join(names[:-1])} and {names[-1]}"
+    return need + model * len(extra), what
+
+
 def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config, model_fn,
            stop_at_step, progress_stream, resume) -> TrainResult:
     loop = settings.loop
     trainer = Trainer(settings, model_dir, strategy, chief, config, model_fn, resume)
-    if chief:
-        run_lock.check_free_space(
-            model_dir, checkpointing.checkpoint_bytes(trainer.saver.checkpoint))
     best = (checkpointing.BestCheckpoint(model_dir, trainer.model, config, loop.best_metric,
                                          loop.best_mode, is_chief=chief)
             if loop.best_metric and evaluate_fn is not None else None)
+    if chief:
+        run_lock.check_free_space(model_dir, *_bytes_to_save(trainer, best))
     summaries = TrainingSummaries(model_dir, trainer.model, settings.spec, enabled=chief)
     progress = Progress(loop.iterations, trainer.start, progress_stream, loop.log_every)
     stop = SignalStop(progress)
