@@ -487,8 +487,8 @@ class TableBuilder:
                 lines.append(
                     f"Sweep scale: this table's {len(specs)} models are trained smaller than "
                     f"the {dataset} models of the other tables ({main.input_size[0]}x"
-                    f"{main.input_size[1]} inputs, {main.iterations} iterations) so that the "
-                    "table fits the profile's time budget; compare its rows with each other.")
+                    f"{main.input_size[1]} inputs, {main.iterations} iterations), as it trains "
+                    "many; compare its rows with each other, not with those tables.")
             lines.append(f"Data ({dataset}): {data.description(dataset)}.")
         if any(data.is_synthetic(d) for d in {s.dataset for s in table.runs()}):
             lines.append("SYNTHETIC data: our numbers are not comparable with the paper's.")
