@@ -15,8 +15,8 @@ mapping of ``ssl_pose.coords``). Decoding, inference and parsing run at once
 Writes into --output (``ssl_pose.pose_output`` describes the folder): ``poses.json`` (the
 schema of ``evaluate --predictions``, plus each frame's TV band and each joint's map value),
 ``poses.csv`` (one row per frame, instrument and joint: x, y in frame pixels and the joint's
-map value, with the frame's TV and its band: confident / uncertain / low, the bands of
-``ssl_pose.video_prediction``), ``skipped.csv`` (frames that could not be decoded: skipped,
+map value, with the frame's TV and its band: confident / uncertain / low, or nonfinite for maps
+holding NaN or Inf, the bands of ``ssl_pose.video_prediction``), ``skipped.csv`` (frames that could not be decoded: skipped,
 counted in the summary line and listed there), and ``chunks/``, the per-chunk results the pose
 files are assembled from. --overlay_video writes the parsed skeletons drawn on the frames, at
 their own size, with the frame's TV and band (``viz.draw_prediction``, as evaluate's
@@ -271,6 +271,10 @@ def _finish(source, predictor, done: int, seconds: float) -> int:
               f"{read} were read")
     listed = ", ".join(str(s["frame"]) for s in skipped[:10]) + (" ..." if len(skipped) > 10
                                                                  else "")
+    nonfinite = sum(f["tv_band"] == "nonfinite" for f in frames)
+    if nonfinite:
+        print(f"warning: {nonfinite} of {len(frames)} frames had NaN or Inf in their output maps "
+              "(a diverged or overflowing network): no instrument, band 'nonfinite'")
     print(f"{len(frames)} frames predicted, {len(skipped)} skipped"
           + (f" (frames {listed}; {pose_output.SKIPPED_CSV})" if skipped else "")
           + f"; {done / seconds if seconds > 0 else float('nan'):.1f} frames/s this run; "

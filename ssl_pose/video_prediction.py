@@ -18,7 +18,9 @@ output size (``confidence.paper_output_size``) and moved to the network's input 
 - ``uncertain``: not confident, but TV above the lower end of the band in which the
   post-processing treats the maps as uncertain and high-boosts the connection maps (700);
   with the paper's values only multi-instrument frames with 700 < TV <= 1000 fall here;
-- ``low``: the rest.
+- ``low``: the rest;
+- ``nonfinite``: the maps held NaN or Inf (a diverged or overflowing network), so their TV is
+  not a number and the parse found no instrument (``evaluation.parse_maps``).
 
 The paper defines no such bands: they name where a frame's TV lies against the thresholds it
 uses for pseudo-labelling and for the post-processing.
@@ -26,6 +28,7 @@ uses for pseudo-labelling and for the post-processing.
 from __future__ import annotations
 
 import dataclasses
+import math
 import queue
 import threading
 from typing import Callable
@@ -39,7 +42,7 @@ from ssl_pose.predictions import instrument_entry
 from ssl_pose.pseudo_labelling import ConfidenceRule
 from ssl_pose.video import Frame, FrameSource
 
-BANDS = ("confident", "uncertain", "low")
+BANDS = ("confident", "uncertain", "low", "nonfinite")
 QUEUE_BATCHES = 2
 _END = object()
 
@@ -61,6 +64,8 @@ class TVBands:
 
     def band(self, tv: float, n_instruments: int) -> str:
         """The band of a frame of total variation ``tv`` with ``n_instruments`` parsed."""
+        if not math.isfinite(tv):
+            return "nonfinite"
         if self.rule.is_confident(tv, n_instruments):
             return "confident"
         return "uncertain" if tv > self.uncertain_above else "low"

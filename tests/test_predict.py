@@ -21,7 +21,7 @@ from ssl_pose import config, pose_output
 from ssl_pose.data import sources
 from ssl_pose.data.targets import render_targets
 from ssl_pose.predictor import Predictor
-from ssl_pose.video_prediction import TVBands, map_values
+from ssl_pose.video_prediction import TVBands, frame_entry, map_values
 
 WIDTH, HEIGHT = 300, 200
 CSV_HEADER = ["frame", "image_path", "tv", "tv_band", "instrument", "score", "joint", "x", "y",
@@ -184,6 +184,23 @@ def test_tv_bands_are_the_papers_thresholds_moved_to_the_input_size():
         "confident", "uncertain", "uncertain", "low"]
     assert [bands.band(tv, n) for tv, n in ((51, 1), (50, 1), (51, 0), (100, 1))] == [
         "confident", "low", "confident", "confident"]
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_frame_with_nonfinite_maps_gets_no_instrument_and_its_own_band(bad):
+    from ssl_pose import confidence
+    from ssl_pose.video import Frame
+
+    predictor = Predictor.oracle(config.ENDOVIS_SPEC, (32, 40))
+    maps = np.zeros((1, 32, 40, config.ENDOVIS_SPEC.num_maps), np.float32)
+    maps[0, 3, 4, 2] = bad
+    tvs = confidence.total_variation_np(maps)
+    (parsed,) = predictor.parse(maps, tvs)
+    frame = Frame(0, np.zeros((HEIGHT, WIDTH, 3), np.uint8))
+    entry = frame_entry(frame, maps[0], tvs[0], parsed, TVBands.of(predictor), predictor)
+    assert parsed.nonfinite and entry["instruments"] == []
+    assert entry["tv_band"] == "nonfinite" and not np.isfinite(entry["tv"])
+    assert TVBands.of(predictor).band(float("nan"), 0) == "nonfinite"
 
 
 def test_map_value_is_the_joints_map_at_the_nearest_input_pixel():
