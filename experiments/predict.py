@@ -16,9 +16,9 @@ Writes into --output (``ssl_pose.pose_output`` describes the folder): ``poses.js
 schema of ``evaluate --predictions``, plus each frame's TV band and each joint's map value),
 ``poses.csv`` (one row per frame, instrument and joint: x, y in frame pixels and the joint's
 map value, with the frame's TV and its band: confident / uncertain / low, or nonfinite for maps
-holding NaN or Inf, the bands of ``ssl_pose.video_prediction``), ``skipped.csv`` (frames that could not be decoded: skipped,
-counted in the summary line and listed there), and ``chunks/``, the per-chunk results the pose
-files are assembled from. --overlay_video writes the parsed skeletons drawn on the frames, at
+holding NaN or Inf, the bands of ``ssl_pose.video_prediction``), ``skipped.csv`` (frames that
+could not be decoded: skipped, counted in the summary line and listed there), and ``chunks/``,
+the per-chunk results the pose files are assembled from. --overlay_video writes the parsed skeletons drawn on the frames, at
 their own size, with the frame's TV and band (``viz.draw_prediction``, as evaluate's
 --overlays); it has one frame per decoded frame and shows the per-frame poses.
 

@@ -172,7 +172,7 @@ def _files_under(root: str) -> list[str]:
 def files_not_written(root: str) -> list[str] | None:
     """The files under the synthetic output ``root`` that its marker does not list (sorted
     relative paths), i.e. files the generator did not write; None when the marker lists no
-    files (written by generator version 2 or earlier, before the list was kept)."""
+    files (written before the generator kept the list)."""
     listed = read_marker(root).get("files")
     if listed is None:
         return None
