@@ -31,6 +31,11 @@ model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mi
   (64 -> 64 channels, same size and precision) timed in the same run, the rate this CPU
   attains; the process's peak resident memory; and whether TensorFlow's oneDNN kernels are
   on (``ssl_pose.hardware``). Only ratios within one run compare well on a shared host.
+
+vat: one step of the training loop's VAT Trainer (exact power method, one power iteration, as
+  Tables 7 and 8 train it) and one of its supervised Trainer, float32 at batch 5 on the same
+  batch, at the size the model_* flags give; first-call, median and least time of each, and
+  the ratio of the medians (the cost of one VAT step in supervised steps).
 """
 from __future__ import annotations
 
@@ -61,12 +66,12 @@ def define_flags():
     flags.DEFINE_list("what", ["all"], f"Benchmarks to run: all or some of {sorted(BENCHMARKS)}.")
     flags.DEFINE_integer("repeats", 200, "Timed calls per measurement.", lower_bound=1)
     flags.DEFINE_integer("seed", 0, "Seed of the noise added to the rendered maps.")
-    flags.DEFINE_integer("model_repeats", 5, "model: timed calls per figure.", lower_bound=1)
-    flags.DEFINE_integer("model_base_features", 64, "model: DAU-Net base features.",
+    flags.DEFINE_integer("model_repeats", 5, "model, vat: timed calls per figure.", lower_bound=1)
+    flags.DEFINE_integer("model_base_features", 64, "model, vat: DAU-Net base features.",
                          lower_bound=1)
-    flags.DEFINE_integer("model_depth", 3, "model: DAU-Net resolution levels.", lower_bound=2)
-    flags.DEFINE_integer("model_height", 256, "model: input height.", lower_bound=1)
-    flags.DEFINE_integer("model_width", 320, "model: input width.", lower_bound=1)
+    flags.DEFINE_integer("model_depth", 3, "model, vat: DAU-Net resolution levels.", lower_bound=2)
+    flags.DEFINE_integer("model_height", 256, "model, vat: input height.", lower_bound=1)
+    flags.DEFINE_integer("model_width", 320, "model, vat: input width.", lower_bound=1)
     flags.DEFINE_list("model_precisions", list(MODEL_PRECISIONS),
                       f"model: the precisions timed, some of {list(MODEL_PRECISIONS)} (on a CPU "
                       "without native bfloat16, mixed_bfloat16 times TensorFlow's emulation).")
@@ -198,6 +203,36 @@ def _time_calls(fn, repeats: int) -> dict[str, float]:
     return {"first_s": first, "median_s": float(np.median(times)), "min_s": float(min(times))}
 
 
+def _trainer(method: str, precision: str, base_features: int, depth: int, height: int,
+             width: int, seed: int, run_dir: str):
+    """``(settings, loop.Trainer)`` of ``method`` at batch 5, its run files in ``run_dir``."""
+    import tensorflow as tf
+
+    from ssl_pose.training import loop
+    from ssl_pose.training import settings as S
+
+    settings = S.resolve(S.TrainSettings(
+        method=method,
+        model=S.ModelSettings(base_features=base_features, depth=depth),
+        data=S.DataSettings(input_size=(height, width)),
+        loop=S.LoopSettings(batch_size=5, seed=seed, precision=precision)))
+    return settings, loop.Trainer(settings, run_dir, tf.distribute.get_strategy(), chief=True,
+                                  config=loop.model_config(settings), model_fn=None)
+
+
+def _training_batch(settings, rng) -> dict:
+    """A batch of 5 at the settings' input size: uniform images in [-1, 1] and targets, all
+    samples labelled (the loss terms cost the same for any mask)."""
+    import tensorflow as tf
+
+    height, width = settings.data.input_size
+
+    def uniform(channels):
+        return tf.constant(rng.uniform(-1, 1, (5, height, width, channels)), tf.float32)
+    return {"image": uniform(3), "targets": uniform(settings.spec.num_maps),
+            "label_mask": tf.ones([5])}
+
+
 def _model_step_fns(precision: str, base_features: int, depth: int, height: int, width: int,
                     seed: int, run_dir: str) -> dict:
     """Callables of one precision: 3x3 convolution, inference b1 / b8, and the training loop's
@@ -205,15 +240,8 @@ def _model_step_fns(precision: str, base_features: int, depth: int, height: int,
     import keras
     import tensorflow as tf
 
-    from ssl_pose.training import loop
-    from ssl_pose.training import settings as S
-
-    settings = S.resolve(S.TrainSettings(
-        model=S.ModelSettings(base_features=base_features, depth=depth),
-        data=S.DataSettings(input_size=(height, width)),
-        loop=S.LoopSettings(batch_size=5, seed=seed, precision=precision)))
-    trainer = loop.Trainer(settings, run_dir, tf.distribute.get_strategy(), chief=True,
-                           config=loop.model_config(settings), model_fn=None)
+    settings, trainer = _trainer("supervised", precision, base_features, depth, height, width,
+                                 seed, run_dir)
     old = keras.mixed_precision.global_policy()
     keras.mixed_precision.set_global_policy(precision)
     try:
@@ -226,8 +254,7 @@ def _model_step_fns(precision: str, base_features: int, depth: int, height: int,
         return tf.constant(rng.uniform(-1, 1, (batch, height, width, channels)), tf.float32)
 
     conv_input, b1, b8 = frames(1, 64), frames(1, 3), frames(8, 3)
-    batch = {"image": frames(5, 3), "targets": frames(5, settings.spec.num_maps),
-             "label_mask": tf.ones([5])}
+    batch = _training_batch(settings, rng)
     model = trainer.model
     infer = tf.function(lambda x: model(x, training=False), autograph=False)
     return {
@@ -288,6 +315,33 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
     return results
 
 
+def bench_vat(repeats: int, seed: int, base_features: int = 64, depth: int = 3,
+              height: int = 256, width: int = 320) -> dict[str, dict[str, float]]:
+    """The VAT and supervised training steps, float32 (module docstring).
+
+    Returns ``{"vat step b5": {...}, "supervised step b5": {...}}`` of ``_time_calls``' figures
+    and ``{"vat": {"median_ratio"}}``, the VAT step's median over the supervised one's.
+    """
+    rng = np.random.default_rng(seed)
+    print(f"vat: DAU-Net-{base_features}-{depth} at {height} x {width}, float32, batch 5, "
+          f"{repeats} timed calls; load average {os.getloadavg()[0]:.1f} on "
+          f"{os.cpu_count()} CPUs")
+    results: dict[str, dict[str, float]] = {}
+    for method in ("vat", "supervised"):
+        with tempfile.TemporaryDirectory(prefix="ssl-pose-bench-") as run_dir:
+            settings, trainer = _trainer(method, "float32", base_features, depth, height,
+                                         width, seed, run_dir)
+            batch = _training_batch(settings, rng)
+            figures = _time_calls(lambda: trainer.train_step(batch), repeats)
+        results[f"{method} step b5"] = figures
+        print(f"  {method:10s} step b5   first {figures['first_s']:7.3f} s   median "
+              f"{figures['median_s']:7.3f} s   min {figures['min_s']:7.3f} s")
+    ratio = results["vat step b5"]["median_s"] / results["supervised step b5"]["median_s"]
+    print(f"  a VAT step costs {ratio:.2f} supervised steps (medians)")
+    results["vat"] = {"median_ratio": ratio}
+    return results
+
+
 def bench_predict(checkpoint: str, input_path: str, batch_size: int = 8) -> dict[str, float]:
     """Frames per second of the predict pipeline, end to end (module docstring).
 
@@ -315,7 +369,7 @@ def bench_predict(checkpoint: str, input_path: str, batch_size: int = 8) -> dict
 
 
 BENCHMARKS = {"model": bench_model, "pipeline": bench_pipeline, "postprocess": bench_postprocess,
-              "predict": bench_predict}
+              "predict": bench_predict, "vat": bench_vat}
 
 
 def main(argv):
@@ -336,6 +390,9 @@ def main(argv):
             bench_model(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
                         FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width,
                         tuple(FLAGS.model_precisions))
+        elif name == "vat":
+            bench_vat(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
+                      FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width)
         else:
             BENCHMARKS[name](repeats=FLAGS.repeats, seed=FLAGS.seed)
 

@@ -1,5 +1,5 @@
-"""experiments.benchmark: the model figures' timing protocol and the FLOP rates it derives, and
-its flags' ranges."""
+"""experiments.benchmark: the model figures' timing protocol and the FLOP rates it derives, the
+VAT step figures, and its flags' ranges."""
 import pytest
 
 from experiments import benchmark
@@ -34,6 +34,22 @@ def test_model_figures_derive_gflop_rates_from_the_median_times(capsys):
     assert "DAU-Net-4-3 at 32 x 40" in printed and "float32        training step b5" in printed
     # The test process imported ssl_pose first, as the commands do.
     assert "TensorFlow's oneDNN kernels on" in printed
+
+
+@pytest.mark.slow
+def test_vat_figures_time_both_trainers_and_give_the_ratio_of_their_medians(capsys):
+    results = benchmark.bench_vat(repeats=1, seed=0, base_features=4, depth=2, height=16,
+                                  width=20)
+    vat, supervised = results["vat step b5"], results["supervised step b5"]
+    for figures in (vat, supervised):
+        assert set(figures) == {"first_s", "median_s", "min_s"}
+        assert 0 < figures["min_s"] <= figures["median_s"]
+    assert results["vat"]["median_ratio"] == pytest.approx(
+        vat["median_s"] / supervised["median_s"])
+    printed = capsys.readouterr().out
+    assert "vat: DAU-Net-4-2 at 16 x 20, float32, batch 5, 1 timed calls" in printed
+    assert "  vat        step b5" in printed and "  supervised step b5" in printed
+    assert f"a VAT step costs {results['vat']['median_ratio']:.2f} supervised steps" in printed
 
 
 @pytest.mark.parametrize("flag", ["--repeats=0", "--model_repeats=0", "--model_depth=1",
