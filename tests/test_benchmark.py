@@ -36,10 +36,35 @@ def test_model_figures_derive_gflop_rates_from_the_median_times(capsys):
     assert "TensorFlow's oneDNN kernels on" in printed
 
 
-@pytest.mark.slow
-def test_vat_figures_time_both_trainers_and_give_the_ratio_of_their_medians(capsys):
-    results = benchmark.bench_vat(repeats=1, seed=0, base_features=4, depth=2, height=16,
+def test_vat_figures_time_each_methods_step_and_give_the_ratio_of_their_medians(monkeypatch,
+                                                                                capsys):
+    """The protocol, with stand-in trainers: a real VAT step's graph costs half a minute to
+    trace, and the loop's VAT step is tested in test_training_methods.py."""
+    from ssl_pose.training import settings as S
+
+    requested, calls = [], []
+
+    class Trainer:
+        def __init__(self, method):
+            self.method = method
+
+        def train_step(self, batch):
+            calls.append((self.method, tuple(batch["image"].shape),
+                          tuple(batch["targets"].shape)))
+
+    def trainer(method, precision, base_features, depth, height, width, seed, run_dir):
+        requested.append((method, precision, base_features, depth, height, width))
+        settings = S.resolve(S.TrainSettings(method=method,
+                                             data=S.DataSettings(input_size=(height, width))))
+        return settings, Trainer(method)
+
+    monkeypatch.setattr(benchmark, "_trainer", trainer)
+    results = benchmark.bench_vat(repeats=3, seed=0, base_features=4, depth=2, height=16,
                                   width=20)
+    assert requested == [("vat", "float32", 4, 2, 16, 20), ("supervised", "float32", 4, 2, 16, 20)]
+    # each: a first call, an untimed one, then the timed ones, on one batch of 5 EndoVis frames
+    assert calls == ([("vat", (5, 16, 20, 3), (5, 16, 20, 9))] * 5
+                     + [("supervised", (5, 16, 20, 3), (5, 16, 20, 9))] * 5)
     vat, supervised = results["vat step b5"], results["supervised step b5"]
     for figures in (vat, supervised):
         assert set(figures) == {"first_s", "median_s", "min_s"}
@@ -47,7 +72,7 @@ def test_vat_figures_time_both_trainers_and_give_the_ratio_of_their_medians(caps
     assert results["vat"]["median_ratio"] == pytest.approx(
         vat["median_s"] / supervised["median_s"])
     printed = capsys.readouterr().out
-    assert "vat: DAU-Net-4-2 at 16 x 20, float32, batch 5, 1 timed calls" in printed
+    assert "vat: DAU-Net-4-2 at 16 x 20, float32, batch 5, 3 timed calls" in printed
     assert "  vat        step b5" in printed and "  supervised step b5" in printed
     assert f"a VAT step costs {results['vat']['median_ratio']:.2f} supervised steps" in printed
 
