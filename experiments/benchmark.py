@@ -322,7 +322,6 @@ def bench_vat(repeats: int, seed: int, base_features: int = 64, depth: int = 3,
     Returns ``{"vat step b5": {...}, "supervised step b5": {...}}`` of ``_time_calls``' figures
     and ``{"vat": {"median_ratio"}}``, the VAT step's median over the supervised one's.
     """
-    rng = np.random.default_rng(seed)
     print(f"vat: DAU-Net-{base_features}-{depth} at {height} x {width}, float32, batch 5, "
           f"{repeats} timed calls; load average {os.getloadavg()[0]:.1f} on "
           f"{os.cpu_count()} CPUs")
@@ -331,7 +330,7 @@ def bench_vat(repeats: int, seed: int, base_features: int = 64, depth: int = 3,
         with tempfile.TemporaryDirectory(prefix="ssl-pose-bench-") as run_dir:
             settings, trainer = _trainer(method, "float32", base_features, depth, height,
                                          width, seed, run_dir)
-            batch = _training_batch(settings, rng)
+            batch = _training_batch(settings, np.random.default_rng(seed))  # same for both
             figures = _time_calls(lambda: trainer.train_step(batch), repeats)
         results[f"{method} step b5"] = figures
         print(f"  {method:10s} step b5   first {figures['first_s']:7.3f} s   median "

@@ -1,5 +1,6 @@
 """experiments.benchmark: the model figures' timing protocol and the FLOP rates it derives, the
 VAT step figures, and its flags' ranges."""
+import numpy as np
 import pytest
 
 from experiments import benchmark
@@ -42,7 +43,7 @@ def test_vat_figures_time_each_methods_step_and_give_the_ratio_of_their_medians(
     trace, and the loop's VAT step is tested in test_training_methods.py."""
     from ssl_pose.training import settings as S
 
-    requested, calls = [], []
+    requested, calls, images = [], [], {}
 
     class Trainer:
         def __init__(self, method):
@@ -51,6 +52,7 @@ def test_vat_figures_time_each_methods_step_and_give_the_ratio_of_their_medians(
         def train_step(self, batch):
             calls.append((self.method, tuple(batch["image"].shape),
                           tuple(batch["targets"].shape)))
+            images.setdefault(self.method, batch["image"].numpy())
 
     def trainer(method, precision, base_features, depth, height, width, seed, run_dir):
         requested.append((method, precision, base_features, depth, height, width))
@@ -65,6 +67,7 @@ def test_vat_figures_time_each_methods_step_and_give_the_ratio_of_their_medians(
     # each: a first call, an untimed one, then the timed ones, on one batch of 5 EndoVis frames
     assert calls == ([("vat", (5, 16, 20, 3), (5, 16, 20, 9))] * 5
                      + [("supervised", (5, 16, 20, 3), (5, 16, 20, 9))] * 5)
+    np.testing.assert_array_equal(images["vat"], images["supervised"])  # the same batch
     vat, supervised = results["vat step b5"], results["supervised step b5"]
     for figures in (vat, supervised):
         assert set(figures) == {"first_s", "median_s", "min_s"}
