@@ -18,9 +18,10 @@ schema of ``evaluate --predictions``, plus each frame's TV band and each joint's
 map value, with the frame's TV and its band: confident / uncertain / low, or nonfinite for maps
 holding NaN or Inf, the bands of ``ssl_pose.video_prediction``), ``skipped.csv`` (frames that
 could not be decoded: skipped, counted in the summary line and listed there), and ``chunks/``,
-the per-chunk results the pose files are assembled from. --overlay_video writes the parsed skeletons drawn on the frames, at
-their own size, with the frame's TV and band (``viz.draw_prediction``, as evaluate's
---overlays); it has one frame per decoded frame and shows the per-frame poses.
+the per-chunk results the pose files are assembled from. --overlay_video writes the parsed
+skeletons drawn on the frames, at their own size, with the frame's TV and band
+(``viz.draw_prediction``, as evaluate's --overlays); it has one frame per decoded frame and
+shows the per-frame poses.
 
 An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
 written. Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the
