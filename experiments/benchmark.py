@@ -220,16 +220,21 @@ def _trainer(method: str, precision: str, base_features: int, depth: int, height
                                   config=loop.model_config(settings), model_fn=None)
 
 
+def _uniform_frames(rng, batch: int, height: int, width: int, channels: int):
+    """A float32 (batch, height, width, channels) tensor of values uniform in [-1, 1]."""
+    import tensorflow as tf
+
+    return tf.constant(rng.uniform(-1, 1, (batch, height, width, channels)), tf.float32)
+
+
 def _training_batch(settings, rng) -> dict:
     """A batch of 5 at the settings' input size: uniform images in [-1, 1] and targets, all
     samples labelled (the loss terms cost the same for any mask)."""
     import tensorflow as tf
 
-    height, width = settings.data.input_size
-
-    def uniform(channels):
-        return tf.constant(rng.uniform(-1, 1, (5, height, width, channels)), tf.float32)
-    return {"image": uniform(3), "targets": uniform(settings.spec.num_maps),
+    size = settings.data.input_size
+    return {"image": _uniform_frames(rng, 5, *size, 3),
+            "targets": _uniform_frames(rng, 5, *size, settings.spec.num_maps),
             "label_mask": tf.ones([5])}
 
 
@@ -249,11 +254,8 @@ def _model_step_fns(precision: str, base_features: int, depth: int, height: int,
     finally:
         keras.mixed_precision.set_global_policy(old)
     rng = np.random.default_rng(seed)
-
-    def frames(batch, channels):
-        return tf.constant(rng.uniform(-1, 1, (batch, height, width, channels)), tf.float32)
-
-    conv_input, b1, b8 = frames(1, 64), frames(1, 3), frames(8, 3)
+    conv_input, b1, b8 = (_uniform_frames(rng, batch, height, width, channels)
+                          for batch, channels in ((1, 64), (1, 3), (8, 3)))
     batch = _training_batch(settings, rng)
     model = trainer.model
     infer = tf.function(lambda x: model(x, training=False), autograph=False)
