@@ -17,6 +17,7 @@ or "field" at the top level (``method``); :func:`leaves` lists them.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import typing
 from typing import Any
 
@@ -389,6 +390,7 @@ SECTIONS: dict[str, type] = {name: hint for name, hint in _hints(TrainSettings).
                              if dataclasses.is_dataclass(hint)}
 
 
+@functools.cache  # the settings classes are fixed at import; resolving type hints is slow
 def leaves() -> tuple[Leaf, ...]:
     """Every leaf field, the top-level ones first, then each section's in declaration order."""
     out = [Leaf(f.name, "", f, _hints(TrainSettings)[f.name])
