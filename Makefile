@@ -11,6 +11,9 @@ PY := $(VENV)/bin/python
 DEVICE ?= $(or $(strip $(file < $(VENV)/.device)),cpu)
 OTHER_TENSORFLOW = $(if $(filter gpu,$(DEVICE)),tensorflow-cpu,tensorflow)
 STAMP := $(VENV)/.installed-$(DEVICE)
+# pip compiles the installed modules to bytecode one file at a time; compileall compiles the same
+# files on every core (-j 0). A file that does not compile is left as source, as pip leaves it.
+COMPILE_DIR = $$($(PY) -c 'import sysconfig; print(sysconfig.get_path("purelib"))')
 PROFILE ?= quick
 DATA_ROOT ?=
 TABLE_FLAGS = --profile=$(PROFILE) $(if $(DATA_ROOT),--data_root=$(DATA_ROOT))
@@ -32,7 +35,8 @@ $(STAMP): setup.py
 	@if $(PY) -m pip show --quiet $(OTHER_TENSORFLOW) >/dev/null 2>&1; then \
 	  echo "removing $(OTHER_TENSORFLOW): the venv gets the $(DEVICE) build"; \
 	  $(PY) -m pip uninstall --quiet --yes $(OTHER_TENSORFLOW); fi
-	SSL_POSE_DEVICE=$(DEVICE) $(PY) -m pip install --quiet -e '.[test]'
+	SSL_POSE_DEVICE=$(DEVICE) $(PY) -m pip install --quiet --no-compile -e '.[test]'
+	$(PY) -m compileall -q -j 0 $(COMPILE_DIR) || true
 	@rm -f $(VENV)/.installed-*
 	@echo $(DEVICE) > $(VENV)/.device
 	@touch $(STAMP)

@@ -1,4 +1,5 @@
-"""The Makefile's choice of interpreter: a supported one from PATH, or one clear error."""
+"""The Makefile's install: a supported interpreter from PATH or one clear error, the device
+build, and the bytecode compilation."""
 import os
 import shutil
 import subprocess
@@ -100,3 +101,16 @@ def test_an_unknown_device_is_one_error_before_any_venv(tmp_path):
     assert proc.returncode != 0
     assert "error: DEVICE=tpu; expected cpu or gpu" in proc.stderr
     assert not venv.exists()
+
+
+def test_the_install_compiles_bytecode_on_every_core_after_pip(tmp_path):
+    """pip installs without compiling (one file at a time), then compileall compiles the venv's
+    site-packages with one process per core."""
+    proc, venv = _install_commands(tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    pip = [i for i, line in enumerate(lines) if "-m pip install --quiet --no-compile -e" in line]
+    compile_ = [i for i, line in enumerate(lines)
+                if line.startswith(f"{venv}/bin/python -m compileall -q -j 0 ")
+                and "sysconfig.get_path(\"purelib\")" in line]
+    assert len(pip) == len(compile_) == 1 and pip[0] < compile_[0], proc.stdout
