@@ -56,6 +56,10 @@ def pytest_configure(config):
         "processes, trains a model, goes end to end (a whole command in-process, a whole real "
         "test split) or traces large TensorFlow graphs (Jacobians, augmentation policies, "
         "SavedModel export); left out by make test-fast")
+    # Under Python 3.13, TensorFlow's autograph (through its gast dependency) passes AST nodes a
+    # keyword argument that Python deprecates: thousands of warnings per run, none about us.
+    config.addinivalue_line(
+        "filterwarnings", "ignore:.*unexpected keyword argument '___pyct_anno':DeprecationWarning")
     # pytest-xdist's scheduler (in the controller, which collects nothing) keeps the modules in
     # the order the workers collected them (_modules_with_most_slow_tests_first).
     if hasattr(config.option, "loadscopereorder"):
