@@ -138,12 +138,14 @@ def bench_postprocess(repeats: int, seed: int) -> dict[str, dict[str, float]]:
           f"(sigma {NOISE_SIGMA_PX} px), {len(found)} instruments parsed; load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     results = {
-        "multi, TV in band (high-boost)": _time(lambda: parse_multi(endovis, 800.0, ENDOVIS_SPEC), repeats),
+        "multi, TV in band (high-boost)": _time(lambda: parse_multi(endovis, 800.0, ENDOVIS_SPEC),
+                                                repeats),
         "multi, no TV gate": _time(lambda: parse_multi(endovis, None, ENDOVIS_SPEC), repeats),
         f"single {rmit.shape}": _time(lambda: parse_single(rmit, RMIT_SPEC), repeats),
     }
     for name, figures in results.items():
-        print(f"  {name:34s} median {figures['median_ms']:6.2f} ms   p90 {figures['p90_ms']:6.2f} ms"
+        print(f"  {name:34s} median {figures['median_ms']:6.2f} ms"
+              f"   p90 {figures['p90_ms']:6.2f} ms"
               f"   min {figures['min_ms']:6.2f} ms   ({repeats} calls)")
     return results
 
@@ -380,7 +382,8 @@ def main(argv):
              if FLAGS.what == ["all"] else FLAGS.what)
     unknown = [n for n in names if n not in BENCHMARKS]
     if unknown:
-        raise app.UsageError(f"unknown benchmark(s) {unknown}; expected all or some of {sorted(BENCHMARKS)}")
+        raise app.UsageError(f"unknown benchmark(s) {unknown}; "
+                             f"expected all or some of {sorted(BENCHMARKS)}")
     if "predict" in names and not configured:
         raise app.UsageError("--what=predict needs --predict_checkpoint and --predict_input")
     for name in names:

@@ -67,10 +67,12 @@ def define_flags() -> None:
     flags.DEFINE_string("checkpoint", None, "Our checkpoint: a model dir or a checkpoint prefix.")
     flags.DEFINE_string("original_checkpoint", None, "A TF1 checkpoint of the original repository.")
     flags.DEFINE_bool("original_ema", False, "With --original_checkpoint: load the EMA weights.")
-    flags.DEFINE_bool("oracle", False, "Evaluate the rendered ground-truth maps instead of a model.")
+    flags.DEFINE_bool("oracle", False, "Evaluate the rendered ground-truth maps instead of a "
+                      "model.")
     flags.DEFINE_float("oracle_noise", 0.0, "Std of Gaussian noise added to the oracle maps.")
     flags.DEFINE_string("data_root", None, "Dataset root (data/README.md); default synthetic.")
-    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder (train_labels/, test_labels/).")
+    flags.DEFINE_string("endovis_labels", None, "EndoVis label folder "
+                        "(train_labels/, test_labels/).")
     flags.DEFINE_string("profile", "quick", "Synthetic stand-in profile used without a data root.")
     flags.DEFINE_enum("split", "test", ["train", "validation", "test"], "Split to evaluate; "
                       "validation: the labelled training frames held out by --validation_fraction.")
@@ -83,8 +85,9 @@ def define_flags() -> None:
     flags.DEFINE_list("joints", None, "Evaluate only these joints, e.g. Tip1,Tip2,Shaft (RMIT's "
                       "3-point annotation, Tables 2 and 10); default: the --checkpoint run's, "
                       "else all of the dataset's.")
-    flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is in the "
-                      "uncertain band (the paper's Table 6 post-processing); false: Table 5's.")
+    flags.DEFINE_bool("tv_boost", True, "High-boost the connection maps of frames whose TV is "
+                      "in the uncertain band (the paper's Table 6 post-processing); "
+                      "false: Table 5's.")
     flags.DEFINE_enum("parse", PostprocessSettings.parse, list(PARSES),
                       "How EndoVis instruments are formed: "
                       "'paper' (each candidate joint in at most one instrument) or 'extended' "
@@ -202,7 +205,8 @@ def format_table(result, spec) -> str:
     lines = []
     if spec.max_instruments == 1:
         table = result.groups["all"]
-        lines.append(f"{'':14} Precision / Recall / Pixel error (RMSE), T = {spec.threshold_px:g} px")
+        lines.append(f"{'':14} Precision / Recall / Pixel error (RMSE), "
+                     f"T = {spec.threshold_px:g} px")
         for n in names:
             r = table[n]
             lines.append(f"{n:14} {pct(r['precision'])} / {pct(r['recall'])} / {px(r['rmse'])}")

@@ -25,9 +25,9 @@ shows the per-frame poses.
 
 An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
 written. Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the
-chunks written are kept; run again with --resume), as for training. An existing output folder is refused unless --resume or --overwrite is given, and only
-a folder this command wrote (its ``predict.json``): --overwrite removes only this command's
-files there.
+chunks written are kept; run again with --resume), as for training. An existing output folder is
+refused unless --resume or --overwrite is given, and only a folder this command wrote (its
+``predict.json``): --overwrite removes only this command's files there.
 
 --smooth=N (odd, off by default) replaces each joint by its median over N frames along its
 instrument's track (identities kept across frames by Hungarian matching, ``ssl_pose.tracking``)
@@ -266,7 +266,8 @@ def _finish(source, predictor, done: int, seconds: float) -> int:
     pose_output.assemble(FLAGS.output, predictor.spec, FLAGS.smooth,
                          _header(source, predictor, read))
     if FLAGS.overlay_video:
-        print(f"overlay: {_write_overlay(segments, source)} frames written to {FLAGS.overlay_video}")
+        print(f"overlay: {_write_overlay(segments, source)} frames written to "
+              f"{FLAGS.overlay_video}")
     if source.kind == "video" and source.announced is not None and read != source.announced:
         print(f"note: the container of {FLAGS.input} announced {source.announced} frames; "
               f"{read} were read")

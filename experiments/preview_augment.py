@@ -3,8 +3,8 @@
     python -m experiments.preview_augment --dataset=endovis [--data_root=DIR] \
         [--output=results/augment_preview.png] [--ops=all] [--samples=3]
 
-For each of --samples labelled frames: the frame as the network sees it (after resize), then the same frame
-after each geometric and photometric op (and random swapping with another frame) with its
+For each of --samples labelled frames: the frame as the network sees it (after resize), then the
+same frame after each geometric and photometric op (and random swapping with another frame) with its
 target maps blended on top in the joint colours of the paper's Fig. 7, connection maps in white.
 Check that the maps stay on the instrument after every op. Without --data_root the synthetic
 stand-in (--profile) is used.

@@ -261,7 +261,8 @@ def tv_report(frames: list[FrameResult], bins: int = 4) -> list[dict]:
         rows.append({
             "bin": b + 1, "tv_low": float(edges[b]), "tv_high": float(edges[b + 1]),
             "frames": len(members),
-            "mean_error_px": float(np.nanmean(errors)) if np.isfinite(errors).any() else float("nan"),
+            "mean_error_px": (float(np.nanmean(errors)) if np.isfinite(errors).any()
+                              else float("nan")),
             "missed_joints": int(sum(f.missed for f in members)),
         })
     return rows

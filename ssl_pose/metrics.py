@@ -119,7 +119,8 @@ def _ratio(num, den) -> np.ndarray:
 def _check_frame(array, num_joints: int, what: str) -> np.ndarray:
     array = np.asarray(array, dtype=np.float64)
     if array.ndim != 3 or array.shape[1:] != (num_joints, 2):
-        raise ValueError(f"{what}: expected shape (n_instruments, {num_joints}, 2), got {array.shape}")
+        raise ValueError(f"{what}: expected shape (n_instruments, {num_joints}, 2), "
+                         f"got {array.shape}")
     return array
 
 
@@ -268,7 +269,8 @@ def _original_frame(pred, gt, spec, fallback) -> JointCounts:
         else:
             pairs = (fallback[j] if fallback is not None and j < len(fallback)
                      else np.zeros((0, 2, 2)))
-            cols = pairs[0] if len(pairs) >= 2 else pairs[0, :1] if len(pairs) == 1 else np.zeros((0, 2))
+            cols = (pairs[0] if len(pairs) >= 2 else pairs[0, :1] if len(pairs) == 1
+                    else np.zeros((0, 2)))
             missing_cost, n_pred = None, len(cols)
         cost = ((g[:, None, :] - cols[None, :, :]) ** 2).sum(-1)
         if missing_cost is not None:
@@ -280,7 +282,8 @@ def _original_frame(pred, gt, spec, fallback) -> JointCounts:
     return counts
 
 
-def evaluate_frame(prediction, ground_truth, spec, rule: str = "paper", fallback=None) -> JointCounts:
+def evaluate_frame(prediction, ground_truth, spec, rule: str = "paper",
+                   fallback=None) -> JointCounts:
     """Counts of one frame.
 
     Args:
@@ -301,16 +304,19 @@ def evaluate_frame(prediction, ground_truth, spec, rule: str = "paper", fallback
     return _paper_frame(pred, gt, spec, strict=rule == "strict")
 
 
-def evaluate_frames(predictions, ground_truths, spec, rule: str = "paper", fallbacks=None) -> JointCounts:
+def evaluate_frames(predictions, ground_truths, spec, rule: str = "paper",
+                    fallbacks=None) -> JointCounts:
     """Counts summed over frames: ``predictions[i]`` and ``ground_truths[i]`` as in
     ``evaluate_frame``; ``fallbacks`` (``original`` rule) one entry per frame or None."""
     if len(predictions) != len(ground_truths):
-        raise ValueError(f"{len(predictions)} predictions for {len(ground_truths)} ground-truth frames")
+        raise ValueError(f"{len(predictions)} predictions for {len(ground_truths)} "
+                         "ground-truth frames")
     if fallbacks is not None and len(fallbacks) != len(predictions):
         raise ValueError(f"{len(fallbacks)} fallbacks for {len(predictions)} frames")
     total = JointCounts.zeros(spec.num_joints)
     for i, (pred, gt) in enumerate(zip(predictions, ground_truths)):
-        total = total + evaluate_frame(pred, gt, spec, rule, None if fallbacks is None else fallbacks[i])
+        total = total + evaluate_frame(pred, gt, spec, rule,
+                                       None if fallbacks is None else fallbacks[i])
     return total
 
 

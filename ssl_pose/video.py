@@ -155,8 +155,8 @@ class VideoWriter:
     def write(self, image: np.ndarray) -> None:
         if self._writer is None:
             self.size = (image.shape[1], image.shape[0])
-            self._writer = cv2.VideoWriter(self.path, cv2.VideoWriter_fourcc(*self.fourcc), self.fps,
-                                           self.size)
+            self._writer = cv2.VideoWriter(self.path, cv2.VideoWriter_fourcc(*self.fourcc),
+                                           self.fps, self.size)
             if not self._writer.isOpened():
                 raise OSError(f"OpenCV cannot write the video {self.path}")
         if (image.shape[1], image.shape[0]) != self.size:

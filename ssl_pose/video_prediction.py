@@ -3,10 +3,11 @@
 ``run`` drives three stages at once, joined by bounded queues (at most ``QUEUE_BATCHES``
 batches, with their decoded frames, wait between two stages, which bounds the memory held):
 a thread decodes the frames (``ssl_pose.video``) and makes the network inputs
-(``images.network_input``: the training pipeline's resize and normalisation); the calling thread runs the network on batches (TensorFlow releases the GIL in
-its ops); a thread parses the maps into instruments in original-frame pixels, each frame at its
-own size (the ``Predictor``'s parse, through ``ssl_pose.coords``' one pixel mapping), makes
-the frame's entry (``frame_entry``) and hands it to a sink, in frame order.
+(``images.network_input``: the training pipeline's resize and normalisation); the calling
+thread runs the network on batches (TensorFlow releases the GIL in its ops); a thread parses
+the maps into instruments in original-frame pixels, each frame at its own size (the
+``Predictor``'s parse, through ``ssl_pose.coords``' one pixel mapping), makes the frame's entry
+(``frame_entry``) and hands it to a sink, in frame order.
 
 TV bands (``TVBands``), from the thresholds the paper uses, stated for the dataset's paper
 output size (``confidence.paper_output_size``) and moved to the network's input size by

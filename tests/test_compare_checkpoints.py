@@ -266,7 +266,8 @@ def test_bad_input_fails_before_work_with_one_reason(models, smoke_endovis_root,
 
 @pytest.mark.slow
 def test_an_error_is_one_line_on_the_command_line(smoke_endovis_root, tmp_path, run_command):
-    proc = _compare(run_command, [f"--checkpoint={tmp_path / 'a'}", f"--checkpoint_b={tmp_path / 'b'}"],
+    proc = _compare(run_command,
+                    [f"--checkpoint={tmp_path / 'a'}", f"--checkpoint_b={tmp_path / 'b'}"],
                     smoke_endovis_root, expect_ok=False)
     assert proc.returncode != 0
     assert f"--checkpoint={tmp_path / 'a'} (side A): no such checkpoint directory or prefix" \

@@ -1,4 +1,5 @@
-"""EndoVis label loader: Table 1 counts and quirk counts on the real files, each rule on tiny JSON."""
+"""EndoVis label loader: Table 1 counts and quirk counts on the real files, each rule on tiny
+JSON."""
 import json
 import logging
 import os
@@ -85,7 +86,8 @@ def test_real_records_shapes_and_paths(real, endovis_labels_dir):
     labelled = [r for r in records if r.labelled]
     assert all(r.keypoints.shape[1:] == (5, 2) for r in labelled)
     assert all(list(r.instrument_ids) == sorted(r.instrument_ids) for r in labelled)
-    test_records, _ = endovis.load_endovis_split(endovis_labels_dir, "test", root="/r", sequences=[2])
+    test_records, _ = endovis.load_endovis_split(endovis_labels_dir, "test", root="/r",
+                                                 sequences=[2])
     assert test_records[4].image_path == "/r/Tracking_Robotic_Testing/Dataset2/Raw/img_0005.png"
 
 
@@ -135,7 +137,8 @@ def test_missing_joint_is_nan_and_counted(tmp_path):
 
 def test_tracked_point_ignored_and_only_tracked_frame_unlabelled(tmp_path):
     records, summary = load_one(
-        tmp_path, [full_tool("tool2", 50) + [ann("Tracked", 1, 1, "tool2")], [ann("Tracked", 1, 1)]])
+        tmp_path, [full_tool("tool2", 50) + [ann("Tracked", 1, 1, "tool2")],
+                   [ann("Tracked", 1, 1)]])
     assert records[0].keypoints.shape == (1, 5, 2)
     assert not records[1].labelled and records[1].keypoints.shape == (0, 5, 2)
     assert summary.counts["tracked_point_ignored"] == 2
@@ -152,7 +155,8 @@ def test_duplicate_joint_moves_to_the_instrument_lacking_it(tmp_path):
     # tool1 at x 100..140, tool2 at x 400..440 lacks End; tool1's End appears twice and the
     # first copy lies among tool2's joints.
     tool2 = full_tool("tool2", 400)[:4]
-    anns = full_tool("tool1", 100)[:4] + [ann("End", 450.0, 100.0), ann("End", 140.0, 100.0)] + tool2
+    anns = (full_tool("tool1", 100)[:4] + [ann("End", 450.0, 100.0), ann("End", 140.0, 100.0)]
+            + tool2)
     records, summary = load_one(tmp_path, [anns])
     kp = records[0].keypoints
     assert records[0].instrument_ids == ("tool1", "tool2")
@@ -171,7 +175,8 @@ def test_idless_goes_to_the_instrument_lacking_that_joint(tmp_path):
 
 
 def test_idless_ambiguous_goes_to_the_nearest_instrument(tmp_path):
-    anns = full_tool("tool1", 100)[:4] + full_tool("tool2", 400)[:4] + [ann("End", 445.0, 100.0, None)]
+    anns = (full_tool("tool1", 100)[:4] + full_tool("tool2", 400)[:4]
+            + [ann("End", 445.0, 100.0, None)])
     records, summary = load_one(tmp_path, [anns])
     kp = records[0].keypoints
     assert np.isnan(kp[0, 4]).all()
@@ -270,7 +275,8 @@ def test_missing_file_names_path_files_and_readme(tmp_path):
 
 def test_malformed_json_names_file_line_and_column(tmp_path):
     d = write_labels(tmp_path, [], raw='[\n  {"annotations": [],\n   "class" "image"}\n]')
-    with pytest.raises(ValueError, match=r"train1_labels\.json: malformed JSON at line 3, column 12"):
+    with pytest.raises(ValueError,
+                       match=r"train1_labels\.json: malformed JSON at line 3, column 12"):
         endovis.load_endovis_split(d, "train", sequences=[1])
 
 
@@ -283,5 +289,7 @@ def test_unknown_split_and_sequence_list_choices(tmp_path):
 
 def test_unknown_class_is_an_error_naming_file_and_entry(tmp_path):
     d = write_labels(tmp_path, [[], [{"class": "TipPoint", "id": "tool1", "x": 1, "y": 2}]])
-    with pytest.raises(ValueError, match=r"train1_labels\.json: entry 2 has unknown annotation class 'TipPoint'"):
+    with pytest.raises(ValueError,
+                       match=r"train1_labels\.json: entry 2 has unknown annotation class "
+                             r"'TipPoint'"):
         endovis.load_endovis_split(d, "train", sequences=[1])

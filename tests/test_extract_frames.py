@@ -57,7 +57,8 @@ def test_refuses_to_overwrite_unless_asked(tmp_path, video):
     extract_frames.extract_video(video, out, "test")
     with open(os.path.join(out, "notes.txt"), "w") as f:
         f.write("kept")
-    with pytest.raises(FileExistsError, match=r"holds 5 frame images \(e\.g\. img_0001\.png\).*--overwrite"):
+    with pytest.raises(FileExistsError,
+                       match=r"holds 5 frame images \(e\.g\. img_0001\.png\).*--overwrite"):
         extract_frames.check_output(out, "test", overwrite=False)
     extract_frames.check_output(out, "test", overwrite=True)
     assert os.listdir(out) == ["notes.txt"]
@@ -116,7 +117,8 @@ def test_find_videos_errors(tmp_path):
     with pytest.raises(FileNotFoundError, match=r"no Dataset1/, .*Dataset4/ folder in"):
         extract_frames.find_endovis_videos(str(tmp_path), "train", "Video.avi")
     os.makedirs(tmp_path / "Dataset2")
-    with pytest.raises(FileNotFoundError, match=r"Dataset2 holds 0 files matching --video_glob='Video\.avi'"):
+    with pytest.raises(FileNotFoundError,
+                       match=r"Dataset2 holds 0 files matching --video_glob='Video\.avi'"):
         extract_frames.find_endovis_videos(str(tmp_path), "train", "Video.avi")
 
 

@@ -62,7 +62,8 @@ def test_attention_row_captions_give_the_gate_resolution_and_range():
     gates = {"up_1": np.full((4, 5, 1), 0.25), "up_0": np.linspace(0.1, 0.9, 80).reshape(8, 10)}
     tiles, captions = figures.attention_row(frame, gates, "seq 5 #3")
     assert [t.shape for t in tiles] == [(8, 10, 3)] * 3
-    assert captions == ["seq 5 #3", "up_1 4x5: 0.25..0.25", "up_0 8x10: 0.10..0.90"]  # height x width
+    assert captions == ["seq 5 #3", "up_1 4x5: 0.25..0.25",
+                        "up_0 8x10: 0.10..0.90"]  # height x width
 
 
 # --- random swapping ---------------------------------------------------------------------------

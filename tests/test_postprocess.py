@@ -73,7 +73,8 @@ def test_other_sizes_scale_from_the_datasets_own_paper_size(spec, size, crops, e
 
 
 @pytest.mark.parametrize("field, value, message", [
-    ("multi_blur_ksize", 20, "odd"), ("nms_window", 0, ">= 1"), ("min_limb_samples", 1, ">= 2"), ("blur_border", "wrap", "constant"),
+    ("multi_blur_ksize", 20, "odd"), ("nms_window", 0, ">= 1"), ("min_limb_samples", 1, ">= 2"),
+    ("blur_border", "wrap", "constant"),
     ("tv_boost_band", (1000.0, 700.0), "low <= high"), ("max_instruments", 0, ">= 1"),
     ("parse", "greedy", r"parse='greedy': expected one of \('paper', 'extended'\)")])
 def test_bad_settings_are_refused(field, value, message):
@@ -82,9 +83,11 @@ def test_bad_settings_are_refused(field, value, message):
 
 
 def test_parse_single_maps_the_argmax_to_frame_pixels():
-    maps = _peak_maps((10, 20, 4), [(3, 7, 0, 1.0), (0, 0, 1, 1.0), (9, 19, 2, 1.0), (5, 10, 3, 1.0)])
+    maps = _peak_maps((10, 20, 4),
+                      [(3, 7, 0, 1.0), (0, 0, 1, 1.0), (9, 19, 2, 1.0), (5, 10, 3, 1.0)])
     (instrument,) = parse_single(maps, TINY_RMIT)
-    np.testing.assert_allclose(instrument.keypoints, [[14.5, 6.5], [0.5, 0.5], [38.5, 18.5], [20.5, 10.5]])
+    np.testing.assert_allclose(instrument.keypoints,
+                               [[14.5, 6.5], [0.5, 0.5], [38.5, 18.5], [20.5, 10.5]])
     assert instrument.keypoints.dtype == np.float64
 
 
@@ -107,7 +110,8 @@ def test_peak_thresholds_follow_the_formula():
     blurred[..., 0] = 0.01  # 4 * 0.01 < base 0.2 -> 0.2
     blurred[..., 1] = 0.1   # 4 * 0.1 = 0.4 -> capped at 0.3
     blurred[..., 2] = 0.06  # 4 * 0.06 = 0.24 > base 0.1 -> 0.24
-    np.testing.assert_allclose(multi.peak_thresholds(blurred, SETTINGS), [0.2, 0.3, 0.24, 0.1, 0.1], rtol=1e-6)
+    np.testing.assert_allclose(multi.peak_thresholds(blurred, SETTINGS),
+                               [0.2, 0.3, 0.24, 0.1, 0.1], rtol=1e-6)
 
 
 def test_nms_keeps_separate_peaks_and_drops_weak_or_dominated_ones():
@@ -167,9 +171,11 @@ def test_the_filters_on_channel_slices_equal_them_on_copies():
                          (800.0, PostprocessSettings(boost_blur_ksize=5))):
         blurred = multi.blur_joint_maps(maps, settings, slice(0, 5))
         limbs = multi.high_boost(maps, tv, settings, slice(5, None))
-        np.testing.assert_array_equal(blurred, multi.blur_joint_maps(maps[..., :5].copy(), settings))
+        np.testing.assert_array_equal(blurred,
+                                      multi.blur_joint_maps(maps[..., :5].copy(), settings))
         np.testing.assert_array_equal(limbs, multi.high_boost(maps[..., 5:].copy(), tv, settings))
-        assert blurred.flags.c_contiguous and blurred.shape == (40, 48, 5) and limbs.shape == (40, 48, 4)
+        assert (blurred.flags.c_contiguous and blurred.shape == (40, 48, 5)
+                and limbs.shape == (40, 48, 4))
 
 
 def test_flushed_copy_zeroes_magnitudes_below_1e_30_of_the_chosen_channels():
@@ -228,7 +234,8 @@ def test_assign_limbs_maximises_and_drops_weak_pairs():
     pairs = multi.assign_limbs(np.array([[0.9, 0.5], [0.6, 0.05]]), SETTINGS)
     assert (pairs.index_a.tolist(), pairs.index_b.tolist()) == ([0, 1], [1, 0])  # 1.1 > 0.95
     pairs = multi.assign_limbs(np.array([[0.9, 0.0], [0.0, 0.05]]), SETTINGS)
-    assert (pairs.index_a.tolist(), pairs.index_b.tolist(), pairs.score.tolist()) == ([0], [0], [0.9])
+    assert (pairs.index_a.tolist(), pairs.index_b.tolist(), pairs.score.tolist()) == (
+        [0], [0], [0.9])
     assert multi.assign_limbs(np.zeros((0, 3)), SETTINGS).index_a.size == 0
 
 

@@ -108,9 +108,11 @@ def test_bad_line_names_file_and_line(tmp_path):
 
 
 def test_missing_root_file_and_unknown_split(tmp_path):
-    with pytest.raises(FileNotFoundError, match=r"nope does not exist.*seq1_annotations\.txt.*data/README\.md"):
+    with pytest.raises(FileNotFoundError,
+                       match=r"nope does not exist.*seq1_annotations\.txt.*data/README\.md"):
         rmit.load_rmit_split(str(tmp_path / "nope"), "train")
-    with pytest.raises(FileNotFoundError, match=r"seq2_annotations\.txt not found.*data/README\.md"):
+    with pytest.raises(FileNotFoundError,
+                       match=r"seq2_annotations\.txt not found.*data/README\.md"):
         rmit.load_rmit_split(str(tmp_path), "train", sequences=[2])
     with pytest.raises(ValueError, match=r"unknown RMIT split 'val'.*'train', 'test'"):
         rmit.load_rmit_split(str(tmp_path), "val")

@@ -143,7 +143,8 @@ def test_exported_run_gives_evaluate_s_total_variation(tmp_path, synthetic_data_
             f"--output_dir={tmp_path / 'eval'}"]
     refused = run_in_process("evaluate", *args, "--dataset=endovis", env=env, expect_ok=False)
     assert refused.returncode == 1
-    assert "--dataset=endovis but the model of" in refused.stderr and "is for rmit" in refused.stderr
+    assert ("--dataset=endovis but the model of" in refused.stderr
+            and "is for rmit" in refused.stderr)
     assert not os.path.exists(tmp_path / "eval")
     proc = run_in_process("evaluate", *args, f"--predictions={predictions}", env=env)
     assert "rmit test" in proc.stdout

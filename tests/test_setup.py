@@ -35,5 +35,6 @@ def test_gpu_is_the_same_release_with_cuda_and_never_the_cpu_build_too(monkeypat
 
 
 def test_an_unknown_device_is_refused_with_the_choices(monkeypatch):
-    with pytest.raises(SystemExit, match=r"SSL_POSE_DEVICE='tpu'; expected one of \['cpu', 'gpu'\]"):
+    with pytest.raises(SystemExit,
+                       match=r"SSL_POSE_DEVICE='tpu'; expected one of \['cpu', 'gpu'\]"):
         _requirements(monkeypatch, "tpu")

@@ -86,7 +86,8 @@ def test_cli_writes_md_csv_json_with_sources(tmp_path, endovis_labels_dir, run_c
             in (out / "table1.tex").read_text())
     with open(out / "table1.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 12 + 8 and rows[0]["labelled"] == "210" and rows[0]["matches_paper"] == "True"
+    assert (len(rows) == 12 + 8 and rows[0]["labelled"] == "210"
+            and rows[0]["matches_paper"] == "True")
     doc = json.loads((out / "table1.json").read_text())
     assert doc["rows"][-1] == {"dataset": "rmit", "split": "test", "sequence": "Total",
                                "labelled": 578, "total": 588, "paper_labelled": 578,

@@ -221,13 +221,15 @@ def _smoke_data():
 def test_cache_key_is_stable_and_follows_every_setting(tmp_path):
     base = runs.run("v", "endovis", settings={"model.dropout": 0.3})
     a = runs.resolve(base, _smoke_data(), str(tmp_path))
-    assert a.key == runs.resolve(runs.run("v", "endovis", settings={"model.dropout": 0.3}), _smoke_data(),
-                                 str(tmp_path)).key
+    assert a.key == runs.resolve(runs.run("v", "endovis", settings={"model.dropout": 0.3}),
+                                 _smoke_data(), str(tmp_path)).key
     assert a.key.startswith("endovis-supervised-v-") and len(a.digest) == runs.HASH_LENGTH
     assert a.directory == os.path.join(str(tmp_path), "runs", a.key)
     changed = [
-        runs.resolve(runs.run("v", "endovis", settings={"model.dropout": 0.1}), _smoke_data(), str(tmp_path)),
-        runs.resolve(runs.run("v", "endovis", "vat", settings={"model.dropout": 0.3}), _smoke_data(), str(tmp_path)),
+        runs.resolve(runs.run("v", "endovis", settings={"model.dropout": 0.1}), _smoke_data(),
+                     str(tmp_path)),
+        runs.resolve(runs.run("v", "endovis", "vat", settings={"model.dropout": 0.3}),
+                     _smoke_data(), str(tmp_path)),
         runs.resolve(base, runs.DataConfig(profiles.get_profile("quick")), str(tmp_path)),
         runs.resolve(base, runs.DataConfig(profiles.get_profile("paper"), str(tmp_path)),
                      str(tmp_path)),
@@ -566,7 +568,8 @@ def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir, run_co
                    env=env)
         assert f"# Table {number}" in proc.stdout
         for suffix in ("md", "csv", "tex", "json"):
-            assert os.path.isfile(os.path.join(results, f"table{number}", f"table{number}.{suffix}"))
+            assert os.path.isfile(os.path.join(results, f"table{number}",
+                                               f"table{number}.{suffix}"))
     assert "[cache] training of endovis-supervised-baseline-" in proc.stdout
     assert "[run]" not in proc.stdout
 

@@ -17,7 +17,8 @@ def test_overlay_paints_a_joint_peak_in_its_joint_colour():
 
 
 def test_network_input_range_maps_back_to_uint8():
-    np.testing.assert_array_equal(viz.to_uint8_rgb(np.array([[[-1.0, 0.0, 1.0]]])), [[[0, 128, 255]]])
+    np.testing.assert_array_equal(viz.to_uint8_rgb(np.array([[[-1.0, 0.0, 1.0]]])),
+                                  [[[0, 128, 255]]])
 
 
 def test_caption_outline_hugs_the_text():
@@ -28,5 +29,6 @@ def test_caption_outline_hugs_the_text():
     dark_cols = np.nonzero((grey < 40).any(axis=0))[0]
     assert len(white_cols) > 100 and len(dark_cols) > 100
     # The outline is 2 px wide on each side of the text, wherever the text is.
-    assert abs(dark_cols.min() - white_cols.min()) <= 3 and abs(dark_cols.max() - white_cols.max()) <= 3
+    assert (abs(dark_cols.min() - white_cols.min()) <= 3
+            and abs(dark_cols.max() - white_cols.max()) <= 3)
     assert (image[:, 250:] == 128).all()  # nothing drawn past the text

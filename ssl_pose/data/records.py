@@ -79,8 +79,8 @@ def split_validation(records, fraction: float) -> tuple[list[FrameRecord], list[
     The validation split is, per sequence, the first ``validation_size(n, fraction)`` of its n
     labelled frames in frame order: one contiguous block. A block, not every k-th labelled frame,
     because labelled frames are a few video frames apart (EndoVis: mostly every 5th, some
-    consecutive) and neighbours are near-duplicates: interleaved validation frames would each have an almost
-    identical training frame, so selecting on them would reward memorisation. The block
+    consecutive) and neighbours are near-duplicates: interleaved validation frames would each have
+    an almost identical training frame, so selecting on them would reward memorisation. The block
     touches training frames only at its one boundary. It sits at the start of the sequence, the
     part farthest from the test frames (RMIT's test half directly follows its train half), so
     the selection does not look at near-duplicates of test frames either. The choice depends on

@@ -39,5 +39,6 @@ def forward_flops(model: keras.Model, height: int, width: int) -> int:
     probe = keras.Model(model.inputs, [t for layer in convs for t in (layer.input, layer.output)])
     channels = model.inputs[0].shape[-1]
     tensors = probe([np.zeros((1, height, width, channels), np.float32)], training=False)
-    return sum(_conv_flops(layer, tuple(tensors[2 * i].shape[1:]), tuple(tensors[2 * i + 1].shape[1:]))
+    return sum(_conv_flops(layer, tuple(tensors[2 * i].shape[1:]),
+                           tuple(tensors[2 * i + 1].shape[1:]))
                for i, layer in enumerate(convs))

@@ -189,7 +189,8 @@ def load_original_checkpoint(model: keras.Model, path: str, use_ema: bool = Fals
     if missing or mismatched:
         lines = [f"cannot load {path!r} into model {model.name!r}"]
         if "_CHECKPOINTABLE_OBJECT_GRAPH" in shapes:
-            lines.append("(it is a TF2 object-based checkpoint: use ssl_pose.run_dir.restore_weights)")
+            lines.append("(it is a TF2 object-based checkpoint: "
+                         "use ssl_pose.run_dir.restore_weights)")
         lines += [f"{len(missing)} model weights not found in the checkpoint:"]
         lines += [f"  {m}" for m in missing]
         lines += [f"{len(mismatched)} tensors with a different shape:"]

@@ -34,7 +34,8 @@ def check_maps(maps, num_channels: int, what: str) -> np.ndarray:
         raise ValueError(f"{what}: expected numeric maps, got dtype {maps.dtype}")
     maps = maps.astype(np.float32, copy=False)
     if not np.isfinite(maps).all():
-        raise ValueError(f"{what}: maps contain NaN or Inf ({np.count_nonzero(~np.isfinite(maps))} values)")
+        raise ValueError(f"{what}: maps contain NaN or Inf "
+                         f"({np.count_nonzero(~np.isfinite(maps))} values)")
     return maps
 
 
@@ -43,7 +44,8 @@ def resolve_sizes(maps: np.ndarray, spec, input_size, frame_size):
     if input_size is None:
         input_size = maps.shape[:2]
     elif tuple(input_size) != maps.shape[:2]:
-        raise ValueError(f"input_size={tuple(input_size)} does not match the maps' size {maps.shape[:2]}")
+        raise ValueError(f"input_size={tuple(input_size)} does not match the maps' size "
+                         f"{maps.shape[:2]}")
     return tuple(input_size), tuple(spec.frame_size if frame_size is None else frame_size)
 
 

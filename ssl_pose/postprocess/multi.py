@@ -95,7 +95,8 @@ def peak_thresholds(blurred: np.ndarray, settings: PostprocessSettings) -> np.nd
             f"joint channel ({blurred.shape[-1]})")
     pixels = blurred.reshape(-1, blurred.shape[-1])
     means = (np.ones(len(pixels), np.float32) @ pixels) / len(pixels)
-    return np.minimum(np.maximum(settings.nms_mean_factor * means, base), settings.nms_max_threshold)
+    return np.minimum(np.maximum(settings.nms_mean_factor * means, base),
+                      settings.nms_max_threshold)
 
 
 def nms_peaks(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
@@ -130,7 +131,8 @@ def nms_peaks(blurred: np.ndarray, settings: PostprocessSettings) -> np.ndarray:
 _MAX_WINDOW_CHECKS = 512
 
 
-def _thresholded_maxima(blurred: np.ndarray, kernel: np.ndarray, thresholds: np.ndarray) -> np.ndarray:
+def _thresholded_maxima(blurred: np.ndarray, kernel: np.ndarray,
+                        thresholds: np.ndarray) -> np.ndarray:
     """Flat indices (increasing) of the pixels of ``(H, W, J)`` ``blurred`` equal to their
     channel's maximum filter by ``kernel`` and at or above their channel's threshold."""
     local_max = cv2.dilate(blurred, kernel).reshape(blurred.shape)
@@ -434,7 +436,8 @@ def parse_multi_detailed(maps, tv: float | None, spec,
     candidates = top_k_candidates(blurred, nms_peaks(blurred, settings), settings)
     limb_maps = high_boost(maps, tv, settings, slice(nj, None))
     scores = all_limb_scores([candidates[ja].rows_cols for ja, _ in spec.limbs],
-                             [candidates[jb].rows_cols for _, jb in spec.limbs], limb_maps, settings)
+                             [candidates[jb].rows_cols for _, jb in spec.limbs], limb_maps,
+                             settings)
     limb_pairs = [assign_limbs(m, settings) for m in scores]
     frame_xy = [to_frame(c.rows_cols, input_size, frame_size) for c in candidates]
     instruments = []

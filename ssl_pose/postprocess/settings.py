@@ -91,7 +91,9 @@ class PostprocessSettings:
                     f"PostprocessSettings.{name}={getattr(self, name)}: expected >= {least}")
         if self.max_instruments is not None and self.max_instruments < 1:
             raise ValueError(
-                f"PostprocessSettings.max_instruments={self.max_instruments}: expected >= 1 or None")
+                f"PostprocessSettings.max_instruments={self.max_instruments}: "
+                f"expected >= 1 or None")
         low, high = self.tv_boost_band
         if not low <= high:
-            raise ValueError(f"PostprocessSettings.tv_boost_band={self.tv_boost_band}: expected low <= high")
+            raise ValueError(f"PostprocessSettings.tv_boost_band={self.tv_boost_band}: "
+                             f"expected low <= high")

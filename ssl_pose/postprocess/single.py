@@ -3,7 +3,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ssl_pose.postprocess.common import Instrument, check_maps, gaussian_blur, resolve_sizes, to_frame
+from ssl_pose.postprocess.common import (
+    Instrument,
+    check_maps,
+    gaussian_blur,
+    resolve_sizes,
+    to_frame,
+)
 from ssl_pose.postprocess.settings import PostprocessSettings
 
 
@@ -27,7 +33,8 @@ def parse_single(maps, spec, settings: PostprocessSettings = PostprocessSettings
       values. Ties of the arg-max go to the first pixel in raster order, as OpenCV's minMaxLoc.
     """
     maps = np.asarray(maps)
-    channels = spec.num_maps if maps.ndim == 3 and maps.shape[-1] == spec.num_maps else spec.num_joints
+    channels = (spec.num_maps if maps.ndim == 3 and maps.shape[-1] == spec.num_maps
+                else spec.num_joints)
     maps = check_maps(maps, channels, f"parse_single({spec.name})")
     input_size, frame_size = resolve_sizes(maps, spec, input_size, frame_size)
     blurred = gaussian_blur(maps, settings.single_blur_ksize, settings, slice(0, spec.num_joints))
@@ -36,4 +43,5 @@ def parse_single(maps, spec, settings: PostprocessSettings = PostprocessSettings
     best = flat.argmax(axis=0)
     peaks = flat[best, np.arange(j)]
     rows_cols = np.stack([best // w, best % w], axis=-1)
-    return [Instrument(keypoints=to_frame(rows_cols, input_size, frame_size), score=float(peaks.mean()))]
+    return [Instrument(keypoints=to_frame(rows_cols, input_size, frame_size),
+                       score=float(peaks.mean()))]

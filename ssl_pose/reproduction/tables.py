@@ -481,7 +481,8 @@ class TableBuilder:
             size = (f"{dp.crop_size}x{dp.crop_size} crops" if crops
                     else f"{dp.input_size[0]}x{dp.input_size[1]} inputs")
             lines.append(f"Profile {profile.name}, {dataset}: {sizes}; {size}; "
-                         f"{dp.iterations} iterations of batch {dp.batch_size}; {dp.resolved_precision}.")
+                         f"{dp.iterations} iterations of batch {dp.batch_size}; "
+                         f"{dp.resolved_precision}.")
             main = profile.dataset(dataset, MAIN)
             if dp != main:
                 lines.append(
@@ -506,7 +507,8 @@ class TableBuilder:
             first.setdefault(record.step, record)
         return [dataclasses.asdict(s) for s in first.values()]
 
-    def _run_records(self, table: TableDef, metrics_by_run: dict, since: dict[str, int]) -> list[dict]:
+    def _run_records(self, table: TableDef, metrics_by_run: dict,
+                     since: dict[str, int]) -> list[dict]:
         commit = git_commit()
         records = []
         for spec in table.runs():

@@ -3,10 +3,10 @@
 A training checkpoint (``tf.train.Checkpoint``) holds the model (attribute ``model``, so
 ``ssl_pose.run_dir.restore_weights`` reads it), the optimizer (Adam moments, iteration count, loss
 scale), the step, the ``tf.random.Generator`` of the loop, the models' random-seed states
-(dropout), the student's per-step dropout seed (``dropout_seed``), and the method's state (mean teacher's ``teacher``) and, when enabled, the weight
-average. It does **not** hold a tf.data iterator: the input pipeline is rebuilt with
-``dataset_fn(start_step)``, whose element k is the batch of global step ``start_step + k``, so the
-step alone restores the input position.
+(dropout), the student's per-step dropout seed (``dropout_seed``), and the method's state (mean
+teacher's ``teacher``) and, when enabled, the weight average. It does **not** hold a tf.data
+iterator: the input pipeline is rebuilt with ``dataset_fn(start_step)``, whose element k is the
+batch of global step ``start_step + k``, so the step alone restores the input position.
 
 ``tf.train.CheckpointManager`` writes the data and index files of a checkpoint first and then
 replaces the ``checkpoint`` state file atomically (write to a temporary file, rename), so a

@@ -4,8 +4,8 @@ supervised -> "labelled" (every sample labelled); mean teacher and VAT -> "mixed
 (``int(0.8 * batch)`` labelled + the rest unlabelled, mask 0); pseudo-labelling -> "pseudo"
 (the rest pseudo-labelled from ``pseudo_label.folder``, mask 1, or, with
 ``pseudo_label.zero_unlabelled_targets``, every unlabelled frame with zero targets plus the label
-noise, mask 1: the original code's behaviour). ``data.joints`` keeps only those joints of every record;
-``data.rmit_crops`` cuts the labelled frames to their bounding-box crops.
+noise, mask 1: the original code's behaviour). ``data.joints`` keeps only those joints of every
+record; ``data.rmit_crops`` cuts the labelled frames to their bounding-box crops.
 """
 from __future__ import annotations
 

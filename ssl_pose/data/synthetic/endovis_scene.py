@@ -113,7 +113,8 @@ def _rng(seed: int, split: str, sequence: int, *extra: int) -> np.random.Generat
 
 
 def plan_sequence(split: str, sequence: int, profile: str, seed: int) -> SequencePlan:
-    """Plans sequence ``split{sequence}`` of ``profile``; deterministic in (seed, split, sequence)."""
+    """Plans sequence ``split{sequence}`` of ``profile``; deterministic in
+    (seed, split, sequence)."""
     frames, n_labelled = ENDOVIS_SIZES[profile][split][sequence]
     timeline = ENDOVIS_SIZES["paper"][split][sequence][0]
     rng = _rng(seed, split, sequence)
@@ -255,7 +256,8 @@ def _tissue(scene_seed: int) -> tuple[np.ndarray, np.ndarray]:
     grain, _ = textures.shade_height(fine, 2.0, (0.2, -0.3, 1.0), 1.0)
     tone = np.clip(0.5 + 0.6 * textures.fbm(rng, shape, 200, 3), 0.0, 1.0)[..., None]
     fat = np.clip((textures.fbm(rng, shape, 150, 4) - 0.5) * 2.5, 0.0, 1.0)[..., None]
-    capillaries = textures.ridges(textures.fbm(rng, shape, 40, 2) + 0.5 * textures.fbm(rng, shape, 300, 2), 40.0)[..., None]
+    capillaries = textures.ridges(
+        textures.fbm(rng, shape, 40, 2) + 0.5 * textures.fbm(rng, shape, 300, 2), 40.0)[..., None]
     palette = rng.uniform(0.92, 1.08, 3).astype(np.float32)
     dark = np.array([0.55, 0.12, 0.13], np.float32) * palette
     pink = np.array([0.92, 0.50, 0.48], np.float32) * palette
