@@ -21,7 +21,7 @@ could not be decoded: skipped, counted in the summary line and listed there), an
 the per-chunk results the pose files are assembled from. --overlay_video writes the parsed
 skeletons drawn on the frames, at their own size, with the frame's TV and band
 (``viz.draw_prediction``, as evaluate's --overlays); it has one frame per decoded frame and
-shows the per-frame poses.
+shows the per-frame poses, not those of --smooth.
 
 An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
 written. Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the
