@@ -21,7 +21,8 @@ could not be decoded: skipped, counted in the summary line and listed there), an
 the per-chunk results the pose files are assembled from. --overlay_video writes the parsed
 skeletons drawn on the frames, at their own size, with the frame's TV and band
 (``viz.draw_prediction``, as evaluate's --overlays); it has one frame per decoded frame and
-shows the per-frame poses, not those of --smooth.
+shows the poses of the pose files: with --smooth, the smoothed ones (the input is decoded a
+second time to draw them at the end).
 
 An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
 written. Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the
@@ -170,7 +171,7 @@ def _raise_interrupted(signum, frame):
 
 def _predict(source, predictor, start: int):
     """Runs the pipeline from frame ``start`` into the chunks; returns the frames done."""
-    from ssl_pose import pose_output, video, video_prediction, viz
+    from ssl_pose import pose_output, video, video_prediction
     from ssl_pose.training.progress import Progress
 
     fps = video.video_fps(source) if FLAGS.overlay_video else None
@@ -185,9 +186,7 @@ def _predict(source, predictor, start: int):
             writer.add(frame.index, None, {"frame": frame.index, "image_path": frame.path,
                                            "reason": frame.problem})
         else:
-            overlay = None if fps is None else viz.draw_prediction(
-                frame.image, pose_output.keypoints_of(entry, predictor.spec), predictor.spec,
-                f"TV {entry['tv']:.0f} {entry['tv_band']}")
+            overlay = None if fps is None else _overlay(frame.image, entry, predictor.spec)
             writer.add(frame.index, entry, overlay=overlay)
         done[0] += 1
         progress.update(frame.index + 1, {})
@@ -198,17 +197,37 @@ def _predict(source, predictor, start: int):
     return done[0]
 
 
-def _write_overlay(segments: list[str], source) -> int:
-    """Joins the chunks' overlay segments into --overlay_video at ``source``'s frame rate
-    (written beside, then renamed); returns its frame count."""
+def _overlay(image, entry: dict, spec, caption_end: str = ""):
+    """Decoded frame ``image`` with the skeletons of frame entry ``entry`` and its TV band drawn
+    (``viz.draw_prediction``)."""
+    from ssl_pose import pose_output, viz
+
+    return viz.draw_prediction(image, pose_output.keypoints_of(entry, spec), spec,
+                               f"TV {entry['tv']:.0f} {entry['tv_band']}{caption_end}")
+
+
+def _write_overlay(source, fill) -> int:
+    """Writes --overlay_video at ``source``'s frame rate, ``fill(writer)`` giving its frames
+    (written beside, then renamed); returns the frame count. No file when there is no frame."""
     from ssl_pose import video
 
     tmp = f"{FLAGS.overlay_video}.partial.mp4"
     writer = video.VideoWriter(tmp, video.video_fps(source))
-    count = video.copy_frames(segments, writer)
+    fill(writer)
     writer.close()
-    os.replace(tmp, FLAGS.overlay_video)
-    return count
+    if writer.frames:
+        os.replace(tmp, FLAGS.overlay_video)
+    return writer.frames
+
+
+def _draw_smoothed(writer, source, frames: list[dict], spec) -> None:
+    """Writes ``source``'s frames, decoded again, with the smoothed poses of the assembled
+    ``frames``; a frame without an entry (skipped) is left out, as from the chunks' segments."""
+    entries = {entry["frame"]: entry for entry in frames}
+    for frame in source.read(0):
+        entry = entries.get(frame.index)
+        if entry is not None and frame.image is not None:
+            writer.write(_overlay(frame.image, entry, spec, f", median of {FLAGS.smooth}"))
 
 
 def _header(source, predictor, read: int) -> dict:
@@ -259,15 +278,23 @@ def main(argv):
 
 def _finish(source, predictor, done: int, seconds: float) -> int:
     """Assembles the pose files and the overlay video and prints the summary line."""
-    from ssl_pose import pose_output
+    from ssl_pose import pose_output, video
 
     frames, skipped, segments = pose_output.read_chunks(FLAGS.output)
     read = len(frames) + len(skipped)
-    pose_output.assemble(FLAGS.output, predictor.spec, FLAGS.smooth,
-                         _header(source, predictor, read))
+    assembled = pose_output.assemble(FLAGS.output, predictor.spec, FLAGS.smooth,
+                                     _header(source, predictor, read))[0]
     if FLAGS.overlay_video:
-        print(f"overlay: {_write_overlay(segments, source)} frames written to "
-              f"{FLAGS.overlay_video}")
+        if FLAGS.smooth:  # the chunks' segments hold the per-frame poses
+            count = _write_overlay(source, lambda writer: _draw_smoothed(
+                writer, source, assembled, predictor.spec))
+        else:
+            count = _write_overlay(source, lambda writer: video.copy_frames(segments, writer))
+        if not count:
+            print(f"overlay: no frame to write; {FLAGS.overlay_video} not written")
+        else:
+            smoothed = f" (poses smoothed over {FLAGS.smooth} frames)" if FLAGS.smooth else ""
+            print(f"overlay: {count} frames written to {FLAGS.overlay_video}{smoothed}")
     if source.kind == "video" and source.announced is not None and read != source.announced:
         print(f"note: the container of {FLAGS.input} announced {source.announced} frames; "
               f"{read} were read")

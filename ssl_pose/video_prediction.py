@@ -164,11 +164,13 @@ def run(source: FrameSource, start: int, predictor: Predictor,
         while (item := _get(maps_q, stop)) is not _END:
             frames, maps = item
             decoded = [f for f in frames if f.image is not None]
-            tvs = confidence.total_variation_np(maps) if decoded else []
-            parsed = predictor.parse(maps, tvs, frame_sizes=[f.image.shape[:2]
-                                                             for f in decoded]) if decoded else []
-            entries = iter(frame_entry(f, m, tv, p, bands, predictor)
-                           for f, m, tv, p in zip(decoded, maps, tvs, parsed))
+            entries = iter(())  # a batch of undecodable frames only has no maps (None)
+            if decoded:
+                tvs = confidence.total_variation_np(maps)
+                parsed = predictor.parse(maps, tvs,
+                                         frame_sizes=[f.image.shape[:2] for f in decoded])
+                entries = iter(frame_entry(f, m, tv, p, bands, predictor)
+                               for f, m, tv, p in zip(decoded, maps, tvs, parsed))
             for frame in frames:
                 sink(frame, None if frame.image is None else next(entries))
 

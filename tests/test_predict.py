@@ -69,6 +69,18 @@ def poses(folder):
     return json.loads((folder / "poses.json").read_text())
 
 
+def frame_folder(path, images, broken=()):
+    """``path`` (a new folder) holding ``f{i}.png`` per BGR image, those at the indices
+    ``broken`` written as bytes OpenCV cannot decode; returns ``path``."""
+    path.mkdir()
+    for i, image in enumerate(images):
+        if i in broken:
+            (path / f"f{i}.png").write_bytes(b"not a png at all")
+        else:
+            cv2.imwrite(str(path / f"f{i}.png"), image)
+    return path
+
+
 def as_array(instruments, field="joints"):
     names = config.ENDOVIS_SPEC.joint_names
     return np.array([[np.nan, np.nan] if inst[field][n] is None else inst[field][n]
@@ -293,11 +305,7 @@ def test_an_undecodable_frame_is_skipped_counted_and_listed(tiny_endovis_run, kn
                                                             tmp_path, monkeypatch,
                                                             run_in_process):
     frames, keypoints = known_frames
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for i, frame in enumerate(frames[:5]):
-        cv2.imwrite(str(folder / f"f{i}.png"), frame)
-    (folder / "f2.png").write_bytes(b"not a png at all")
+    folder = frame_folder(tmp_path / "frames", frames[:5], broken=(2,))
     render_in_order(monkeypatch, keypoints[:2] + keypoints[3:5])
     proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", "--batch_size=2",
                           f"--input_height={INPUT[0]}", f"--input_width={INPUT[1]}",
@@ -313,6 +321,65 @@ def test_an_undecodable_frame_is_skipped_counted_and_listed(tiny_endovis_run, kn
         (i, str(folder / f"f{i}.png")) for i in (0, 1, 3, 4)]
     # the frames after the skipped one keep their own poses
     assert_found_where_known(result["frames"], keypoints[:2] + keypoints[3:5])
+
+
+@pytest.mark.slow
+def test_the_overlay_of_a_smoothed_run_draws_the_smoothed_poses(
+        tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
+    """One instrument, the fourth decodable frame 40 px off to the right: the median over 3
+    frames puts it back, and the overlay video draws the poses of poses.json (smoothed), frame
+    by frame, without the undecodable frame."""
+    from ssl_pose import viz
+
+    folder = frame_folder(tmp_path / "frames", known_frames[0][:6], broken=(2,))
+    tool = np.array([[[100.0, 60.0], [116.0, 62.0], [110.0, 80.0], [140.0, 110.0],
+                      [180.0, 150.0]]])
+    shifts = [0.0, 0.0, 40.0, 0.0, 0.0]  # decodable frames 0, 1, 3, 4, 5
+    render_in_order(monkeypatch, [tool + [dx, 0.0] for dx in shifts])
+    drawn = []
+    draw = viz.draw_prediction
+
+    def recording(image, instruments, spec, caption=None):
+        drawn.append((np.array(instruments), caption))
+        return draw(image, instruments, spec, caption)
+
+    monkeypatch.setattr(viz, "draw_prediction", recording)
+    overlay = tmp_path / "overlay.mp4"
+    proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", "--batch_size=2",
+                          f"--input_height={INPUT[0]}", f"--input_width={INPUT[1]}",
+                          f"--input={folder}", f"--output={tmp_path / 'out'}", "--smooth=3",
+                          f"--overlay_video={overlay}")
+    assert f"overlay: 5 frames written to {overlay} (poses smoothed over 3 frames)" in proc.stdout
+    assert read_video(overlay) == (5, (WIDTH, HEIGHT))
+    result = poses(tmp_path / "out")["frames"]
+    assert [f["frame"] for f in result] == [0, 1, 3, 4, 5]
+    final = drawn[-5:]  # after the chunks' per-frame overlays, the video's own
+    for (instruments, caption), entry in zip(final, result):
+        np.testing.assert_array_equal(instruments, as_array(entry["instruments"]))
+        assert caption.endswith(", median of 3")
+    smoothed, raw = (as_array(result[2]["instruments"], field) for field in ("joints",
+                                                                              "joints_raw"))
+    np.testing.assert_allclose(raw, tool + [40.0, 0.0], atol=1.0)
+    np.testing.assert_allclose(smoothed, tool, atol=1.0)
+
+
+@pytest.mark.slow
+def test_batches_of_undecodable_frames_only_are_skipped(tiny_endovis_run, known_frames,
+                                                        tmp_path, run_in_process):
+    """The last batch of undecodable frames only (a truncated input's tail), and an input of
+    nothing else, which leaves no frame for the overlay video."""
+    tail = frame_folder(tmp_path / "tail", known_frames[0][:3], broken=(2,))
+    proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", f"--input={tail}",
+                          "--batch_size=2", f"--output={tmp_path / 'tail-out'}")
+    assert "2 frames predicted, 1 skipped (frames 2; skipped.csv)" in proc.stdout
+
+    broken = frame_folder(tmp_path / "broken", known_frames[0][:2], broken=(0, 1))
+    overlay = tmp_path / "overlay.mp4"
+    proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", f"--input={broken}",
+                          f"--output={tmp_path / 'broken-out'}", f"--overlay_video={overlay}")
+    assert "0 frames predicted, 2 skipped (frames 0, 1; skipped.csv)" in proc.stdout
+    assert f"overlay: no frame to write; {overlay} not written" in proc.stdout
+    assert not overlay.exists() and not list(tmp_path.glob("*.partial.mp4"))
 
 
 @pytest.mark.slow
