@@ -230,8 +230,9 @@ def _draw_smoothed(writer, source, frames: list[dict], spec) -> None:
             writer.write(_overlay(frame.image, entry, spec, f", median of {FLAGS.smooth}"))
 
 
-def _header(source, predictor, read: int) -> dict:
-    """The head of poses.json: input, model, sizes, TV band thresholds, smoothing, counts."""
+def _header(source, predictor) -> dict:
+    """The head of poses.json: input, model, sizes, TV band thresholds, smoothing, the frame
+    count announced (``pose_output.assemble`` adds the count read)."""
     from ssl_pose.video_prediction import TVBands
 
     bands = TVBands.of(predictor)
@@ -240,7 +241,7 @@ def _header(source, predictor, read: int) -> dict:
             "tv_bands": {"confident_multi": bands.rule.multi_threshold,
                          "confident_single": bands.rule.single_threshold,
                          "uncertain_above": bands.uncertain_above},
-            "smooth": FLAGS.smooth, "frames_announced": source.announced, "frames_read": read}
+            "smooth": FLAGS.smooth, "frames_announced": source.announced}
 
 
 def main(argv):
@@ -280,14 +281,13 @@ def _finish(source, predictor, done: int, seconds: float) -> int:
     """Assembles the pose files and the overlay video and prints the summary line."""
     from ssl_pose import pose_output, video
 
-    frames, skipped, segments = pose_output.read_chunks(FLAGS.output)
+    frames, skipped, segments = pose_output.assemble(FLAGS.output, predictor.spec, FLAGS.smooth,
+                                                     _header(source, predictor))
     read = len(frames) + len(skipped)
-    assembled = pose_output.assemble(FLAGS.output, predictor.spec, FLAGS.smooth,
-                                     _header(source, predictor, read))[0]
     if FLAGS.overlay_video:
         if FLAGS.smooth:  # the chunks' segments hold the per-frame poses
             count = _write_overlay(source, lambda writer: _draw_smoothed(
-                writer, source, assembled, predictor.spec))
+                writer, source, frames, predictor.spec))
         else:
             count = _write_overlay(source, lambda writer: video.copy_frames(segments, writer))
         if not count:

@@ -269,14 +269,16 @@ def write_csv(path: str, header, rows) -> None:
 
 def assemble(folder: str, spec: config.DatasetSpec, window: int, header: dict
              ) -> tuple[list[dict], list[dict], list[str]]:
-    """Writes poses.json (``header`` in its head), poses.csv and skipped.csv from the chunks,
-    the poses smoothed over ``window`` frames when ``window`` > 0; returns (frames, skipped,
-    overlay segments) as ``read_chunks``."""
+    """Writes poses.json (``header`` in its head, then ``frames_read``: the frames predicted
+    and skipped), poses.csv and skipped.csv from the chunks, the poses smoothed over ``window``
+    frames when ``window`` > 0; returns (frames, skipped, overlay segments) as ``read_chunks``,
+    the frames smoothed."""
     frames, skipped, segments = read_chunks(folder)
     if window:
         frames = smoothed(frames, spec, window)
     write_json(os.path.join(folder, POSES_JSON),
-               predictions_file(spec, frames, **header, skipped=skipped), indent=1)
+               predictions_file(spec, frames, **header, frames_read=len(frames) + len(skipped),
+                                skipped=skipped), indent=1)
     write_csv(os.path.join(folder, POSES_CSV),
               CSV_COLUMNS + (SMOOTH_COLUMNS if window else ()), csv_rows(frames, spec,
                                                                          bool(window)))
