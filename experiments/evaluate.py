@@ -48,7 +48,7 @@ import sys
 
 from absl import app, flags
 
-from ssl_pose import cli
+from ssl_pose import cli, hardware
 from ssl_pose.jsonfile import write_json
 
 FLAGS = flags.FLAGS
@@ -376,6 +376,7 @@ def main(argv):
 
 
 def run():
+    hardware.assume_frozen_weights()
     define_flags()
     cli.run(main)
 

@@ -45,7 +45,7 @@ import time
 
 from absl import app, flags
 
-from ssl_pose import cli
+from ssl_pose import cli, hardware
 
 FLAGS = flags.FLAGS
 MAX_BATCH = 256
@@ -312,6 +312,7 @@ def _finish(source, predictor, done: int, seconds: float) -> int:
 
 
 def run():
+    hardware.assume_frozen_weights()
     define_flags()
     cli.run(main)
 

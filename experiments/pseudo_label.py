@@ -30,7 +30,7 @@ import os
 
 from absl import app, flags, logging
 
-from ssl_pose import cli
+from ssl_pose import cli, hardware
 
 FLAGS = flags.FLAGS
 
@@ -154,6 +154,7 @@ def main(argv):
 
 
 def run():
+    hardware.assume_frozen_weights()
     define_flags()
     cli.run(main)
 

@@ -1,5 +1,7 @@
-"""What the machine computes fast: the ``precision="auto"`` choice of a Keras dtype policy, and
-TensorFlow's oneDNN CPU kernels (``use_onednn_kernels``, run by ``import ssl_pose``).
+"""What the machine computes fast: the ``precision="auto"`` choice of a Keras dtype policy,
+TensorFlow's oneDNN CPU kernels (``use_onednn_kernels``, run by ``import ssl_pose``) and, for
+the commands that only run fixed weights, oneDNN's constant-filter convolutions
+(``assume_frozen_weights``).
 
 ``auto`` resolves to ``mixed_float16`` (with loss scaling in the training loop) when TensorFlow
 sees a GPU, to ``mixed_bfloat16`` when the CPU computes bfloat16 natively (AMX-BF16 or
@@ -14,6 +16,7 @@ import sys
 import warnings
 
 ONEDNN_ENV = "TF_ENABLE_ONEDNN_OPTS"
+FROZEN_WEIGHTS_ENV = "TF_ONEDNN_ASSUME_FROZEN_WEIGHTS"
 AUTO = "auto"
 CONCRETE_PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 BFLOAT16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -84,3 +87,21 @@ def use_onednn_kernels(environ=os.environ) -> None:
             f"tensorflow was imported before ssl_pose, so {ONEDNN_ENV}=1 comes too late for "
             "its oneDNN CPU kernels; import ssl_pose first, or set the variable in the shell "
             "(README.md, 'Speed')", stacklevel=3)
+
+
+def assume_frozen_weights(environ=os.environ) -> None:
+    """Tells TensorFlow's oneDNN convolutions that every filter is constant
+    (``TF_ONEDNN_ASSUME_FROZEN_WEIGHTS=1``) unless ``environ`` already says yes or no.
+
+    For the processes that run one network's restored weights and nothing else
+    (``experiments.predict``, ``experiments.evaluate`` and ``experiments.pseudo_label``, called
+    from their ``run()``, so not when a test calls their ``main`` in its own process). Without
+    it TensorFlow hands a batch-1 float32 convolution its filter in the plain HWIO layout, for
+    which oneDNN has only its im2col-and-GEMM kernel on an AVX2 CPU: DAU-Net-64-3 at batch 1
+    took longer than at batch 2 (README.md, "Speed"). With it, each convolution reorders its
+    filter once, on its first call, and keeps that copy. So it is wrong in a process whose
+    weights change after their first convolution (training), whose filters are computed
+    (the augmentations' blurs) or that calls convolutions eagerly with other weights.
+    TensorFlow reads the variable once, at its first convolution.
+    """
+    environ.setdefault(FROZEN_WEIGHTS_ENV, "1")

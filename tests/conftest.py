@@ -125,6 +125,24 @@ def run_command():
 
 
 @pytest.fixture(scope="session")
+def batch1_filter_layouts():
+    """``layouts(log)``: the set of filter layouts of the batch-1 forward convolutions that
+    oneDNN's verbose log (``ONEDNN_VERBOSE=1``, a command's stdout) says it ran, e.g.
+    ``{"cdba"}`` (plain HWIO) or ``{"Acdb16a", "Acdb8a"}`` (reordered)."""
+    def layouts(log):
+        found = set()
+        for line in log.splitlines():
+            fields = line.split(",")
+            if (line.startswith("onednn_verbose,") and "exec" in fields
+                    and "convolution" in fields and "forward_training" in fields
+                    and ",mb1_" in line):
+                weights = next(part for part in line.split() if part.startswith("wei:"))
+                found.add(weights.split(":")[4])
+        return found
+    return layouts
+
+
+@pytest.fixture(scope="session")
 def kill_when():
     """``kill(child, ready, timeout=300)``: polls ``ready()`` every 2 ms while the
     ``subprocess.Popen`` ``child`` runs (failing with its stderr if it ends first, or after

@@ -60,6 +60,32 @@ def test_a_users_onednn_choice_is_kept(choice):
     assert environ == {"TF_ENABLE_ONEDNN_OPTS": choice}
 
 
+@pytest.mark.parametrize("environ, expected", [
+    ({}, "1"), ({"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": "0"}, "0"),
+    ({"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": "1"}, "1")])
+def test_frozen_weights_are_assumed_unless_the_user_said_otherwise(environ, expected):
+    hardware.assume_frozen_weights(environ)
+    assert environ == {"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": expected}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("command, flags", [
+    ("evaluate", ["--output_dir={out}", "--profile=smoke"]),
+    ("pseudo_label", ["--output={out}", "--profile=smoke", "--multi_threshold=0",
+                      "--single_threshold=0"])])
+def test_the_inference_commands_hand_batch_1_convolutions_reordered_filters(
+        command, flags, tiny_endovis_run, synthetic_data_dir, tmp_path, run_command,
+        batch1_filter_layouts):
+    # experiments.predict's test also shows that the poses stay the same.
+    out = tmp_path / "out"
+    proc = run_command(command, f"--checkpoint={tiny_endovis_run}", "--batch_size=1",
+                       *(flag.format(out=out) for flag in flags),
+                       env={"SSL_POSE_DATA_DIR": synthetic_data_dir, "ONEDNN_VERBOSE": "1",
+                            hardware.FROZEN_WEIGHTS_ENV: None})
+    layouts = batch1_filter_layouts(proc.stdout)
+    assert layouts and "cdba" not in layouts
+
+
 def test_onednn_asked_for_after_tensorflow_loaded_is_set_with_a_warning_that_it_is_late():
     import tensorflow  # noqa: F401
 

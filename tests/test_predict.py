@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy import optimize
 
-from ssl_pose import config, pose_output
+from ssl_pose import config, hardware, pose_output
 from ssl_pose.data import sources
 from ssl_pose.data.targets import render_targets
 from ssl_pose.predictor import Predictor
@@ -185,6 +185,32 @@ def test_poses_of_a_resized_video_are_its_known_keypoints_and_csv_equals_json(
         else:
             assert [float(r[7]), float(r[8])] == xy and float(r[9]) == value
             assert value > 0.5  # a joint found at a peak of its rendered map (peak value 1)
+
+
+@pytest.mark.slow
+def test_predict_hands_its_batch_1_convolutions_reordered_filters_and_gives_the_same_poses(
+        tiny_endovis_run, known_frames, tmp_path, run_command, batch1_filter_layouts):
+    # `python -m experiments.predict` assumes frozen weights (hardware.assume_frozen_weights).
+    # Without that, TensorFlow passes a batch-1 float32 convolution its filter in the plain
+    # HWIO layout ("cdba" in oneDNN's log). 9 frames at batch 8: a batch of 8, then one of 1.
+    frames, _ = known_frames
+    video = write_video(tmp_path / "nine.avi", frames[:9])
+    layouts, results = {}, {}
+    for setting in (None, "0"):  # None: the command's own choice
+        out = tmp_path / f"out-{setting}"
+        proc = run_command("predict", f"--checkpoint={tiny_endovis_run}", f"--input={video}",
+                           f"--output={out}", "--batch_size=8",
+                           env={"ONEDNN_VERBOSE": "1", hardware.FROZEN_WEIGHTS_ENV: setting})
+        assert "9 frames predicted, 0 skipped" in proc.stdout
+        layouts[setting] = batch1_filter_layouts(proc.stdout)
+        results[setting] = poses(out)["frames"]
+    assert "cdba" in layouts["0"]
+    assert layouts[None] and "cdba" not in layouts[None]
+    assert [f["frame"] for f in results[None]] == [f["frame"] for f in results["0"]]
+    for a, b in zip(results[None], results["0"]):
+        assert a["tv"] == pytest.approx(b["tv"], rel=1e-5)
+        np.testing.assert_allclose(as_array(a["instruments"]), as_array(b["instruments"]),
+                                   atol=1e-3)
 
 
 def test_tv_bands_are_the_papers_thresholds_moved_to_the_input_size():
