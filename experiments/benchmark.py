@@ -30,7 +30,10 @@ model: DAU-Net (default DAU-Net-64-3, 9 outputs, at 256 x 320) in float32 and mi
   the GFLOP/s each figure implies, and its ratio to the GFLOP/s of a single 3 x 3 convolution
   (64 -> 64 channels, same size and precision) timed in the same run, the rate this CPU
   attains; the process's peak resident memory; and whether TensorFlow's oneDNN kernels are
-  on (``ssl_pose.hardware``). Only ratios within one run compare well on a shared host.
+  on (``ssl_pose.hardware``). Then the convolution and inference figures again, timed in a
+  child process with frozen weights (``hardware.assume_frozen_weights``), as
+  ``experiments.predict``, ``evaluate`` and ``pseudo_label`` run the network; their ratios are
+  to the child's own convolution. Only ratios within one process compare well on a shared host.
 
 vat: one step of the training loop's VAT Trainer (exact power method, one power iteration, as
   Tables 7 and 8 train it) and one of its supervised Trainer, float32 at batch 5 on the same
@@ -39,8 +42,11 @@ vat: one step of the training loop's VAT Trainer (exact power method, one power 
 """
 from __future__ import annotations
 
+import json
 import os
 import resource
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -78,6 +84,9 @@ def define_flags():
     flags.register_validator(
         "model_precisions", lambda names: bool(names) and set(names) <= set(MODEL_PRECISIONS),
         f"expected one or more of {','.join(MODEL_PRECISIONS)}")
+    flags.DEFINE_bool("model_inference_only", False,
+                      "model: time the convolution and inference only, with no frozen-weight "
+                      "child (the child's own mode).")
     flags.DEFINE_string("predict_checkpoint", None, "predict: a run or model directory.")
     flags.DEFINE_string("predict_input", None, "predict: a video, frame folder or glob.")
     flags.DEFINE_integer("predict_batch_size", 8, "predict: frames per batch.", lower_bound=1)
@@ -192,6 +201,10 @@ MODEL_PRECISIONS = ("float32", "mixed_bfloat16")
 # Forward plus backward (gradients of activations and of weights) of a convolution network:
 # about three forward passes of arithmetic, the usual estimate of a training step's FLOP.
 TRAIN_FLOP_FACTOR = 3
+FROZEN = "frozen"  # label of the frozen-weight figures
+INFERENCE_FIGURES = ("conv 3x3 64->64 b1", "inference b1", "inference b8")
+RESULTS_LINE = "benchmark results: "  # the child's results, one JSON line
+REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def _time_calls(fn, repeats: int) -> dict[str, float]:
@@ -269,10 +282,11 @@ def _model_step_fns(precision: str, base_features: int, depth: int, height: int,
     }, model
 
 
-def _time_model_calls(precision: str, fns: dict, gflop: float, conv_flop: float,
+def _time_model_calls(label: str, fns: dict, gflop: float, conv_flop: float,
                       repeats: int) -> dict[str, dict[str, float]]:
     """Times each ``name -> (fn, argument)`` of ``fns`` and prints its line: seconds, the
-    GFLOP/s its FLOP imply and the ratio to the convolution's rate (the first entry)."""
+    GFLOP/s its FLOP imply and the ratio to the convolution's rate (the first entry). Results
+    are keyed ``"<label> <name>"``."""
     flop_per_call = {"conv 3x3 64->64 b1": conv_flop / 1e9, "inference b1": gflop,
                      "inference b8": 8 * gflop, "training step b5": TRAIN_FLOP_FACTOR * 5 * gflop}
     results, conv_rate = {}, None
@@ -281,20 +295,51 @@ def _time_model_calls(precision: str, fns: dict, gflop: float, conv_flop: float,
         figures["gflop_s"] = flop_per_call[name] / figures["median_s"]
         conv_rate = conv_rate or figures["gflop_s"]
         figures["ratio_to_conv"] = figures["gflop_s"] / conv_rate
-        results[f"{precision} {name}"] = figures
-        print(f"  {precision:14s} {name:20s} first {figures['first_s']:7.3f} s   median "
+        results[f"{label} {name}"] = figures
+        print(f"  {label:14s} {name:20s} first {figures['first_s']:7.3f} s   median "
               f"{figures['median_s']:7.3f} s   min {figures['min_s']:7.3f} s   "
               f"{figures['gflop_s']:6.1f} GFLOP/s ({figures['ratio_to_conv']:.2f} x conv)")
     return results
 
 
+def _frozen_weight_figures(repeats: int, seed: int, base_features: int, depth: int,
+                           height: int, width: int, precisions: tuple[str, ...]) -> dict:
+    """The convolution and inference figures of ``bench_model`` timed in a child process with
+    frozen weights; prints the child's figure lines, returns its results keyed
+    ``"<precision> frozen <figure>"``. Raises RuntimeError with the child's output if it fails."""
+    argv = [sys.executable, "-m", "experiments.benchmark", "--what=model",
+            "--model_inference_only", f"--model_repeats={repeats}", f"--seed={seed}",
+            f"--model_base_features={base_features}", f"--model_depth={depth}",
+            f"--model_height={height}", f"--model_width={width}",
+            f"--model_precisions={','.join(precisions)}"]
+    print(f"  {FROZEN}: {hardware.FROZEN_WEIGHTS_ENV}=1, as predict, evaluate and "
+          "pseudo_label run the network, in a child process:", flush=True)
+    child = subprocess.run(argv, cwd=REPO_ROOT, capture_output=True, text=True,
+                           env={**os.environ, hardware.FROZEN_WEIGHTS_ENV: "1"})
+    if child.returncode:
+        raise RuntimeError(f"the frozen-weight benchmark failed (exit status "
+                           f"{child.returncode}):\n{child.stdout[-2000:]}{child.stderr[-4000:]}")
+    results = {}
+    for line in child.stdout.splitlines():
+        if line.startswith(RESULTS_LINE):
+            results = {name.replace(" ", f" {FROZEN} ", 1): figures for name, figures
+                       in json.loads(line[len(RESULTS_LINE):]).items() if name != "model"}
+        elif line.startswith("  ") and " first " in line:
+            precision, rest = line[2:].split(" ", 1)
+            print(f"  {precision + ' ' + FROZEN:14s} {rest.lstrip()}")
+    return results
+
+
 def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3,
                 height: int = 256, width: int = 320,
-                precisions: tuple[str, ...] = MODEL_PRECISIONS) -> dict[str, dict[str, float]]:
-    """DAU-Net inference and training-step times in ``precisions`` (module docstring).
+                precisions: tuple[str, ...] = MODEL_PRECISIONS,
+                inference_only: bool = False) -> dict[str, dict[str, float]]:
+    """DAU-Net inference and training-step times in ``precisions`` (module docstring);
+    ``inference_only``: the convolution and inference figures only, no child.
 
     Returns ``{"<precision> <figure>": {"first_s", "median_s", "min_s", "gflop_s",
-    "ratio_to_conv"}}`` plus ``{"model": {"gflop_per_frame", "peak_rss_mb"}}``.
+    "ratio_to_conv"}}``, the child's ``{"<precision> frozen <figure>": {...}}`` (unless
+    ``inference_only``) and ``{"model": {"gflop_per_frame", "peak_rss_mb"}}``.
     """
     from ssl_pose.model.flops import forward_flops
 
@@ -311,11 +356,16 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
             if gflop is None:
                 gflop = forward_flops(model, height, width) / 1e9
                 print(f"  forward: {gflop:.4g} GFLOP per frame (convolutions)")
+            if inference_only:
+                fns = {name: fns[name] for name in INFERENCE_FIGURES}
             results.update(_time_model_calls(precision, fns, gflop, conv_flop, repeats))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak resident memory {peak_mb:.0f} MB; training GFLOP estimated as "
           f"{TRAIN_FLOP_FACTOR} x forward")
     results["model"] = {"gflop_per_frame": gflop, "peak_rss_mb": peak_mb}
+    if not inference_only:
+        results.update(_frozen_weight_figures(repeats, seed, base_features, depth, height,
+                                              width, precisions))
     return results
 
 
@@ -391,9 +441,11 @@ def main(argv):
             bench_predict(FLAGS.predict_checkpoint, FLAGS.predict_input,
                           FLAGS.predict_batch_size)
         elif name == "model":
-            bench_model(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
-                        FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width,
-                        tuple(FLAGS.model_precisions))
+            results = bench_model(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
+                                  FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width,
+                                  tuple(FLAGS.model_precisions), FLAGS.model_inference_only)
+            if FLAGS.model_inference_only:
+                print(RESULTS_LINE + json.dumps(results))
         elif name == "vat":
             bench_vat(FLAGS.model_repeats, FLAGS.seed, FLAGS.model_base_features,
                       FLAGS.model_depth, FLAGS.model_height, FLAGS.model_width)

@@ -30,9 +30,19 @@ def test_model_figures_derive_gflop_rates_from_the_median_times(capsys):
         assert figures["gflop_s"] == pytest.approx(gflop / figures["median_s"])
         assert figures["ratio_to_conv"] == pytest.approx(figures["gflop_s"] / conv["gflop_s"])
         assert figures["first_s"] > 0 and figures["min_s"] <= figures["median_s"]
+    # Timed again in a child process with frozen weights, against the child's convolution.
+    frozen_conv = results["float32 frozen conv 3x3 64->64 b1"]
+    for name in ("conv 3x3 64->64 b1", "inference b1", "inference b8"):
+        figures = results[f"float32 frozen {name}"]
+        assert figures["gflop_s"] == pytest.approx(gflop_per_call[name] / figures["median_s"])
+        assert figures["ratio_to_conv"] == pytest.approx(figures["gflop_s"]
+                                                         / frozen_conv["gflop_s"])
+    assert "float32 frozen training step b5" not in results
     assert results["model"]["peak_rss_mb"] > 0
     printed = capsys.readouterr().out
     assert "DAU-Net-4-3 at 32 x 40" in printed and "float32        training step b5" in printed
+    assert "TF_ONEDNN_ASSUME_FROZEN_WEIGHTS=1" in printed
+    assert "float32 frozen inference b1" in printed
     # The test process imported ssl_pose first, as the commands do.
     assert "TensorFlow's oneDNN kernels on" in printed
 
