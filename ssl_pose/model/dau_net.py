@@ -13,6 +13,9 @@ code; the paper's text says 3 downsamplings, but its 2.1M parameter count is the
   concat; then twice [3x3 conv (f -> f/2, f/2 -> f/2) -> dropout -> group norm -> activation];
 - output: 1x1 conv with bias to ``num_outputs`` maps, no activation, always float32.
 
+Every conv but the transposed ones is ``ssl_pose.model.conv.Conv2D``: Keras' layer, with its
+filter gradient computed as one matrix product per tap.
+
 The paper's figure caption says every deconvolution is followed by group norm; the original
 code (and the published parameter count, 2,096,491 for DAU-Net-64-3 with 9 outputs) has none
 after the transposed conv, and so neither has this model.
@@ -38,6 +41,7 @@ import numbers
 
 import keras
 
+from ssl_pose.model.conv import Conv2D
 from ssl_pose.model.group_norm import GroupNorm
 from ssl_pose.model.layers import (
     ACTIVATIONS,
@@ -112,7 +116,7 @@ class _Builder:
                              name=name)(x)
 
     def main_conv(self, x, channels, init_features, name):
-        return keras.layers.Conv2D(
+        return Conv2D(
             channels, 3, padding="same", dilation_rate=self.dilation,
             kernel_initializer=_he_truncated(init_features),
             bias_initializer=keras.initializers.Constant(BIAS_INIT),
@@ -130,7 +134,7 @@ class _Builder:
         return x
 
     def attention_conv(self, x, channels, size, name):
-        return keras.layers.Conv2D(
+        return Conv2D(
             channels, size, padding="same", kernel_initializer="glorot_uniform",
             bias_initializer="zeros", kernel_regularizer=self.regularizer, name=name)(x)
 
@@ -201,7 +205,7 @@ def build_dau_net(base_features: int = 64, depth: int = 3, num_outputs: int = 9,
             x = keras.layers.MaxPooling2D(2, padding="same", name=f"down_{level}.pool")(x)
     for level in reversed(range(depth - 1)):
         x = builder.up_level(x, skips[level], level)
-    outputs = keras.layers.Conv2D(
+    outputs = Conv2D(
         num_outputs, 1, kernel_initializer=_he_truncated(2 * base_features),
         bias_initializer=keras.initializers.Constant(BIAS_INIT),
         kernel_regularizer=builder.regularizer, dtype="float32", name="output")(x)
