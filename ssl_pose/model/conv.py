@@ -34,12 +34,20 @@ def _filter_gradient(images, output_gradient, kernel_shape, dilation: int):
     size, _, in_channels, out_channels = kernel_shape
     pad = dilation * (size // 2)
     height, width = tf.shape(images)[1], tf.shape(images)[2]
-    padded = tf.pad(images, [[0, 0], [pad, pad], [pad, pad], [0, 0]])
     output_rows = tf.reshape(output_gradient, [-1, out_channels])
-    taps = [tf.matmul(tf.reshape(padded[:, i * dilation:i * dilation + height,
-                                        j * dilation:j * dilation + width],
-                                 [-1, in_channels]), output_rows, transpose_a=True)
-            for i in range(size) for j in range(size)]
+    # The copies of the input wait for the output gradient, and each shifted copy for the
+    # product before it: in a traced backward pass TensorFlow would otherwise make every
+    # layer's copies at once, as soon as the forward activations exist (memory).
+    with tf.control_dependencies([output_gradient]):
+        padded = tf.pad(images, [[0, 0], [pad, pad], [pad, pad], [0, 0]])
+    taps = []
+    for i in range(size):
+        for j in range(size):
+            with tf.control_dependencies(taps[-1:]):
+                shifted = tf.reshape(padded[:, i * dilation:i * dilation + height,
+                                            j * dilation:j * dilation + width],
+                                     [-1, in_channels])
+            taps.append(tf.matmul(shifted, output_rows, transpose_a=True))
     return tf.reshape(tf.stack(taps), [size, size, in_channels, out_channels])
 
 
