@@ -322,11 +322,10 @@ def _frozen_weight_figures(repeats: int, seed: int, base_features: int, depth: i
     results = {}
     for line in child.stdout.splitlines():
         if line.startswith(RESULTS_LINE):
-            results = {name.replace(" ", f" {FROZEN} ", 1): figures for name, figures
+            results = {name: figures for name, figures
                        in json.loads(line[len(RESULTS_LINE):]).items() if name != "model"}
         elif line.startswith("  ") and " first " in line:
-            precision, rest = line[2:].split(" ", 1)
-            print(f"  {precision + ' ' + FROZEN:14s} {rest.lstrip()}")
+            print(line)
     return results
 
 
@@ -335,7 +334,8 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
                 precisions: tuple[str, ...] = MODEL_PRECISIONS,
                 inference_only: bool = False) -> dict[str, dict[str, float]]:
     """DAU-Net inference and training-step times in ``precisions`` (module docstring);
-    ``inference_only``: the convolution and inference figures only, no child.
+    ``inference_only``: the convolution and inference figures only, no child. Figures are
+    labelled ``"<precision> frozen"`` where the environment sets frozen weights.
 
     Returns ``{"<precision> <figure>": {"first_s", "median_s", "min_s", "gflop_s",
     "ratio_to_conv"}}``, the child's ``{"<precision> frozen <figure>": {...}}`` (unless
@@ -343,6 +343,7 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
     """
     from ssl_pose.model.flops import forward_flops
 
+    frozen = os.environ.get(hardware.FROZEN_WEIGHTS_ENV) == "1"
     conv_flop = 2 * height * width * 64 * 64 * 9 + height * width * 64
     results: dict[str, dict[str, float]] = {}
     gflop = None
@@ -358,7 +359,8 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
                 print(f"  forward: {gflop:.4g} GFLOP per frame (convolutions)")
             if inference_only:
                 fns = {name: fns[name] for name in INFERENCE_FIGURES}
-            results.update(_time_model_calls(precision, fns, gflop, conv_flop, repeats))
+            label = f"{precision} {FROZEN}" if frozen else precision
+            results.update(_time_model_calls(label, fns, gflop, conv_flop, repeats))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"  peak resident memory {peak_mb:.0f} MB; training GFLOP estimated as "
           f"{TRAIN_FLOP_FACTOR} x forward")

@@ -16,7 +16,7 @@ than oneDNN's, so the gradient differs from TensorFlow's by float rounding only
 (``tests/test_conv.py``).
 
 ``Conv2D`` is ``keras.layers.Conv2D`` (same weights ``kernel`` and ``bias``, same config and
-checkpoints) whose ``call`` uses ``convolution`` for the stride-1, SAME, ungrouped,
+checkpoints) whose ``convolution_op`` runs ``convolution`` for the stride-1, SAME, ungrouped,
 channels-last case it builds for DAU-Net and Keras' own convolution otherwise. The forward
 pass, the input gradient and forward-mode products (VAT's ``ForwardAccumulator``) are
 TensorFlow's own ops.
