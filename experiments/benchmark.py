@@ -438,6 +438,11 @@ def main(argv):
                              f"expected all or some of {sorted(BENCHMARKS)}")
     if "predict" in names and not configured:
         raise app.UsageError("--what=predict needs --predict_checkpoint and --predict_input")
+    if "vat" in names or ("model" in names and not FLAGS.model_inference_only):
+        try:
+            hardware.check_weights_can_train()  # the training-step figures
+        except ValueError as e:
+            raise app.UsageError(str(e)) from None
     for name in names:
         if name == "predict":
             bench_predict(FLAGS.predict_checkpoint, FLAGS.predict_input,

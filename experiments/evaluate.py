@@ -376,9 +376,8 @@ def main(argv):
 
 
 def run():
-    hardware.assume_frozen_weights()
     define_flags()
-    cli.run(main)
+    cli.run(main, setup=hardware.assume_frozen_weights)
 
 
 if __name__ == "__main__":

@@ -310,7 +310,10 @@ def main(argv):
     from ssl_pose.reproduction.runs import CommandError, Runner
     from ssl_pose.reproduction.tables import ENDOVIS_SUPERVISED, RMIT_64
 
-    runner = Runner(FLAGS.results_dir, data, force=FLAGS.force)
+    try:
+        runner = Runner(FLAGS.results_dir, data, force=FLAGS.force)
+    except ValueError as e:  # an environment the training commands refuse
+        raise app.UsageError(str(e)) from None
     try:
         runs = {config.ENDOVIS: evaluated_run(runner, ENDOVIS_SUPERVISED),
                 config.RMIT: evaluated_run(runner, RMIT_64)}

@@ -312,9 +312,8 @@ def _finish(source, predictor, done: int, seconds: float) -> int:
 
 
 def run():
-    hardware.assume_frozen_weights()
     define_flags()
-    cli.run(main)
+    cli.run(main, setup=hardware.assume_frozen_weights)
 
 
 if __name__ == "__main__":

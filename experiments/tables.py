@@ -174,7 +174,10 @@ def main(argv):
     from ssl_pose.reproduction.runs import CommandError, Runner
     from ssl_pose.reproduction.tables import TableBuilder, get_table
 
-    builder = TableBuilder(Runner(FLAGS.results_dir, data, force=FLAGS.force))
+    try:
+        builder = TableBuilder(Runner(FLAGS.results_dir, data, force=FLAGS.force))
+    except ValueError as e:  # an environment the training commands refuse
+        raise app.UsageError(str(e)) from None
     failures = []
     for number in numbers:
         print(f"=== Table {number} (profile {data.profile.name}) ===", flush=True)

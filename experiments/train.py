@@ -75,7 +75,7 @@ import os
 
 from absl import app, flags, logging
 
-from ssl_pose import cli
+from ssl_pose import cli, hardware
 from ssl_pose.training import settings as S
 from ssl_pose.training import settings_flags
 
@@ -186,6 +186,7 @@ def main(argv):
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     logging.set_verbosity(logging.WARNING)
     try:
+        hardware.check_weights_can_train()
         settings = settings_from_flags()
         strategy = make_strategy(FLAGS.distribute)
     except ValueError as e:

@@ -26,12 +26,23 @@ def command_name(main: Callable) -> str:
     return spec.name if spec is not None else os.path.basename(sys.argv[0])
 
 
-def run(main: Callable[[list[str]], int | None]) -> None:
-    """``app.run(main)`` with a usage error reported as one line (module docstring)."""
+def run(main: Callable[[list[str]], int | None],
+        setup: Callable[[], None] | None = None) -> None:
+    """``app.run(main)`` with a usage error reported as one line (module docstring).
+
+    ``setup``, when given, runs once the flags are parsed, before ``main``, outside it (so not
+    when ``ssl_pose.reproduction.in_process`` runs ``main``): what a command does to its own
+    process, such as an environment variable for TensorFlow. A ValueError it raises is
+    reported as a usage error."""
     name = command_name(main)
 
     def main_with_one_line_usage_errors(argv):
         try:
+            if setup is not None:
+                try:
+                    setup()
+                except ValueError as error:
+                    raise app.UsageError(str(error)) from None
             return main(argv)
         except app.UsageError as error:
             sys.exit(f"{name}: {error}\n{HELP_POINTER}")

@@ -1,7 +1,8 @@
 """What the machine computes fast: the ``precision="auto"`` choice of a Keras dtype policy,
 TensorFlow's oneDNN CPU kernels (``use_onednn_kernels``, run by ``import ssl_pose``) and, for
 the commands that only run fixed weights, oneDNN's constant-filter convolutions
-(``assume_frozen_weights``).
+(``assume_frozen_weights``), which training processes refuse
+(``check_weights_can_train``).
 
 ``auto`` resolves to ``mixed_float16`` (with loss scaling in the training loop) when TensorFlow
 sees a GPU, to ``mixed_bfloat16`` when the CPU computes bfloat16 natively (AMX-BF16 or
@@ -17,6 +18,7 @@ import warnings
 
 ONEDNN_ENV = "TF_ENABLE_ONEDNN_OPTS"
 FROZEN_WEIGHTS_ENV = "TF_ONEDNN_ASSUME_FROZEN_WEIGHTS"
+_TENSORFLOW_BOOLS = {"1": True, "true": True, "0": False, "false": False}
 AUTO = "auto"
 CONCRETE_PRECISIONS = ("float32", "mixed_bfloat16", "mixed_float16")
 BFLOAT16_CPU_FLAGS = ("amx_bf16", "avx512_bf16")
@@ -89,19 +91,54 @@ def use_onednn_kernels(environ=os.environ) -> None:
             "(README.md, 'Speed')", stacklevel=3)
 
 
+def frozen_weights_assumed(environ=os.environ) -> bool | None:
+    """What ``environ``'s ``TF_ONEDNN_ASSUME_FROZEN_WEIGHTS`` tells TensorFlow's oneDNN
+    convolutions: True (every filter is constant), False, or None when it is unset.
+
+    TensorFlow reads the value as a bool, 0 / 1 / false / true in any letter case, and aborts
+    its process at the first convolution on any other value (an empty one included); so any
+    other value raises ValueError here, naming the variable and its value.
+    """
+    if FROZEN_WEIGHTS_ENV not in environ:
+        return None
+    value = environ[FROZEN_WEIGHTS_ENV]
+    if value.lower() not in _TENSORFLOW_BOOLS:
+        raise ValueError(
+            f"{FROZEN_WEIGHTS_ENV}={value!r} in the environment is not a value TensorFlow "
+            f"reads (it would abort at its first convolution): expected 1 or true, 0 or "
+            f"false, or the variable unset (README.md, 'Speed')")
+    return _TENSORFLOW_BOOLS[value.lower()]
+
+
 def assume_frozen_weights(environ=os.environ) -> None:
     """Tells TensorFlow's oneDNN convolutions that every filter is constant
-    (``TF_ONEDNN_ASSUME_FROZEN_WEIGHTS=1``) unless ``environ`` already says yes or no.
+    (``TF_ONEDNN_ASSUME_FROZEN_WEIGHTS=1``) unless ``environ`` already says yes or no
+    (ValueError for a value TensorFlow cannot read, ``frozen_weights_assumed``).
 
     For the processes that run one network's restored weights and nothing else
-    (``experiments.predict``, ``experiments.evaluate`` and ``experiments.pseudo_label``, called
-    from their ``run()``, so not when a test calls their ``main`` in its own process). Without
+    (``experiments.predict``, ``experiments.evaluate`` and ``experiments.pseudo_label``, as
+    their ``cli.run`` setup, so not when a test calls their ``main`` in its own process). Without
     it TensorFlow hands a batch-1 float32 convolution its filter in the plain HWIO layout, for
     which oneDNN has only its im2col-and-GEMM kernel on an AVX2 CPU: DAU-Net-64-3 at batch 1
     took longer than at batch 2 (README.md, "Speed"). With it, each convolution reorders its
     filter once, on its first call, and keeps that copy. So it is wrong in a process whose
-    weights change after their first convolution (training), whose filters are computed
-    (the augmentations' blurs) or that calls convolutions eagerly with other weights.
-    TensorFlow reads the variable once, at its first convolution.
+    weights change after their first convolution (training, ``check_weights_can_train``),
+    whose filters are computed (the augmentations' blurs) or that calls convolutions eagerly
+    with other weights. TensorFlow reads the variable once, at its first convolution.
     """
+    frozen_weights_assumed(environ)
     environ.setdefault(FROZEN_WEIGHTS_ENV, "1")
+
+
+def check_weights_can_train(environ=os.environ) -> None:
+    """Raises ValueError unless ``environ`` lets TensorFlow's convolutions see their filters
+    change: with ``TF_ONEDNN_ASSUME_FROZEN_WEIGHTS`` true (a user's shell), each convolution
+    keeps running with the filter of its first call, and a training run's weights would
+    change while its convolutions do not. Also raises for a value TensorFlow cannot read
+    (``frozen_weights_assumed``). For every process that trains, before its first step."""
+    if frozen_weights_assumed(environ):
+        raise ValueError(
+            f"{FROZEN_WEIGHTS_ENV}={environ[FROZEN_WEIGHTS_ENV]!r} in the environment tells "
+            f"TensorFlow that convolution filters never change, so training would keep "
+            f"running each convolution with its first weights; unset it (or set it to 0) to "
+            f"train: the inference commands set it themselves (README.md, 'Speed')")

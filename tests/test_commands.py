@@ -4,6 +4,7 @@ side by side (each command defines its flags when run as a program); each runs t
 import json
 import os
 import re
+import sys
 
 import pytest
 
@@ -45,7 +46,7 @@ def test_every_command_runs_through_the_one_line_usage_error_entry_point(repo_ro
         with open(os.path.join(repo_root, "experiments", f"{name}.py")) as f:
             source = f.read()
         assert 'if __name__ == "__main__":' in source, name
-        assert re.search(r"^    cli\.run\(main\)$", source, re.M), name
+        assert re.search(r"^    cli\.run\(main(, setup=[\w.]+)?\)$", source, re.M), name
         assert "app.run(" not in source, name
 
 
@@ -63,3 +64,28 @@ def test_a_usage_error_is_one_line_and_a_pointer_to_help(run_command):
             if not tensorflow_log.match(line)] == [
         "experiments.train: unknown method 'bogus' (method, --method); expected one of "
         "('supervised', 'mean_teacher', 'vat', 'pseudo_label')", cli.HELP_POINTER]
+
+
+def test_a_setup_error_is_a_one_line_usage_error_before_main(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["command"])
+    called = []
+
+    def setup():
+        raise ValueError("SETTING='x' is not a value the command reads")
+
+    def main(argv):
+        called.append(argv)
+
+    with pytest.raises(SystemExit) as exit_:
+        cli.run(main, setup=setup)
+    assert exit_.value.code == (f"{cli.command_name(main)}: SETTING='x' is not a value the "
+                                f"command reads\n{cli.HELP_POINTER}")
+    assert called == []
+
+
+def test_the_setup_runs_before_main(monkeypatch):
+    monkeypatch.setattr(sys, "argv", ["command"])
+    order = []
+    with pytest.raises(SystemExit) as exit_:
+        cli.run(lambda argv: order.append("main"), setup=lambda: order.append("setup"))
+    assert exit_.value.code in (0, None) and order == ["setup", "main"]

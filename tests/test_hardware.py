@@ -68,6 +68,102 @@ def test_frozen_weights_are_assumed_unless_the_user_said_otherwise(environ, expe
     assert environ == {"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": expected}
 
 
+@pytest.mark.parametrize("value, expected", [("1", True), ("TRUE", True), ("True", True),
+                                             ("0", False), ("false", False), ("FALSE", False)])
+def test_the_frozen_weight_setting_is_read_as_tensorflow_reads_it(value, expected):
+    assert hardware.frozen_weights_assumed({"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": value}) is expected
+    assert hardware.frozen_weights_assumed({}) is None
+
+
+@pytest.mark.parametrize("value", ["yes", "", " 1", "2"])
+def test_a_frozen_weight_value_tensorflow_would_abort_on_is_refused_and_kept(value):
+    environ = {"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": value}
+    with pytest.raises(ValueError, match=rf"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS={value!r} .*"
+                                         r"expected 1 or true, 0 or false, or the variable unset"):
+        hardware.assume_frozen_weights(environ)
+    assert environ == {"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": value}
+    with pytest.raises(ValueError, match="not a value TensorFlow reads"):
+        hardware.check_weights_can_train(environ)
+
+
+@pytest.mark.parametrize("environ, refused", [
+    ({}, False), ({"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": "0"}, False),
+    ({"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": "1"}, True),
+    ({"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": "true"}, True)])
+def test_training_is_refused_where_convolutions_assume_frozen_weights(environ, refused):
+    if not refused:
+        hardware.check_weights_can_train(environ)
+        return
+    with pytest.raises(ValueError, match="training would keep running each convolution with "
+                                         "its first weights; unset it"):
+        hardware.check_weights_can_train(environ)
+
+
+FROZEN = {"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": "1"}
+
+
+@pytest.mark.slow
+def test_an_inference_command_refuses_an_unreadable_frozen_weight_value_before_it_starts(
+        run_command, tmp_path):
+    proc = run_command("evaluate", f"--checkpoint={tmp_path / 'no-run'}",
+                       f"--output_dir={tmp_path / 'out'}", expect_ok=False,
+                       env={"TF_ONEDNN_ASSUME_FROZEN_WEIGHTS": "yes"})
+    assert proc.returncode == 1
+    assert "experiments.evaluate: TF_ONEDNN_ASSUME_FROZEN_WEIGHTS='yes' in the environment is " \
+           "not a value TensorFlow reads" in proc.stderr, proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_train_command_refuses_frozen_weights_before_it_writes(run_in_process, tmp_path):
+    run = tmp_path / "run"
+    proc = run_in_process("train", f"--model_dir={run}", "--profile=smoke", env=FROZEN,
+                          expect_ok=False)
+    assert proc.returncode == 1 and "experiments.train: TF_ONEDNN_ASSUME_FROZEN_WEIGHTS='1'" \
+        in proc.stderr, proc.stderr
+    assert not run.exists()
+
+
+def test_the_training_loop_refuses_frozen_weights_before_it_writes(monkeypatch, tmp_path):
+    from ssl_pose.training import loop
+
+    monkeypatch.setenv("TF_ONEDNN_ASSUME_FROZEN_WEIGHTS", "1")
+    settings = S.resolve(S.TrainSettings())
+    with pytest.raises(ValueError, match="first weights"):
+        loop.train(settings, lambda start: None, str(tmp_path / "run"))
+    with pytest.raises(ValueError, match="first weights"):
+        loop.Trainer(settings, str(tmp_path / "run"), None, True, {}, None)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", ["tables", "figures"])
+def test_the_table_and_figure_commands_refuse_frozen_weights_before_any_run(
+        command, run_in_process, tmp_path):
+    proc = run_in_process(command, f"--results_dir={tmp_path / 'results'}", "--profile=smoke",
+                          *(["--table=4"] if command == "tables" else []), env=FROZEN,
+                          expect_ok=False)
+    assert proc.returncode == 1 and f"experiments.{command}: TF_ONEDNN_ASSUME_FROZEN_WEIGHTS" \
+        in proc.stderr, proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_runner_checks_the_environment_its_commands_get(tmp_path):
+    from ssl_pose.reproduction import runs
+
+    data = runs.DataConfig(get_profile("smoke"))
+    with pytest.raises(ValueError, match="first weights"):
+        runs.Runner(str(tmp_path), data, env=dict(FROZEN))
+    runs.Runner(str(tmp_path), data, env={})
+
+
+@pytest.mark.parametrize("what", ["--what=vat", "--what=model"])
+def test_the_benchmark_refuses_frozen_weights_before_its_training_figures(what, run_in_process):
+    # Its own frozen-weight child (--model_inference_only) times no training step: the model
+    # figures' test runs it.
+    proc = run_in_process("benchmark", what, env=FROZEN, expect_ok=False)
+    assert proc.returncode == 1 and proc.stdout == ""  # nothing was timed
+    assert "experiments.benchmark: TF_ONEDNN_ASSUME_FROZEN_WEIGHTS='1'" in proc.stderr
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("command, flags", [
     ("evaluate", ["--output_dir={out}", "--profile=smoke"]),

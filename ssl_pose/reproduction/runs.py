@@ -43,7 +43,7 @@ import time
 from typing import Any
 
 import ssl_pose
-from ssl_pose import config
+from ssl_pose import config, hardware
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.postprocess.settings import PostprocessSettings
 from ssl_pose.reproduction.profiles import MAIN, SCALES, Profile
@@ -361,6 +361,9 @@ class Runner:
       in_process: run each command's ``main`` in this interpreter (``in_process``) instead of
         a child process, sparing a TensorFlow import per step; ``python`` and ``env`` then do
         not apply (ValueError when given). The step markers and records are the same.
+    Raises ValueError, before any command runs, when the commands' environment (``env``, or
+    this process's) would have them train with frozen convolution weights
+    (``hardware.check_weights_can_train``).
     """
 
     def __init__(self, results_dir: str, data: DataConfig, force: bool = False,
@@ -369,6 +372,7 @@ class Runner:
         if in_process and (python != sys.executable or env is not None):
             raise ValueError(f"Runner(in_process=True) runs the commands in this interpreter: "
                              f"python={python!r} and env={env!r} do not apply")
+        hardware.check_weights_can_train(os.environ if env is None else env)
         self.results_dir = os.path.abspath(results_dir)
         self.data = data
         self.force = force

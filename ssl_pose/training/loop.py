@@ -40,7 +40,7 @@ from typing import Callable, Iterable
 import keras
 import tensorflow as tf
 
-from ssl_pose import run_lock
+from ssl_pose import hardware, run_lock
 from ssl_pose.model import (
     build_dau_net,
     dropout_seed_variables,
@@ -228,7 +228,9 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
     Returns:
       TrainResult.
     Raises:
-      ValueError for invalid settings, a model_dir of another architecture or one whose
+      ValueError for an environment whose convolutions assume frozen weights
+      (``hardware.check_weights_can_train``), invalid settings, a model_dir of another
+      architecture or one whose
       run has other settings than ``settings`` beyond ``allow_changes``
       (``resume.check_resume``), all before anything is written; run_lock.RunDirError (a
       ValueError) for a model_dir another run holds, that cannot be written, or whose disk
@@ -237,6 +239,7 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
       UnreadableCheckpointError (``checkpointing``) when no checkpoint of ``model_dir`` reads;
       RuntimeError if the dataset ends early.
     """
+    hardware.check_weights_can_train()
     settings = resolve(settings)
     loop = settings.loop
     strategy = strategy or tf.distribute.get_strategy()
@@ -337,7 +340,9 @@ class Trainer:
     """One run's training state and its optimizer step (after TF Model Garden's
     ``base_trainer``).
 
-    Construction seeds Python, NumPy and TF's global RNGs with ``loop.seed``, then builds, in
+    Construction refuses an environment whose convolutions assume frozen weights (ValueError,
+    ``hardware.check_weights_can_train``), seeds Python, NumPy and TF's global RNGs with
+    ``loop.seed``, then builds, in
     this order (which fixes every initial value): the task, and, in the strategy's scope under
     the precision policy, the student, the optimizer, the task's state, the step counter and
     the weight average (``average``, None when off); then the loop's ``tf.random.Generator``
@@ -355,6 +360,7 @@ class Trainer:
 
     def __init__(self, settings: TrainSettings, model_dir: str, strategy, chief: bool,
                  config: dict, model_fn: Callable | None, resume: Resume = Resume()):
+        hardware.check_weights_can_train()
         loop = settings.loop
         keras.utils.set_random_seed(loop.seed)
         self.strategy, self.chief = strategy, chief
