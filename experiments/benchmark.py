@@ -202,7 +202,6 @@ MODEL_PRECISIONS = ("float32", "mixed_bfloat16")
 # about three forward passes of arithmetic, the usual estimate of a training step's FLOP.
 TRAIN_FLOP_FACTOR = 3
 FROZEN = "frozen"  # label of the frozen-weight figures
-INFERENCE_FIGURES = ("conv 3x3 64->64 b1", "inference b1", "inference b8")
 RESULTS_LINE = "benchmark results: "  # the child's results, one JSON line
 REPO_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -218,21 +217,47 @@ def _time_calls(fn, repeats: int) -> dict[str, float]:
     return {"first_s": first, "median_s": float(np.median(times)), "min_s": float(min(times))}
 
 
+def _settings(method: str, precision: str, base_features: int, depth: int, height: int,
+              width: int, seed: int):
+    """The resolved TrainSettings of ``method`` at batch 5 that the benchmarks time."""
+    from ssl_pose.training import settings as S
+
+    return S.resolve(S.TrainSettings(
+        method=method,
+        model=S.ModelSettings(base_features=base_features, depth=depth),
+        data=S.DataSettings(input_size=(height, width)),
+        loop=S.LoopSettings(batch_size=5, seed=seed, precision=precision)))
+
+
 def _trainer(method: str, precision: str, base_features: int, depth: int, height: int,
              width: int, seed: int, run_dir: str):
     """``(settings, loop.Trainer)`` of ``method`` at batch 5, its run files in ``run_dir``."""
     import tensorflow as tf
 
     from ssl_pose.training import loop
-    from ssl_pose.training import settings as S
 
-    settings = S.resolve(S.TrainSettings(
-        method=method,
-        model=S.ModelSettings(base_features=base_features, depth=depth),
-        data=S.DataSettings(input_size=(height, width)),
-        loop=S.LoopSettings(batch_size=5, seed=seed, precision=precision)))
+    settings = _settings(method, precision, base_features, depth, height, width, seed)
     return settings, loop.Trainer(settings, run_dir, tf.distribute.get_strategy(), chief=True,
                                   config=loop.model_config(settings), model_fn=None)
+
+
+def _inference_model(precision: str, base_features: int, depth: int, height: int, width: int,
+                     seed: int):
+    """The network ``_trainer`` builds, without the Trainer: a process whose convolutions
+    assume frozen weights must not build one (``hardware.check_weights_can_train``)."""
+    import keras
+
+    from ssl_pose.model import build_dau_net
+    from ssl_pose.training import loop
+
+    settings = _settings("supervised", precision, base_features, depth, height, width, seed)
+    keras.utils.set_random_seed(seed)
+    old = keras.mixed_precision.global_policy()
+    keras.mixed_precision.set_global_policy(precision)
+    try:
+        return build_dau_net(**loop.model_config(settings))
+    finally:
+        keras.mixed_precision.set_global_policy(old)
 
 
 def _uniform_frames(rng, batch: int, height: int, width: int, channels: int):
@@ -254,14 +279,19 @@ def _training_batch(settings, rng) -> dict:
 
 
 def _model_step_fns(precision: str, base_features: int, depth: int, height: int, width: int,
-                    seed: int, run_dir: str) -> dict:
-    """Callables of one precision: 3x3 convolution, inference b1 / b8, and the training loop's
-    own supervised step (``ssl_pose.training.loop.Trainer``, run files in ``run_dir``) at b5."""
+                    seed: int, run_dir: str, training: bool = True) -> dict:
+    """Callables of one precision: 3x3 convolution, inference b1 / b8 and, with ``training``,
+    the training loop's own supervised step (``ssl_pose.training.loop.Trainer``, run files in
+    ``run_dir``) at b5; without it no Trainer is built (``_inference_model``)."""
     import keras
     import tensorflow as tf
 
-    settings, trainer = _trainer("supervised", precision, base_features, depth, height, width,
-                                 seed, run_dir)
+    if training:
+        settings, trainer = _trainer("supervised", precision, base_features, depth, height,
+                                     width, seed, run_dir)
+        model = trainer.model
+    else:
+        model = _inference_model(precision, base_features, depth, height, width, seed)
     old = keras.mixed_precision.global_policy()
     keras.mixed_precision.set_global_policy(precision)
     try:
@@ -271,15 +301,13 @@ def _model_step_fns(precision: str, base_features: int, depth: int, height: int,
     rng = np.random.default_rng(seed)
     conv_input, b1, b8 = (_uniform_frames(rng, batch, height, width, channels)
                           for batch, channels in ((1, 64), (1, 3), (8, 3)))
-    batch = _training_batch(settings, rng)
-    model = trainer.model
     infer = tf.function(lambda x: model(x, training=False), autograph=False)
-    return {
-        "conv 3x3 64->64 b1": (tf.function(conv, autograph=False), conv_input),
-        "inference b1": (infer, b1),
-        "inference b8": (infer, b8),
-        "training step b5": (trainer.train_step, batch),
-    }, model
+    fns = {"conv 3x3 64->64 b1": (tf.function(conv, autograph=False), conv_input),
+           "inference b1": (infer, b1),
+           "inference b8": (infer, b8)}
+    if training:
+        fns["training step b5"] = (trainer.train_step, _training_batch(settings, rng))
+    return fns, model
 
 
 def _time_model_calls(label: str, fns: dict, gflop: float, conv_flop: float,
@@ -353,12 +381,10 @@ def bench_model(repeats: int, seed: int, base_features: int = 64, depth: int = 3
     for precision in precisions:
         with tempfile.TemporaryDirectory(prefix="ssl-pose-bench-") as run_dir:
             fns, model = _model_step_fns(precision, base_features, depth, height, width, seed,
-                                         run_dir)
+                                         run_dir, training=not inference_only)
             if gflop is None:
                 gflop = forward_flops(model, height, width) / 1e9
                 print(f"  forward: {gflop:.4g} GFLOP per frame (convolutions)")
-            if inference_only:
-                fns = {name: fns[name] for name in INFERENCE_FIGURES}
             label = f"{precision} {FROZEN}" if frozen else precision
             results.update(_time_model_calls(label, fns, gflop, conv_flop, repeats))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
