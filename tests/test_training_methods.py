@@ -20,6 +20,7 @@ from ssl_pose.pseudo_labelling import ConfidenceRule
 from ssl_pose.training.schedules import sigmoid_rampup
 from ssl_pose.training.mean_teacher import MeanTeacherTask
 from ssl_pose.training.supervised import SupervisedTask
+from ssl_pose.training import vat
 from ssl_pose.training.vat import VATTask, adversarial_perturbation, normalize, vat_loss
 
 H, W, BATCH = 32, 40, 5
@@ -213,6 +214,26 @@ def test_vat_total_for_one_batch_with_dropout():
     assert float(terms["vat"]) == pytest.approx(vat, rel=1e-4) and vat > 0
     assert float(terms["total"]) == pytest.approx(supervised + vat, rel=1e-4)
 
+
+@pytest.mark.slow
+@pytest.mark.parametrize("power_iterations", [1, 2])
+def test_a_vat_step_takes_j_transpose_from_its_clean_pass(power_iterations, monkeypatch):
+    """No pass of the network of its own for the power iterations' J^T: the clean pass's tape
+    gives it, to the loss a pass of its own gives."""
+    settings = S.resolve(dataclasses.replace(
+        tiny_settings("vat"), vat=S.VATSettings(power_iterations=power_iterations)))
+    model = build_dau_net(**model_config(settings))
+    set_dropout_seed(model, tf.constant([4, 9]))
+    batch, seed = one_batch(), tf.constant([1, 2])
+    own_pass = vat_loss(model, batch["image"], model(batch["image"], training=True), seed, 1e-6,
+                        settings.vat.epsilon, power_iterations)
+
+    def no_pass_of_its_own(*args):
+        raise AssertionError("a pass of its own for J^T")
+
+    monkeypatch.setattr(vat, "_transpose_of_a_new_pass", no_pass_of_its_own)
+    terms, _ = VATTask(settings).compute_losses(model, batch, tf.constant(0, tf.int64), seed)
+    assert float(terms["vat"]) == pytest.approx(float(own_pass), rel=1e-4) and own_pass > 0
 
 EMA_DECAY = 0.9
 

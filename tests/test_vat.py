@@ -10,6 +10,7 @@ from ssl_pose.model import build_dau_net, dau_net, set_dropout_seed
 from ssl_pose.run_dir import restore_weights
 from ssl_pose.model.layers import SeededDropout
 from ssl_pose.training import settings as S
+from ssl_pose.training import vat
 from ssl_pose.training.vat import adversarial_perturbation, normalize, vat_loss
 
 SIDE = 8  # Jacobians are built explicitly: (8 * 8 * 9) x (8 * 8 * 3) for one sample
@@ -82,6 +83,26 @@ def test_power_iterations_converge_to_the_top_eigenvector_of_jtj():
     one = adversarial_perturbation(model, x, model(x, training=True), tf.constant([6, 7]),
                                    xi=1e-6, epsilon=1.0).numpy()
     assert abs(cosine(one, eigenvectors[:, -1])) < abs(cosine(r, eigenvectors[:, -1]))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("iterations", [1, 2])
+def test_the_direction_through_the_clean_pass_equals_the_one_through_a_pass_of_its_own(
+        iterations):
+    """VAT's step takes J^T from the tape of its clean pass (``tape_transpose``); with the
+    step's masks that is the Jacobian of the same function."""
+    keras.utils.set_random_seed(4)
+    model, x, seed = tiny_net(dropout=0.1), images(2, 16), tf.constant([2, 3])
+    set_dropout_seed(model, tf.constant([8, 9]))
+    with tf.GradientTape(persistent=iterations > 1) as tape:
+        tape.watch(x)
+        clean = model(x, training=True)
+    through_clean = adversarial_perturbation(
+        model, x, clean, seed, 1e-6, 1.0, iterations,
+        transpose=vat.tape_transpose(tape, clean, x)).numpy()
+    own = adversarial_perturbation(model, x, clean, seed, 1e-6, 1.0, iterations).numpy()
+    np.testing.assert_allclose(through_clean, own, rtol=1e-4, atol=1e-6)
+    assert cosine(through_clean, start_direction(x.shape, seed)) < 0.9  # it moved
 
 
 def test_dropout_masks_follow_the_seed_once_set():

@@ -14,8 +14,11 @@ Per step, with f the student in training mode and x every sample of the batch:
 Power methods (``VATSettings.power_method``):
 
 - ``"exact"`` (default): J^T J u from one forward-mode product J u
-  (``tf.autodiff.ForwardAccumulator``) and one backward product J^T (J u) (a gradient tape) per
-  iteration. It needs no xi, so ``xi`` is ignored.
+  (``tf.autodiff.ForwardAccumulator``) and one backward product J^T (J u) per iteration. The
+  backward product goes through the clean pass f(x) (the training step's own, recorded by a
+  gradient tape that watches x), not through the forward-mode pass: there it would also
+  differentiate the tangents computed in the XLA-compiled layers, and cost about one more pass
+  of the network. It needs no xi, so ``xi`` is ignored.
 - ``"original"``: the finite difference of the original code and Miyato et al.'s,
   g = grad_r D(r) at r = xi * u, xi = 1e-6, u <- normalize(g). With unit-norm slices the
   per-pixel step is about xi / sqrt(H W), below float32's spacing for inputs in [-1, 1], so
@@ -68,22 +71,33 @@ def normalize(d: tf.Tensor) -> tf.Tensor:
 
 
 @tf.function(autograph=False)
-def gauss_newton_product(model, images, u) -> tf.Tensor:
-    """``J^T J u`` for J the input Jacobian of ``model`` (training mode) at ``images``.
+def jacobian_vector_product(model, images, u) -> tf.Tensor:
+    """``J u`` for J the input Jacobian of ``model`` (training mode) at ``images``.
 
-    ``images`` and ``u`` are float32 (B, H, W, C); returns float32 of that shape. One
-    forward-mode product J u, then one backward product J^T (J u); the model's dropout masks
-    and RLReLU slope must be fixed for the call (``set_dropout_seed``). Always a graph (inlined
-    in the training step's): executed eagerly, TensorFlow's tape fails on a forward-mode product
-    through a ``tf.function`` the model calls more than once, as its XLA-compiled layers are
-    (``ssl_pose.model.group_norm``).
+    ``images`` and ``u`` are float32 (B, H, W, C); returns float32 (B, H, W, K), without
+    gradient. The model's dropout masks and RLReLU slope must be fixed for the call
+    (``set_dropout_seed``). Always a graph (inlined in the training step's): executed eagerly,
+    TensorFlow's tape fails on a forward-mode product through a ``tf.function`` the model
+    calls more than once, as its XLA-compiled layers are (``ssl_pose.model.group_norm``).
     """
-    with tf.GradientTape() as tape:
+    with tf.autodiff.ForwardAccumulator(images, u) as accumulator:
+        outputs = tf.cast(model(images, training=True), tf.float32)
+    return tf.stop_gradient(accumulator.jvp(outputs))
+
+
+def tape_transpose(tape: tf.GradientTape, outputs, images):
+    """``v -> J^T v`` (float32 of ``images``' shape) for ``outputs`` = f(``images``), a pass
+    ``tape`` recorded while it watched ``images``. ``tape`` must be persistent to be asked more
+    than once (several power iterations)."""
+    return lambda v: tf.cast(tape.gradient(outputs, images, output_gradients=v), tf.float32)
+
+
+def _transpose_of_a_new_pass(model, images, power_iterations: int):
+    """``tape_transpose`` of a training-mode pass of its own over ``images``."""
+    with tf.GradientTape(persistent=power_iterations > 1) as tape:
         tape.watch(images)
-        with tf.autodiff.ForwardAccumulator(images, u) as accumulator:
-            outputs = tf.cast(model(images, training=True), tf.float32)
-        ju = tf.stop_gradient(accumulator.jvp(outputs))
-    return tf.cast(tape.gradient(outputs, images, output_gradients=ju), tf.float32)
+        outputs = tf.cast(model(images, training=True), tf.float32)
+    return tape_transpose(tape, outputs, images)
 
 
 def _redraw_dropout(model, seed, pass_index: int) -> None:
@@ -112,7 +126,8 @@ def check_power_method(method: str) -> None:
 
 
 def adversarial_perturbation(model, images, clean, seed, xi: float, epsilon: float,
-                             power_iterations: int = 1, method: str = VAT_EXACT) -> tf.Tensor:
+                             power_iterations: int = 1, method: str = VAT_EXACT,
+                             transpose=None) -> tf.Tensor:
     """``r_adv = eps * u`` after ``power_iterations`` power iterations (paper: 1).
 
     Args:
@@ -124,6 +139,9 @@ def adversarial_perturbation(model, images, clean, seed, xi: float, epsilon: flo
       xi: finite-difference step of the "original" method; ignored by "exact".
       epsilon: L2 norm of each (sample, channel) slice of r_adv.
       method: "exact" (J^T J u by a jvp and a vjp) or "original" (module docstring).
+      transpose: for "exact", ``v -> J^T v`` of the pass that gave ``clean`` (``tape_transpose``
+        of its tape, the float32 ``images`` watched), which spares a pass of the network; None:
+        a pass of its own. Ignored by "original".
     Returns:
       float32 of ``images``' shape, without gradient to the model.
     """
@@ -131,9 +149,11 @@ def adversarial_perturbation(model, images, clean, seed, xi: float, epsilon: flo
     images = tf.cast(images, tf.float32)
     clean = tf.stop_gradient(tf.cast(clean, tf.float32))
     u = normalize(tf.random.stateless_normal(tf.shape(images), seed=seed))
+    if method == VAT_EXACT and transpose is None:
+        transpose = _transpose_of_a_new_pass(model, images, power_iterations)
     for i in range(power_iterations):
         if method == VAT_EXACT:
-            u = normalize(gauss_newton_product(model, images, u))
+            u = normalize(transpose(jacobian_vector_product(model, images, u)))
         else:
             _redraw_dropout(model, seed, i + 1)
             u = normalize(finite_difference_gradient(model, images, clean, u, xi))
@@ -141,14 +161,14 @@ def adversarial_perturbation(model, images, clean, seed, xi: float, epsilon: flo
 
 
 def vat_loss(model, images, clean, seed, xi: float, epsilon: float,
-             power_iterations: int = 1, method: str = VAT_EXACT) -> tf.Tensor:
+             power_iterations: int = 1, method: str = VAT_EXACT, transpose=None) -> tf.Tensor:
     """This replica's share of mean over samples of MSE(stop_grad(f(x)), f(x + r_adv)).
 
     Arguments as for ``adversarial_perturbation``; the adversarial pass shares the dropout masks
     of the power iterations ("exact") or draws its own ("original").
     """
     r_adv = adversarial_perturbation(model, images, clean, seed, xi, epsilon, power_iterations,
-                                     method)
+                                     method, transpose)
     if method == VAT_ORIGINAL:
         _redraw_dropout(model, seed, power_iterations + 1)
     adversarial = tf.cast(model(tf.cast(images, tf.float32) + r_adv, training=True), tf.float32)
@@ -159,10 +179,16 @@ class VATTask(Task):
     method = methods.get(methods.VAT)
 
     def compute_losses(self, model, batch, step, seed):
-        predictions = tf.cast(model(batch["image"], training=True), tf.float32)
-        supervised = self.supervised_loss(predictions, batch)
+        # The clean pass, which gives the supervised loss, also gives the power iteration's
+        # J^T: its tape watches the images.
         s = self.method_settings
-        loss_vat = vat_loss(model, batch["image"], predictions, seed, s.xi, s.epsilon,
-                            s.power_iterations, s.power_method)
+        images = tf.cast(batch["image"], tf.float32)
+        with tf.GradientTape(persistent=s.power_iterations > 1) as image_tape:
+            image_tape.watch(images)
+            predictions = tf.cast(model(images, training=True), tf.float32)
+        supervised = self.supervised_loss(predictions, batch)
+        loss_vat = vat_loss(model, images, predictions, seed, s.xi, s.epsilon,
+                            s.power_iterations, s.power_method,
+                            tape_transpose(image_tape, predictions, images))
         total = supervised + loss_vat
         return {"supervised": supervised, "vat": loss_vat, TOTAL: total}, predictions
