@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import tensorflow as tf
 
-from ssl_pose.config import ENDOVIS_SPEC
+from ssl_pose.config import ENDOVIS_SPEC, with_joints
 from ssl_pose.data import augment
 from ssl_pose.data.augment import geometric, photometric, policies, swap
 from ssl_pose.data.targets import render_targets
@@ -226,6 +226,53 @@ def test_split_column_rules():
     # Clipped to the frame.
     near_edge = [(5, 10), (5, 16), (9, 13), (20, 14), (30, 16)]
     assert swap.split_column(tf.constant(_keypoints(near_edge)), w).numpy() == 0
+
+
+def test_split_column_of_a_joint_subset_uses_the_joints_it_has():
+    w = tf.constant(W)
+    names = ENDOVIS_SPEC.joint_names
+    # LeftClasper and End only: the clasper at 30, End to its right -> 20 px left, 10.
+    subset = ("LeftClasper", "End")
+    columns = [names.index(n) for n in subset]
+    kp = _keypoints(RIGHT_TOOL)[:, columns]
+    assert swap.split_column(tf.constant(kp), w, subset).numpy() == 10
+    # Two instruments: the midpoint of their LeftClasper x (30 and 14).
+    kp = _keypoints(RIGHT_TOOL, LEFT_TOOL)[:, columns]
+    assert swap.split_column(tf.constant(kp), w, subset).numpy() == 22
+    # A clasper without any shaft-side joint: the split is at the clasper.
+    kp = _keypoints(RIGHT_TOOL)[:, [names.index("RightClasper")]]
+    assert swap.split_column(tf.constant(kp), w, ("RightClasper",)).numpy() == 30
+    # No clasper among the joints: the frame centre, as for frames without clasper labels.
+    no_clasper = ("Head", "Shaft", "End")
+    kp = _keypoints(RIGHT_TOOL)[:, [names.index(n) for n in no_clasper]]
+    assert swap.split_column(tf.constant(kp), w, no_clasper).numpy() == 32
+    with pytest.raises(ValueError, match="keypoints hold 3 joints but joint_names names 5"):
+        swap.split_column(tf.constant(kp), w)
+
+
+def test_swap_ops_of_a_joint_subset_cut_where_the_full_layout_would():
+    """Training on some EndoVis joints: swap sides and random swapping place their cut from the
+    joints kept, the maps rendered for those joints only."""
+    subset = ("LeftClasper", "RightClasper", "Shaft")
+    spec = with_joints(SPEC, subset)
+    columns = [ENDOVIS_SPEC.joint_index(n) for n in subset]
+    full, part = _sample(RIGHT_TOOL, LEFT_TOOL), {}
+    part["image"] = full["image"]
+    part["keypoints"] = tf.constant(_keypoints(RIGHT_TOOL, LEFT_TOOL)[:, columns])
+    part["maps"] = render_targets(part["keypoints"].numpy(), spec, (H, W))
+    rolled = augment.swap_sides(part, joint_names=subset)
+    np.testing.assert_array_equal(rolled["image"].numpy(),
+                                  augment.swap_sides(full)["image"].numpy())
+    np.testing.assert_array_equal(rolled["keypoints"].numpy(),
+                                  augment.swap_sides(full)["keypoints"].numpy()[:, columns])
+    policy = augment.Policy("swap_only", (("swap_sides", "random_swap"),))
+    partner = {**part, "image": -part["image"]}
+    drawn = set()
+    for n in range(6):
+        drawn.add(int(policies.stage_choices(policy, _seed(n))["stage1"]))
+        out = augment.apply_policy(part, policy, _seed(n), partner=partner, joint_names=subset)
+        assert out["keypoints"].shape == (3, 3, 2) and out["maps"].shape == part["maps"].shape
+    assert drawn == {0, 1}
 
 
 def test_swap_sides_rolls_the_right_part_first():

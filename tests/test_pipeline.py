@@ -6,7 +6,8 @@ import pytest
 import tensorflow as tf
 
 from ssl_pose import config
-from ssl_pose.data import pipeline, pseudo_labels, sources, targets
+from ssl_pose.data import augment, pipeline, pseudo_labels, sources, targets
+from ssl_pose.data.records import select_joints
 
 SPEC = config.ENDOVIS_SPEC
 SIZE = (32, 40)
@@ -52,6 +53,27 @@ def test_resumed_stream_yields_the_same_batches_as_an_uninterrupted_one(tables):
     other = _take(pipeline.build_train_dataset(
         "mixed", SPEC, labelled, dataclasses.replace(settings, seed=4), unlabelled=unlabelled), 1)
     assert not np.array_equal(other[0]["image"], full[0]["image"])
+
+
+def test_a_joint_subset_augments_every_sample_with_the_swap_ops(train_records):
+    """On some EndoVis joints only, every labelled sample goes through the policy (swap sides
+    and random swapping included) without error: the stream's error skipping would otherwise
+    drop each sample that draws them."""
+    spec = config.with_joints(SPEC, ["Head", "Shaft", "End"])
+    records = select_joints([r for r in train_records if r.labelled], SPEC, spec)
+    table = pipeline.make_frame_table(records, spec, SIZE)
+    settings = _settings(augment_policy="endovis", seed=0)
+    fn = pipeline._augmented(pipeline._Loader(table, spec, SIZE), len(table), settings,
+                             pipeline._LABELLED)
+    stage2 = augment.policy_stages("endovis")[1]
+    drawn = set()
+    for i in range(20):  # the draw of _augmented: the first of three seeds split off
+        seed = pipeline._sample_seed(settings.seed, pipeline._LABELLED, i)
+        aug_seed = tf.random.experimental.stateless_split(seed, 3)[0]
+        drawn.add(stage2[int(augment.stage_choices("endovis", aug_seed)["stage2"])])
+    assert {"swap_sides", "random_swap"} <= drawn
+    samples = list(tf.data.Dataset.range(20).map(fn))  # raises on any sample's error
+    assert len(samples) == 20 and samples[0]["targets"].shape == SIZE + (spec.num_maps,)
 
 
 def test_mixed_batch_is_four_labelled_then_one_unlabelled_with_zero_targets(tables):
@@ -185,7 +207,6 @@ def test_frame_cache_gives_the_same_pixels_and_skips_undecodable_bodies(train_re
 
 def test_rmit_crops_render_at_the_crop_scale_and_map_back_to_frame_pixels(smoke_rmit_root):
     from ssl_pose import evaluation
-    from ssl_pose.data.records import select_joints
 
     full = config.RMIT_SPEC
     spec = config.with_joints(full, ["Tip1", "Tip2", "Shaft"])

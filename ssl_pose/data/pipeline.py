@@ -274,7 +274,8 @@ def _augmented(loader: _Loader, n: int, settings: PipelineSettings, stream: int)
                 (), partner_seed, 0, n, dtype=tf.int64)
             partner = augment.lazy_partner(policy, aug_seed, lambda: loader.sample(partner_index),
                                            sample)
-        sample = augment.apply_policy(sample, policy, aug_seed, partner=partner)
+        sample = augment.apply_policy(sample, policy, aug_seed, partner=partner,
+                                      joint_names=loader.spec.joint_names)
         return {
             "image": sample["image"],
             "targets": _label_noise(sample["maps"], settings.label_noise, noise_seed),

@@ -39,6 +39,7 @@ import dataclasses
 
 import tensorflow as tf
 
+from ssl_pose.config import ENDOVIS_SPEC
 from ssl_pose.data.augment import geometric, photometric, swap
 
 RANDOM_SWAP = "random_swap"
@@ -197,7 +198,7 @@ def lazy_partner(policy, seed, load_partner, sample):
     return tf.cond(uses_partner(policy, seed), load_partner, lambda: sample)
 
 
-def apply_policy(sample, policy, seed, partner=None):
+def apply_policy(sample, policy, seed, partner=None, joint_names=ENDOVIS_SPEC.joint_names):
     """Augment one sample with ``policy``: each stage applies one uniformly chosen op.
 
     Args:
@@ -207,6 +208,9 @@ def apply_policy(sample, policy, seed, partner=None):
       seed: int32/int64 shape-[2] seed; the same seed gives the same output.
       partner: a second labelled sample of the same shapes, required when
         ``policy_needs_partner(policy)`` (used only when random swapping is drawn).
+      joint_names: the names of the keypoints' J joints, which swap sides and random swapping
+        place their cut from (``ssl_pose.data.augment.swap``); the full EndoVis layout unless
+        training on some joints only.
 
     Returns:
       The augmented sample, same structure and static shapes. Works eagerly, under
@@ -231,7 +235,9 @@ def apply_policy(sample, policy, seed, partner=None):
 
         def branch(name, current=sample, op_seed=op_seed):
             if name == RANDOM_SWAP:
-                return lambda: swap.random_swap(current, partner, op_seed)
+                return lambda: swap.random_swap(current, partner, op_seed, joint_names)
+            if name in KEYPOINT_OPS:
+                return lambda: OPS[name](current, op_seed, joint_names)
             return lambda: OPS[name](current, op_seed)
 
         out = tf.switch_case(choices[f"stage{n + 1}"], [branch(name) for name in ops])

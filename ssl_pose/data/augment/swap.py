@@ -1,7 +1,8 @@
 """Swap sides and random swapping (the paper's Training Details, docs/method.md section 7).
 
 Both cut the frame at a vertical split column found from the clasper annotations (EndoVis
-joint names, ``ssl_pose.config.ENDOVIS_SPEC``). Columns ``[0, s)`` are the left part, ``[s, W)``
+joint names, ``ssl_pose.config.ENDOVIS_SPEC``; with a subset of its joints, ``joint_names``
+says which are present, and the rules below use those). Columns ``[0, s)`` are the left part, ``[s, W)``
 the right part; a keypoint belongs to the column of its nearest pixel, ``floor(x + 0.5)``.
 
 Split column ``s`` (network-input pixels, rounded, clipped to [0, W]):
@@ -26,14 +27,31 @@ from ssl_pose.config import ENDOVIS_SPEC
 from ssl_pose.data.augment.geometric import BLACK, frame_size, replace
 
 SINGLE_INSTRUMENT_OFFSET = 20.0
-CLASPER_JOINTS = tuple(ENDOVIS_SPEC.joint_index(n) for n in ("LeftClasper", "RightClasper"))
-SHAFT_SIDE_JOINTS = tuple(ENDOVIS_SPEC.joint_index(n) for n in ("Shaft", "End", "Head"))
+CLASPER_NAMES = ("LeftClasper", "RightClasper")
+SHAFT_SIDE_NAMES = ("Shaft", "End", "Head")  # the first annotated one gives the shaft side
 
 
-def split_column(keypoints, width):
-    """The split column ``s`` (int32 scalar in [0, width]) of a frame's ``(I, J, 2)`` keypoints."""
+def _indices(joint_names, wanted) -> list[int]:
+    return [joint_names.index(name) for name in wanted if name in joint_names]
+
+
+def split_column(keypoints, width, joint_names=ENDOVIS_SPEC.joint_names):
+    """The split column ``s`` (int32 scalar in [0, width]) of a frame's ``(I, J, 2)`` keypoints.
+
+    ``joint_names`` names the J joints (EndoVis names; a subset of them when training on some
+    joints only). Raises ValueError if J is static and differs from ``len(joint_names)``.
+    """
+    joint_names = tuple(joint_names)
+    if keypoints.shape[-2] is not None and keypoints.shape[-2] != len(joint_names):
+        raise ValueError(f"keypoints hold {keypoints.shape[-2]} joints but joint_names names "
+                         f"{len(joint_names)}: {joint_names}")
+    centre = tf.cast(width // 2, tf.float32)
+    clasper_joints = _indices(joint_names, CLASPER_NAMES)
+    side_joints = _indices(joint_names, SHAFT_SIDE_NAMES)
+    if not clasper_joints:  # no clasper can be annotated: the frame centre
+        return tf.cast(centre, tf.int32)
     x = keypoints[..., 0]
-    claspers = tf.gather(x, CLASPER_JOINTS, axis=-1)  # (I, 2)
+    claspers = tf.gather(x, clasper_joints, axis=-1)  # (I, claspers)
     known = tf.math.is_finite(claspers)
     count = tf.reduce_sum(tf.cast(known, tf.float32), axis=-1)
     present = count > 0
@@ -51,13 +69,15 @@ def split_column(keypoints, width):
     # One: 20 px beside the clasper, away from the shaft side.
     only = tf.argmax(tf.cast(present, tf.int32), output_type=tf.int32)
     single_x = tf.gather(clasper_x, only)
-    side_x = tf.gather(tf.gather(x, only), SHAFT_SIDE_JOINTS)
-    side_known = tf.math.is_finite(side_x)
-    first_side = tf.gather(side_x, tf.argmax(tf.cast(side_known, tf.int32), output_type=tf.int32))
-    side = tf.where(tf.reduce_any(side_known), tf.sign(first_side - single_x), 0.0)
+    side = 0.0
+    if side_joints:
+        side_x = tf.gather(tf.gather(x, only), side_joints)
+        side_known = tf.math.is_finite(side_x)
+        first_side = tf.gather(side_x,
+                               tf.argmax(tf.cast(side_known, tf.int32), output_type=tf.int32))
+        side = tf.where(tf.reduce_any(side_known), tf.sign(first_side - single_x), 0.0)
     beside = single_x - side * SINGLE_INSTRUMENT_OFFSET
 
-    centre = tf.cast(width // 2, tf.float32)
     split = tf.where(n_present >= 2, between, tf.where(n_present == 1, beside, centre))
     return tf.cast(tf.clip_by_value(tf.round(split), 0.0, width_f), tf.int32)
 
@@ -66,15 +86,15 @@ def _columns(keypoints):
     return tf.floor(keypoints[..., 0] + 0.5)
 
 
-def swap_sides(sample, seed=None):
+def swap_sides(sample, seed=None, joint_names=ENDOVIS_SPEC.joint_names):
     """Cyclic horizontal roll so that the part right of the split column comes first.
 
     Image and maps are rolled by ``-s``; a keypoint in column ``c >= s`` moves by ``-s``, one
-    left of ``s`` by ``W - s``.
+    left of ``s`` by ``W - s``. ``joint_names`` as for ``split_column``.
     """
     del seed
     _, width = frame_size(sample)
-    s = split_column(sample["keypoints"], width)
+    s = split_column(sample["keypoints"], width, joint_names)
     kp = sample["keypoints"]
     s_f = tf.cast(s, tf.float32)
     wrapped = kp[..., 0] + tf.cast(width, tf.float32) - s_f
@@ -103,7 +123,7 @@ def _present_first(keypoints, rows):
     return tf.gather(keypoints, order[:rows])
 
 
-def random_swap(sample, partner, seed):
+def random_swap(sample, partner, seed, joint_names=ENDOVIS_SPEC.joint_names):
     """Random swapping: join one side of ``sample`` with the complementary side of ``partner``.
 
     Both frames are split at their own split column (``sa``, ``sb``). With probability 1/2 the
@@ -125,10 +145,11 @@ def random_swap(sample, partner, seed):
       sample, partner: samples of the same image / maps / keypoints shapes (the partner is
         another labelled training frame).
       seed: shape-[2] int seed choosing which frame gives the left part.
+      joint_names: the keypoints' joints, as for ``split_column``.
     """
     _, width = frame_size(sample)
-    sa = split_column(sample["keypoints"], width)
-    sb = split_column(partner["keypoints"], width)
+    sa = split_column(sample["keypoints"], width, joint_names)
+    sb = split_column(partner["keypoints"], width, joint_names)
     sample_left = tf.random.stateless_uniform([], seed, minval=0, maxval=2, dtype=tf.int32) > 0
     left_split = tf.where(sample_left, sa, sb)
     right_split = tf.where(sample_left, sb, sa)
