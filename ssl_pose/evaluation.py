@@ -114,9 +114,26 @@ class EvaluationResult:
     nonfinite: int = 0
 
 
+def postprocess_for_joints(settings: PostprocessSettings,
+                           spec: config.DatasetSpec) -> PostprocessSettings:
+    """``settings`` with one NMS base threshold per joint of ``spec``.
+
+    The base thresholds are stated per joint of the full EndoVis layout (``ENDOVIS_SPEC``); a
+    spec of some EndoVis joints only (``--joints``) gets the values of the joints it keeps.
+    Settings that hold one value per joint of ``spec`` already are returned unchanged.
+    """
+    base, full = settings.nms_base_thresholds, config.ENDOVIS_SPEC.joint_names
+    if len(base) == spec.num_joints or spec.name != config.ENDOVIS_SPEC.name \
+            or len(base) != len(full):
+        return settings
+    return dataclasses.replace(
+        settings, nms_base_thresholds=tuple(base[full.index(n)] for n in spec.joint_names))
+
+
 def scaled_postprocess(settings: PostprocessSettings, spec: config.DatasetSpec, input_size,
                        scale_sizes: bool, crops: bool = False) -> PostprocessSettings:
-    """``settings`` moved from the outputs they are stated for to ``input_size`` outputs.
+    """``settings`` moved from the outputs they are stated for to ``input_size`` outputs, with
+    the base thresholds of ``spec``'s joints (``postprocess_for_joints``).
 
     The paper states the kernel sizes, the NMS window and the TV band for each dataset's own
     paper input (``confidence.paper_output_size``: EndoVis 256 x 320, RMIT 288 x 384, Table 2's
@@ -126,6 +143,7 @@ def scaled_postprocess(settings: PostprocessSettings, spec: config.DatasetSpec, 
     ``sqrt(input area / paper area)``, then rounded to the nearest integer (halves up): a kernel
     size that is even becomes the next odd one, the window is at least 2.
     """
+    settings = postprocess_for_joints(settings, spec)
     reference = confidence.paper_output_size(spec, crops)
     size = tuple(int(v) for v in input_size)
     if size == reference:

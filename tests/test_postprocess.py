@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC
+from ssl_pose.config import ENDOVIS_SPEC, RMIT_SPEC, with_joints
+from ssl_pose.data.targets import render_targets
 from ssl_pose.evaluation import scaled_postprocess, shared_joints
 from ssl_pose.postprocess import PostprocessSettings, parse_multi, parse_single, postprocess
 from ssl_pose.postprocess import multi
@@ -70,6 +71,36 @@ def test_other_sizes_scale_from_the_datasets_own_paper_size(spec, size, crops, e
     np.testing.assert_allclose(resolved.tv_boost_band, expected[4], rtol=1e-5)
     kept = scaled_postprocess(PostprocessSettings(), spec, size, False, crops)
     assert _sizes(kept)[:4] == (5, 21, 21, 20) and kept.tv_boost_band == resolved.tv_boost_band
+
+
+def test_a_joint_subset_keeps_the_base_thresholds_of_its_joints():
+    """The base thresholds are stated per EndoVis joint (LeftClasper 0.2, the others 0.1)."""
+    spec = with_joints(ENDOVIS_SPEC, ["LeftClasper", "Shaft", "End"])
+    assert scaled_postprocess(SETTINGS, spec, (256, 320), True).nms_base_thresholds == (
+        0.2, 0.1, 0.1)
+    custom = PostprocessSettings(nms_base_thresholds=(0.5, 0.15, 0.2, 0.3, 0.4))
+    pair = with_joints(ENDOVIS_SPEC, ["RightClasper", "End"])
+    assert scaled_postprocess(custom, pair, (128, 160), True).nms_base_thresholds == (0.15, 0.4)
+    # Settings that already hold one value per joint, and the full layout, stay as given.
+    three = PostprocessSettings(nms_base_thresholds=(0.3, 0.25, 0.05))
+    assert scaled_postprocess(three, spec, (256, 320), True).nms_base_thresholds == (
+        0.3, 0.25, 0.05)
+    assert scaled_postprocess(custom, ENDOVIS_SPEC, (256, 320), True) == custom
+
+
+def test_a_joint_subset_with_limbs_is_parsed_into_its_instruments():
+    """Head, Shaft and End keep two limbs, so their frames take the multi-instrument parse."""
+    spec = with_joints(ENDOVIS_SPEC, ["Head", "Shaft", "End"])
+    assert spec.num_limbs == 2
+    # (x, y) in the 256 x 320 maps' pixels: one instrument from the right, one from the left.
+    tools = np.array([[(200, 100), (250, 120), (310, 150)],
+                      [(110, 180), (60, 190), (10, 220)]], np.float32)
+    maps = render_targets(tools, spec, spec.input_size).numpy()
+    found = postprocess(maps, spec, scaled_postprocess(SETTINGS, spec, spec.input_size, True))
+    assert len(found) == 2
+    # Back in 576 x 720 frame pixels, 2.25 per map pixel: at the maps' own peaks.
+    got = sorted((instrument.keypoints for instrument in found), key=lambda k: k[0, 0])
+    np.testing.assert_allclose(np.stack(got), (tools[::-1] + 0.5) * 2.25 - 0.5, atol=1e-6)
 
 
 @pytest.mark.parametrize("field, value, message", [
