@@ -171,8 +171,10 @@ def _label_map_peak(value: float, frame_len: int, input_len: int) -> float:
     and OpenCV's minMaxLoc, scanning in raster order, returns the first, lower one: the
     halfway coordinate is rounded down, decided on the exact rational coordinate (for the
     whole-pixel EndoVis labels, x or y congruent to 4 modulo 9 land halfway). Exact for
-    whole-pixel joints, every released EndoVis label; for a fractional joint very near halfway
-    the resized map's maximum can be the other pixel, which is not modelled.
+    whole-pixel joints, every label of the released EndoVis test files; for a fractional joint
+    very near halfway (most training-file labels are fractional, which matters when this rule
+    evaluates a validation split) the resized map's maximum can be the other pixel, which is
+    not modelled.
     """
     half = fractions.Fraction(1, 2)
     u = (fractions.Fraction(value) + half) * fractions.Fraction(input_len, frame_len) - half
@@ -181,7 +183,9 @@ def _label_map_peak(value: float, frame_len: int, input_len: int) -> float:
 
 def _original_gt(gt, spec) -> tuple[list[np.ndarray], int]:
     """Ground truth as the original saw it: per joint the (x, y) frame px of the present ones,
-    and the instrument count."""
+    and the instrument count. The label maps are those of the original's input,
+    ``spec.input_size`` (256 x 320 for EndoVis), whatever size the evaluated maps have: the
+    original trained and evaluated at that size only."""
     count = int(np.isfinite(gt).all(-1).sum()) // spec.num_joints
     h, w = spec.input_size
     (fh, fw), first_two = spec.frame_size, gt[:2]
@@ -241,7 +245,12 @@ def _original_frame(pred, gt, spec, fallback) -> JointCounts:
     Not reproduced: the original's raster-order candidate pick (see
     ``ssl_pose.postprocess.multi.top_k_candidates``; "first pair" is the pair of the most
     confident joint_a candidate here), and the label maps' sums where an instrument has a joint
-    twice or a frame has more than two instruments.
+    twice or a frame has more than two instruments. The instruments counted are this package's
+    parse (``PostprocessSettings``), not the original's: it keeps at most ``max_instruments``
+    (two for EndoVis) and drops limb pairs below ``min_limb_score``, where the original kept
+    every Hungarian pair, so spurious peaks could chain into a third instrument. The fallback
+    for more than two parsed instruments is therefore reached only with ``max_instruments``
+    above two; the fallback for none is reached as in the original.
     """
     counts = JointCounts.zeros(spec.num_joints)
     gt_joints, count = _original_gt(gt, spec)
