@@ -76,9 +76,12 @@ def test_a_joint_subset_augments_every_sample_with_the_swap_ops(train_records):
     assert len(samples) == 20 and samples[0]["targets"].shape == SIZE + (spec.num_maps,)
 
 
-def test_mixed_batch_is_four_labelled_then_one_unlabelled_with_zero_targets(tables):
+# zero_pseudo_targets is pseudo-labelling's: the mixed stream (mean teacher, VAT) ignores it.
+@pytest.mark.parametrize("zero_pseudo_targets", [False, True])
+def test_mixed_batch_is_four_labelled_then_one_unlabelled_with_zero_targets(
+        tables, zero_pseudo_targets):
     labelled, unlabelled = tables
-    settings = _settings(augment_policy="none")
+    settings = _settings(augment_policy="none", zero_pseudo_targets=zero_pseudo_targets)
     batch = _take(pipeline.build_train_dataset("mixed", SPEC, labelled, settings,
                                                unlabelled=unlabelled), 1)[0]
     assert batch["image"].shape == (5, 32, 40, 3)

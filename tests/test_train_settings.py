@@ -217,6 +217,15 @@ def test_batch_split_rule():
     (S.TrainSettings(loop=S.LoopSettings(seed=-1)),
      r"seed must be in \[0, 4294967296\) \(loop.seed, --seed\), got -1"),
     (S.TrainSettings(loop=S.LoopSettings(seed=2**32)), r"seed must be in \[0, 4294967296\)"),
+    # pseudo-labelling's data settings belong to that method only
+    (S.TrainSettings(method="mean_teacher",
+                     pseudo_label=S.PseudoLabelSettings(zero_unlabelled_targets=True)),
+     r"zero_unlabelled_targets is a setting of method 'pseudo_label'; method 'mean_teacher'"),
+    (S.TrainSettings(method="vat", pseudo_label=S.PseudoLabelSettings(folder="/tmp/pl")),
+     r"pseudo_label_dir is a setting of method 'pseudo_label'; method 'vat'"),
+    (S.TrainSettings(method="pseudo_label", pseudo_label=S.PseudoLabelSettings(
+        folder="/tmp/pl", zero_unlabelled_targets=True)),
+     r"pseudo_label_dir='/tmp/pl' and zero_unlabelled_targets=True: .*give one of them"),
 ])
 def test_validate_names_the_field_and_its_flag(settings, message):
     with pytest.raises(ValueError, match=message):

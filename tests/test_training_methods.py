@@ -34,7 +34,8 @@ def tiny_settings(method, iterations=24, dropout=0.1, **loop):
         optimizer=S.OptimizerSettings(learning_rate=3e-3),
         loop=S.LoopSettings(iterations=iterations, batch_size=BATCH, log_every=1000,
                             summary_every=1000, image_summary_every=1000, **loop),
-        pseudo_label=S.PseudoLabelSettings(zero_unlabelled_targets=True),
+        # Pseudo-labelling without a teacher's folder: the original's zero targets.
+        pseudo_label=S.PseudoLabelSettings(zero_unlabelled_targets=method == S.PSEUDO_LABEL),
     )
 
 

@@ -55,8 +55,8 @@ class PipelineSettings:
       seed: base seed of every random choice in the pipeline.
       parallel_calls: parallelism of the per-sample map (``tf.data.AUTOTUNE`` by default).
       zero_pseudo_targets: the original's pseudo-labelling behaviour (docs/method.md section 6):
-        every unlabelled frame is used, with zero targets plus the label noise, instead of
-        the confident pseudo labels.
+        the "pseudo" stream uses every unlabelled frame, with zero targets plus the label
+        noise, instead of the confident pseudo labels. The "mixed" stream ignores it.
     """
 
     input_size: tuple[int, int]
@@ -286,18 +286,19 @@ def _augmented(loader: _Loader, n: int, settings: PipelineSettings, stream: int)
 
 
 def _unlabelled(image_fn, n: int, spec, settings: PipelineSettings, stream: int,
-                maps_fn=None):
+                maps_fn=None, zero_targets_supervised: bool = False):
     """Map function for samples without keypoints (unlabelled or pseudo-labelled frames).
 
     ``image_fn(row) -> (H, W, 3)`` loads row ``row``'s frame; ``maps_fn(row) -> (H, W, C)``
     supplies soft targets (pseudo labels); without it the targets are zeros and the mask 0,
-    unless ``settings.zero_pseudo_targets`` asks for the original's zero-target supervision.
+    unless ``zero_targets_supervised`` (the "pseudo" stream with
+    ``settings.zero_pseudo_targets``) asks for the original's zero-target supervision.
     Supervised samples (mask 1) get the label noise, as labelled ones do.
     """
     policy = augment.policy_without_keypoint_ops(settings.augment_policy)
     input_size = tuple(settings.input_size)
     empty_kp = tf.fill((config.MAX_ANNOTATED_INSTRUMENTS, spec.num_joints, 2), np.nan)
-    supervised = maps_fn is not None or settings.zero_pseudo_targets
+    supervised = maps_fn is not None or zero_targets_supervised
 
     def fn(i):
         seed = _sample_seed(settings.seed, stream, i)
@@ -387,7 +388,8 @@ def build_train_dataset(stream: str, spec: config.DatasetSpec, labelled: FrameTa
         if unlabelled is None:
             raise ValueError(f"the {stream!r} stream needs unlabelled frames")
         other_fn = _unlabelled(_Loader(unlabelled, spec, settings.input_size).image,
-                               len(unlabelled), spec, settings, _UNLABELLED)
+                               len(unlabelled), spec, settings, _UNLABELLED,
+                               zero_targets_supervised=stream == "pseudo")
         n_rows = len(unlabelled)
     other = _stream(n_rows, start_step * n_other, other_fn, n_other, settings.parallel_calls)
     ds = tf.data.Dataset.zip(lab, other).map(

@@ -537,8 +537,18 @@ def validate(settings: TrainSettings) -> None:
             f"{settings.method!r}")
     if settings.data.joints:
         config.with_joints(config.get_spec(settings.dataset), settings.data.joints)
+    pl = settings.pseudo_label
+    if settings.method != PSEUDO_LABEL and (pl.folder or pl.zero_unlabelled_targets):
+        given = "pseudo_label_dir" if pl.folder else "zero_unlabelled_targets"
+        raise ValueError(
+            f"{given} is a setting of method 'pseudo_label'; method {settings.method!r} does "
+            "not read pseudo labels (see README.md, 'Pseudo-labelling')")
     if settings.method == PSEUDO_LABEL:
-        pl = settings.pseudo_label
+        if pl.folder and pl.zero_unlabelled_targets:
+            raise ValueError(
+                f"pseudo_label_dir={pl.folder!r} and zero_unlabelled_targets=True: the second "
+                "trains on zero targets instead of the folder's pseudo labels; give one of them "
+                "(see README.md, 'Pseudo-labelling')")
         if not pl.folder and not pl.zero_unlabelled_targets:
             raise ValueError(
                 "method 'pseudo_label' needs a pseudo-label folder (written by "
