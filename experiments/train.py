@@ -188,6 +188,7 @@ def main(argv):
     try:
         hardware.check_weights_can_train()
         settings = settings_from_flags()
+        hardware.check_dilation_can_train(settings.model.dilation)
         strategy = make_strategy(FLAGS.distribute)
     except ValueError as e:
         raise app.UsageError(str(e)) from None

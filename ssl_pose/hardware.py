@@ -142,3 +142,21 @@ def check_weights_can_train(environ=os.environ) -> None:
             f"TensorFlow that convolution filters never change, so training would keep "
             f"running each convolution with its first weights; unset it (or set it to 0) to "
             f"train: the inference commands set it themselves (README.md, 'Speed')")
+
+
+def check_dilation_can_train(dilation: int, gpu: bool | None = None,
+                             onednn: bool | None = None) -> None:
+    """Raises ValueError when a network of dilation rate ``dilation`` cannot train here: on a
+    CPU, TensorFlow's input gradient of a dilated convolution (``Conv2DBackpropInput``) exists
+    among its oneDNN kernels only (its Eigen kernel refuses dilation rates above 1), so
+    without them the first training step would fail. ``gpu`` / ``onednn`` override the
+    detection (tests); otherwise TensorFlow is imported."""
+    if dilation <= 1 or (has_gpu() if gpu is None else gpu):
+        return
+    if onednn_kernels_on() if onednn is None else onednn:
+        return
+    raise ValueError(
+        f"dilation={dilation}: on a CPU, TensorFlow computes a dilated convolution's gradient "
+        f"with its oneDNN kernels only, and they are off in this process ({ONEDNN_ENV}="
+        f"{os.environ.get(ONEDNN_ENV)!r}, or TensorFlow was imported before ssl_pose); unset "
+        f"{ONEDNN_ENV} (README.md, 'Speed') or train with dilation 1")

@@ -182,6 +182,33 @@ def test_the_inference_commands_hand_batch_1_convolutions_reordered_filters(
     assert layouts and "cdba" not in layouts
 
 
+@pytest.mark.parametrize("dilation, gpu, onednn, refused", [
+    (2, False, False, True), (1, False, False, False), (2, True, False, False),
+    (2, False, True, False)])
+def test_a_dilated_network_trains_on_a_cpu_with_onednn_kernels_only(dilation, gpu, onednn,
+                                                                   refused):
+    if not refused:
+        hardware.check_dilation_can_train(dilation, gpu=gpu, onednn=onednn)
+        return
+    with pytest.raises(ValueError, match=r"dilation=2: on a CPU, TensorFlow computes a dilated "
+                                         r"convolution's gradient with its oneDNN kernels only"):
+        hardware.check_dilation_can_train(dilation, gpu=gpu, onednn=onednn)
+
+
+@pytest.mark.slow
+def test_the_train_command_refuses_a_dilated_network_without_onednn_before_it_writes(
+        run_command, tmp_path):
+    """Without oneDNN, TensorFlow's CPU Conv2DBackpropInput refuses dilation 2 ("Current CPU
+    implementations do not yet support dilation rates larger than 1") at the first step."""
+    run = tmp_path / "run"
+    proc = run_command("train", f"--model_dir={run}", "--profile=smoke", "--dilation=2",
+                       env={"TF_ENABLE_ONEDNN_OPTS": "0"}, expect_ok=False)
+    assert proc.returncode == 1
+    assert "experiments.train: dilation=2: on a CPU" in proc.stderr, proc.stderr
+    assert "TF_ENABLE_ONEDNN_OPTS='0'" in proc.stderr
+    assert not run.exists()
+
+
 def test_onednn_asked_for_after_tensorflow_loaded_is_set_with_a_warning_that_it_is_late():
     import tensorflow  # noqa: F401
 

@@ -230,7 +230,8 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
       TrainResult.
     Raises:
       ValueError for an environment whose convolutions assume frozen weights
-      (``hardware.check_weights_can_train``), invalid settings, a model_dir of another
+      (``hardware.check_weights_can_train``) or cannot train a dilated network
+      (``hardware.check_dilation_can_train``), invalid settings, a model_dir of another
       architecture or one whose
       run has other settings than ``settings`` beyond ``allow_changes``
       (``resume.check_resume``), all before anything is written; run_lock.RunDirError (a
@@ -242,6 +243,7 @@ def train(settings: TrainSettings, dataset_fn: Callable[[int], tf.data.Dataset],
     """
     hardware.check_weights_can_train()
     settings = resolve(settings)
+    hardware.check_dilation_can_train(settings.model.dilation)
     loop = settings.loop
     strategy = strategy or tf.distribute.get_strategy()
     chief = is_chief(strategy)
