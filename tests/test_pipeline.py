@@ -55,6 +55,19 @@ def test_resumed_stream_yields_the_same_batches_as_an_uninterrupted_one(tables):
     assert not np.array_equal(other[0]["image"], full[0]["image"])
 
 
+def test_the_random_swap_partner_is_another_row_drawn_uniformly():
+    n, draws = 4, 4000
+    for row in range(n):
+        partners = [int(pipeline._partner_row(tf.constant(row, tf.int64), n,
+                                              tf.constant([7, k], tf.int64)))
+                    for k in range(0, draws, 8)]
+        counts = np.bincount(partners, minlength=n)
+        assert counts[row] == 0 and counts.sum() == draws // 8
+        # 500 draws over the 3 other rows: each near 167 (binomial sd 10.5).
+        assert all(120 < c < 215 for i, c in enumerate(counts) if i != row), counts
+    assert int(pipeline._partner_row(tf.constant(0, tf.int64), 1, tf.constant([7, 0]))) == 0
+
+
 def test_a_joint_subset_augments_every_sample_with_the_swap_ops(train_records):
     """On some EndoVis joints only, every labelled sample goes through the policy (swap sides
     and random swapping included) without error: the stream's error skipping would otherwise

@@ -254,11 +254,21 @@ class _Loader:
                 "keypoints": tf.gather(self.keypoints, index)}
 
 
+def _partner_row(row: tf.Tensor, n: int, seed: tf.Tensor) -> tf.Tensor:
+    """The random-swap partner of table row ``row`` (int64 scalar) among ``n`` rows: uniform
+    over the other ``n - 1`` rows for the stateless ``seed``; ``row`` itself when ``n == 1``."""
+    if n == 1:
+        return row
+    other = tf.random.stateless_uniform((), seed, 0, n - 1, dtype=tf.int64)
+    return other + tf.cast(other >= row, tf.int64)
+
+
 def _augmented(loader: _Loader, n: int, settings: PipelineSettings, stream: int):
     """Map function: sample index i -> augmented labelled sample with label noise.
 
-    ``n`` is the table size; a random-swap partner is another row drawn from the sample's
-    seed and loaded only when the policy draws random swapping for this sample.
+    ``n`` is the table size; a random-swap partner is another row (uniform over the other
+    ``n - 1``; the row itself when it is the only one) drawn from the sample's seed and loaded
+    only when the policy draws random swapping for this sample.
     """
     policy = settings.augment_policy
     needs_partner = augment.policy_needs_partner(policy)
@@ -267,11 +277,11 @@ def _augmented(loader: _Loader, n: int, settings: PipelineSettings, stream: int)
         seed = _sample_seed(settings.seed, stream, i)
         aug_seed, partner_seed, noise_seed = tf.unstack(
             tf.random.experimental.stateless_split(seed, 3))
-        sample = loader.sample(_record_index(i, n, settings.seed, stream))
+        row = _record_index(i, n, settings.seed, stream)
+        sample = loader.sample(row)
         partner = None
         if needs_partner:
-            partner_index = tf.random.stateless_uniform(
-                (), partner_seed, 0, n, dtype=tf.int64)
+            partner_index = _partner_row(row, n, partner_seed)
             partner = augment.lazy_partner(policy, aug_seed, lambda: loader.sample(partner_index),
                                            sample)
         sample = augment.apply_policy(sample, policy, aug_seed, partner=partner,
