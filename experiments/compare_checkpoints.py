@@ -447,8 +447,8 @@ def main(argv):
     print(f"post-processing: parse '{FLAGS.parse}', TV-gated high-boost "
           f"{'on' if FLAGS.tv_boost else 'off'}, metric rule '{FLAGS.metric_rule}'")
     pair = comparison.evaluate_pair(_batches(spec, table, input_size, predictors, channels),
-                                    list(table.records), spec, input_size, settings,
-                                    skipped=len(table.skipped), windows=table.windows)
+                                    table.evaluated_records, spec, input_size, settings,
+                                    windows=table.windows)
     worst = _report(pair, sides, spec, source, input_size, size_from, output_dir)
     if FLAGS.overlays:
         _write_overlays(worst, sides, spec, FLAGS.overlays)

@@ -81,13 +81,13 @@ def mean_squared_difference(maps_a: np.ndarray, maps_b: np.ndarray) -> np.ndarra
 def evaluate_pair(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]],
                   records: list[FrameRecord], spec: config.DatasetSpec, input_size,
                   settings: evaluation.EvalSettings = evaluation.EvalSettings(),
-                  skipped: int = 0, windows: np.ndarray | None = None) -> PairResult:
+                  windows: np.ndarray | None = None) -> PairResult:
     """Evaluates two networks' maps of the same frames with the same settings.
 
     Args:
       batches: iterable of ``(index (B,), maps_a (B, H, W, C), maps_b (B, H, W, C), targets
         (B, H, W, C) or None)`` numpy arrays, as ``evaluation.evaluate`` takes for one side.
-      records, spec, input_size, settings, skipped, windows: as ``evaluation.evaluate``.
+      records, spec, input_size, settings, windows: as ``evaluation.evaluate``.
     Returns:
       A PairResult.
 
@@ -105,7 +105,7 @@ def evaluate_pair(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np
     def run_b():
         try:
             outcome["b"] = evaluation.evaluate(side_b(), records, spec, input_size, settings,
-                                               skipped, None, windows)
+                                               windows=windows)
         except BaseException as e:  # re-raised in the caller's thread
             outcome["error"] = e
             while to_b.get() is not _END:  # keep the producer from blocking on a full queue
@@ -120,8 +120,8 @@ def evaluate_pair(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray, np
     thread = threading.Thread(target=run_b, name="evaluate side B", daemon=True)
     thread.start()
     try:
-        result_a = evaluation.evaluate(side_a(), records, spec, input_size, settings, skipped,
-                                       None, windows)
+        result_a = evaluation.evaluate(side_a(), records, spec, input_size, settings,
+                                       windows=windows)
     finally:
         to_b.put(_END)
         thread.join()

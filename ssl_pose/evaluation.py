@@ -195,7 +195,7 @@ def frame_error(prediction: np.ndarray, ground_truth: np.ndarray) -> tuple[float
 
 def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
              records: list[FrameRecord], spec: config.DatasetSpec, input_size,
-             settings: EvalSettings = EvalSettings(), skipped: int = 0,
+             settings: EvalSettings = EvalSettings(),
              on_batch: Callable[[int], None] | None = None,
              windows: np.ndarray | None = None) -> EvaluationResult:
     """Evaluate batches of output maps against the records' labels.
@@ -204,12 +204,12 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
       batches: iterable of ``(index (B,), maps (B, H, W, C), targets (B, H, W, C) or None)``
         numpy arrays: ``records[index[i]]`` is the frame of ``maps[i]``; maps at
         ``input_size``, raw network output (or oracle maps).
-      records: the evaluated (labelled) frames.
+      records: the evaluated (labelled) frames. A record that no batch covers (a frame the
+        pipeline skipped: ``pipeline.FrameTable.evaluated_records`` lists those after the
+        table's rows) counts as skipped, and its labels as misses.
       spec: the dataset spec.
       input_size: (height, width) of the maps.
       settings: EvalSettings.
-      skipped: frames of ``records`` known to be unreadable (reported, and their labels count
-        as misses since no batch covers them).
       on_batch: called with the batch size after each batch (progress).
       windows: ``(len(records), 4)`` crop windows (x0, y0, x1, y1) in frame pixels when the
         maps are of bounding-box crops (``pipeline.CropSettings``, Table 2): predictions are
@@ -252,7 +252,7 @@ def evaluate(batches: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
     counts = metrics.evaluate_groups(preds, gts, seqs, spec, settings.rule, fb)
     groups = {name: metrics.summarize(c, spec) for name, c in counts.items()
               if any(s in metrics.sequence_groups(spec)[name] for s in seqs)}
-    skipped += len(records) - len(covered)
+    skipped = len(records) - len(covered)
     mse = sq_sum / mse_frames if mse_frames else float("nan")
     shared = sum(shared_joints(f.instruments) for f in frames)
     return EvaluationResult(settings.rule, groups, mse, frames, skipped, post, shared,

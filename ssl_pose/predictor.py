@@ -240,7 +240,8 @@ class Predictor:
     def evaluate(self, table: pipeline.FrameTable,
                  on_batch: Callable[[int], None] | None = None) -> evaluation.EvaluationResult:
         """``evaluation.evaluate`` of ``table``'s labelled frames under ``settings``; its
-        unreadable frames (``table.skipped``) count as skipped; ``on_batch`` as there."""
-        return evaluation.evaluate(self.batches(table), list(table.records), self.spec,
-                                   self.input_size, self.settings, skipped=len(table.skipped),
-                                   on_batch=on_batch, windows=table.windows)
+        unreadable frames (``table.skipped_records``) count as skipped and their labels as
+        misses; ``on_batch`` as there."""
+        return evaluation.evaluate(self.batches(table), table.evaluated_records, self.spec,
+                                   self.input_size, self.settings, on_batch=on_batch,
+                                   windows=table.windows)

@@ -136,6 +136,32 @@ def test_unreadable_frames_are_skipped_and_counted(train_records, tmp_path):
     assert len(table) == 2
     assert [p.path for p in table.skipped] == [str(broken)]
     assert "truncated" in table.skipped[0].reason
+    assert table.skipped_records == (records[1],)
+    assert table.evaluated_records == [records[0], records[2], records[1]]
+
+
+def test_an_evaluation_counts_a_skipped_frame_and_its_labels_as_misses(train_records, tmp_path):
+    """Oracle maps of the readable frames: every label of theirs is found, every label of the
+    unreadable one is a false negative."""
+    from ssl_pose import evaluation
+
+    records = [r for r in train_records if r.labelled and r.num_instruments][:3]
+    broken = tmp_path / "broken.png"
+    broken.write_bytes(b"not an image")
+    records[1] = dataclasses.replace(records[1], image_path=str(broken))
+    table = pipeline.make_frame_table(records, SPEC, SIZE)
+    batches = [(b["index"].numpy(), b["targets"].numpy(), None)
+               for b in pipeline.build_target_dataset(SPEC, table, SIZE, 8)]
+    result = evaluation.evaluate(batches, table.evaluated_records, SPEC, SIZE)
+    assert result.skipped == 1 and len(result.frames) == 2
+
+    def labels(frames, j):
+        return sum(int(np.isfinite(r.keypoints[:, j, 0]).sum()) for r in frames)
+
+    summary = result.groups["all"]
+    for j, name in enumerate(SPEC.joint_names):
+        assert summary[name]["fn"] == labels([records[1]], j), name
+        assert summary[name]["tp"] == labels([records[0], records[2]], j), name
 
 
 def test_pseudo_stream_reads_the_soft_targets_of_a_pseudo_label_folder(tables, train_records,

@@ -79,9 +79,9 @@ class FrameTable:
     """Records as arrays the pipeline can index: paths, keypoints in input pixels.
 
     ``records[i]`` is the record of row i; rows whose image failed the integrity scan (or
-    could not be decoded into the cache) are not in the table and are listed in ``skipped``.
-    ``paths[i]`` is the file the pipeline reads: the resized-frame cache entry when
-    ``cached``, else the original image.
+    could not be decoded into the cache) are not in the table: ``skipped`` says why each was
+    left out and ``skipped_records`` holds their records. ``paths[i]`` is the file the pipeline
+    reads: the resized-frame cache entry when ``cached``, else the original image.
     """
 
     records: tuple[FrameRecord, ...]
@@ -92,9 +92,18 @@ class FrameTable:
     cached: bool
     windows: np.ndarray | None = None  # (N, 4) int64 crop windows (x0, y0, x1, y1), frame px
     scales: np.ndarray | None = None  # (N, 2) float32 frame px per input px of each crop
+    skipped_records: tuple[FrameRecord, ...] = ()
 
     def __len__(self) -> int:
         return len(self.records)
+
+    @property
+    def evaluated_records(self) -> list[FrameRecord]:
+        """The labels an evaluation of the table scores: ``records`` (row i is the frame of
+        batch index i), then ``skipped_records``, which no batch covers, so that
+        ``ssl_pose.evaluation.evaluate`` counts each skipped frame as skipped and its labels as
+        misses, as a frame whose decode fails in the pipeline."""
+        return list(self.records) + list(self.skipped_records)
 
     def load_image(self, path: tf.Tensor, window=None) -> tf.Tensor:
         """float32 ``(H, W, 3)`` in [-1, 1] at the table's input size from ``paths[i]``
@@ -181,6 +190,8 @@ def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames
             if windows is not None:
                 windows, scales = windows[ok], scales[ok]
     kept = tuple(kept)
+    left_out = {p.path for p in problems}
+    skipped_records = tuple(r for r in records if r.image_path in left_out)
     if not kept:
         raise ValueError(f"no readable {what}: all {len(records)} images failed the scan "
                          f"(first: {problems[0].path if problems else 'none given'})")
@@ -201,7 +212,7 @@ def make_frame_table(records, spec: config.DatasetSpec, input_size, what="frames
                 record.keypoints - np.array([x0, y0], np.float32), (y1 - y0, x1 - x0),
                 input_size)
     return FrameTable(kept, np.array(paths), kp, tuple(problems), input_size, cached, windows,
-                      None if scales is None else scales.astype(np.float32))
+                      None if scales is None else scales.astype(np.float32), skipped_records)
 
 
 def _sample_seed(base: int, stream: int, index: tf.Tensor) -> tf.Tensor:
