@@ -164,10 +164,23 @@ def make_table1(data, results_dir: str) -> str:
     return markdown
 
 
+def check_results_dir(path: str) -> None:
+    """UsageError unless ``path`` is a folder this process can write in, or can be made."""
+    from ssl_pose import run_lock
+
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise app.UsageError(f"--results_dir={path} exists and is not a folder")
+    try:
+        run_lock.check_writable(path)
+    except run_lock.RunDirError as e:
+        raise app.UsageError(f"--results_dir={path}: {e}") from None
+
+
 def main(argv):
     if len(argv) > 1:
         raise app.UsageError(f"unexpected arguments {argv[1:]}")
     numbers = parse_tables(FLAGS.table)
+    check_results_dir(FLAGS.results_dir)
     data = data_config(FLAGS.profile, FLAGS.data_root, FLAGS.endovis_root, FLAGS.rmit_root,
                        FLAGS.endovis_labels, sweep_scale=FLAGS.sweep_scale)
     from ssl_pose.reproduction import render
@@ -186,11 +199,11 @@ def main(argv):
                 print(make_table1(data, FLAGS.results_dir), flush=True)
                 continue
             result = builder.build(get_table(number))
+            paths = render.write_table(result, os.path.join(FLAGS.results_dir, f"table{number}"))
         except (CommandError, ValueError, KeyError, OSError) as e:
             failures.append(number)
             print(f"error: Table {number}: {e}", file=sys.stderr, flush=True)
             continue
-        paths = render.write_table(result, os.path.join(FLAGS.results_dir, f"table{number}"))
         print(render.to_markdown(result))
         print("written: " + ", ".join(paths.values()), flush=True)
     if failures:

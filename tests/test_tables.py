@@ -10,14 +10,17 @@ Table 2 and the rows / columns whose runs other tables train anyway;
 ``SSL_POSE_FULL_TABLE_TESTS=1`` runs them whole.
 """
 import csv
+import dataclasses
 import io
 import json
 import os
 import re
+import subprocess
+import sys
 
 import pytest
 
-from ssl_pose import hardware
+from ssl_pose import hardware, run_lock
 from ssl_pose.reproduction import paper_numbers as pn
 from ssl_pose.reproduction import profiles, render, runs, tables
 
@@ -307,6 +310,80 @@ def test_runner_caches_steps_and_force_retrains(tmp_path, fake_python):
     assert train["profile"] == "smoke" and train["iterations"] == "3"
 
 
+def test_a_run_whose_settings_hold_a_list_is_reused(tmp_path, fake_python):
+    """Table 2's and 10's runs train on some joints: a tuple, which their markers store as a
+    JSON list."""
+    python, calls = fake_python
+    spec = runs.run("j", "rmit", settings={"data.joints": ("Tip1", "Tip2", "Shaft")})
+    runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python).evaluate(spec)
+    assert [c[0] for c in calls()] == ["experiments.train", "experiments.evaluate"]
+    runner = runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python)
+    runner.evaluate(spec)
+    assert len(calls()) == 2
+    assert [s.reused for s in runner.steps[runner.resolve(spec).key]] == [True, True]
+
+
+def test_pseudo_labels_of_an_earlier_teacher_training_are_made_again(tmp_path, fake_python,
+                                                                     capsys):
+    python, calls = fake_python
+    teacher = runs.run("t", "endovis")
+    student = runs.run("p", "endovis", "pseudo_label", teacher=teacher)
+    results = str(tmp_path / "res")
+    resolved = runs.Runner(results, _smoke_data(), python=python).train(student)
+    sentinel = os.path.join(resolved.directory, "ckpt-3.index")
+    open(sentinel, "w").close()  # a checkpoint of the student trained on the old labels
+    runs.Runner(results, _smoke_data(), python=python).train(student)
+    assert len(calls()) == 3 and os.path.exists(sentinel)  # all reused
+    runs.Runner(results, _smoke_data(), force=True, python=python).train(teacher)
+    capsys.readouterr()
+    runs.Runner(results, _smoke_data(), python=python).train(student)
+    assert f"[stale] {resolved.key}: its pseudo labels are of another training of its " \
+           f"teacher {resolved.teacher.key}" in capsys.readouterr().out
+    assert [c[0] for c in calls()[3:]] == ["experiments.train", "experiments.pseudo_label",
+                                           "experiments.train"]
+    assert calls()[5][1]["method"] == "pseudo_label" and not os.path.exists(sentinel)
+
+
+def test_a_reused_step_reports_the_commit_that_ran_it(tmp_path, fake_python, monkeypatch):
+    python, _ = fake_python
+    spec = runs.run("v", "endovis")
+    monkeypatch.setattr(runs, "git_commit", lambda: "c0ffee1")
+    runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python).evaluate(spec)
+    monkeypatch.setattr(runs, "git_commit", lambda: "beef002")
+    runner = runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python)
+    runner.evaluate(spec, runs.EvalSpec("original"))
+    steps = runner.steps[runner.resolve(spec).key]
+    assert [(s.step, s.reused, s.git_commit) for s in steps] == [
+        ("training", True, "c0ffee1"), ("evaluation (eval-original)", False, "beef002")]
+    # The table header names the code of the steps it reused.
+    monkeypatch.setattr(tables, "git_commit", lambda: "beef002")
+    records = [{"steps": [dataclasses.asdict(s) for s in steps], "teacher_steps": []}]
+    header = tables.TableBuilder(runner)._header(tables.get_table(6), records)
+    assert header[-2:] == [
+        "Code: commit beef002.", "Reused from the cache, some steps ran with other code: "
+        "c0ffee1 (1 step); --force runs them again with this code."]
+
+
+def test_force_refuses_a_run_folder_a_live_training_holds(tmp_path, fake_python):
+    python, calls = fake_python
+    spec = runs.run("v", "endovis")
+    resolved = runs.Runner(str(tmp_path / "res"), _smoke_data(), python=python).train(spec)
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from ssl_pose.run_lock import RunLock; "
+        f"lock = RunLock({resolved.directory!r}); lock.acquire(); print('held', flush=True); "
+        "time.sleep(60)")], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline() == "held\n"
+        forced = runs.Runner(str(tmp_path / "res"), _smoke_data(), force=True, python=python)
+        with pytest.raises(run_lock.RunLockedError, match="is in use by a training run"):
+            forced.train(spec)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert os.path.exists(os.path.join(resolved.directory, runs.TRAIN_MARKER))
+    assert len(calls()) == 1
+
+
 def test_runner_names_the_failing_command(tmp_path, fake_python, monkeypatch):
     python, _ = fake_python
     monkeypatch.setenv("FAKE_FAIL", "experiments.train")
@@ -574,9 +651,16 @@ def test_tables_command_table1_and_cached_table6(e2e, synthetic_data_dir, run_co
     assert "[run]" not in proc.stdout
 
 
-def test_tables_command_rejects_bad_flags(run_in_process):
+def test_tables_command_rejects_bad_flags(run_in_process, tmp_path):
     proc = run_in_process("tables", "--table=13", expect_ok=False)
     assert proc.returncode != 0 and "--table=13: expected 1..12 or 'all'" in proc.stderr
+    a_file = tmp_path / "results"
+    a_file.write_text("not a folder")
+    proc = run_in_process("tables", "--table=all", "--profile=smoke",
+                          f"--results_dir={a_file}", expect_ok=False)
+    assert proc.returncode == 1 and proc.stderr.strip().splitlines()[0] == (
+        f"experiments.tables: --results_dir={a_file} exists and is not a folder"), proc.stderr
+    assert a_file.read_text() == "not a folder"
     proc = run_in_process("tables", "--table=3", "--profile=smoke", "--rmit_root=/nonexistent",
                           expect_ok=False)
     assert proc.returncode != 0 and "runs on the synthetic stand-in" in proc.stderr
@@ -619,7 +703,7 @@ def test_header_names_the_sweep_scale_and_its_sizes(tmp_path):
         data = runs.DataConfig(profiles.get_profile(profile),
                                **({"endovis_root": str(tmp_path)} if profile == "paper" else {}))
         return tables.TableBuilder(runs.Runner(str(tmp_path), data))._header(
-            tables.get_table(number))
+            tables.get_table(number), [])
 
     quick = profiles.get_profile("quick")
     (h, w), (mh, mw) = (quick.dataset("endovis", s).input_size for s in ("sweep", "main"))

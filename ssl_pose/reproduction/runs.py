@@ -21,15 +21,21 @@ synthetic stand-in's profile and generator version, or the real data folders), t
 version, and, for pseudo-labelling, the teacher's hash and the pseudo-label flags. Source code
 is not hashed: after changing training code, pass ``--force``. Each step writes a marker
 (``train_done.json``, ``pseudo_labels_done.json``, ``eval-*/eval_done.json``) holding the
-settings it ran with, last; a step whose marker holds the same settings is reused by every
-table (the supervised EndoVis model serves Tables 5, 6, 9 and the pseudo labels), and a step
-without one is run again (training resumes from the folder's latest checkpoint). Changed
-settings give another hash and so another folder: a model is never reused after its settings
-change.
+settings it ran with, the git commit of the code that ran it and when it finished, last; a
+step whose marker holds the same settings (compared as the JSON they are stored as) is reused
+by every table (the supervised EndoVis model serves Tables 5, 6, 9 and the pseudo labels), and
+a step without one is run again (training resumes from the folder's latest checkpoint).
+Changed settings give another hash and so another folder: a model is never reused after its
+settings change. A step's settings include when its input was made: an evaluation is redone
+when its model was trained again, and a pseudo-labelling run whose teacher was trained again
+after its pseudo labels were made is removed and made again (pseudo labels, then the student
+from scratch). ``--force`` and that removal refuse a run folder that a live training holds
+(``ssl_pose.run_lock``).
 """
 from __future__ import annotations
 
 import dataclasses
+import datetime
 import glob
 import hashlib
 import json
@@ -43,7 +49,7 @@ import time
 from typing import Any
 
 import ssl_pose
-from ssl_pose import config, hardware
+from ssl_pose import config, hardware, run_lock
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.postprocess.settings import PostprocessSettings
 from ssl_pose.reproduction.profiles import MAIN, SCALES, Profile
@@ -340,12 +346,20 @@ def git_commit() -> str:
 
 @dataclasses.dataclass
 class StepRecord:
-    """One step of a run as the table's JSON reports it."""
+    """One step of a run as the table's JSON reports it: ``git_commit`` is the commit of the
+    code that ran it (a reused step's, from its marker; "unknown" for a marker written before
+    markers held it)."""
 
     step: str
     command: str
     reused: bool
     wall_time_s: float
+    git_commit: str
+
+
+def _as_stored(settings: dict) -> Any:
+    """``settings`` as a marker's JSON gives them back (tuples become lists)."""
+    return json.loads(json.dumps(settings))
 
 
 class Runner:
@@ -388,12 +402,15 @@ class Runner:
     def _step(self, run_key: str, name: str, marker: str, settings: dict, argv: list[str]) -> None:
         done = read_json(marker)
         command = shlex.join(argv)
-        if done is not None and done.get("settings") == settings:
+        if done is not None and done.get("settings") == _as_stored(settings):
             self.steps.setdefault(run_key, []).append(
-                StepRecord(name, command, True, float(done.get("wall_time_s", 0.0))))
+                StepRecord(name, done.get("command", command), True,
+                           float(done.get("wall_time_s", 0.0)),
+                           done.get("git_commit", "unknown")))
             print(f"[cache] {name} of {run_key}: reusing {os.path.dirname(marker)}", flush=True)
             return
         print(f"[run] {name} of {run_key}:\n  {command}", flush=True)
+        commit = git_commit()
         start = time.monotonic()
         code = self._execute(argv)
         elapsed = time.monotonic() - start
@@ -401,8 +418,9 @@ class Runner:
             raise CommandError(f"{name} of run {run_key} failed with exit code {code} (its "
                                f"output is above): {command}")
         write_json(marker, {"settings": settings, "command": command, "wall_time_s": elapsed,
-                             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
-        self.steps.setdefault(run_key, []).append(StepRecord(name, command, False, elapsed))
+                            "git_commit": commit, "finished": _now()})
+        self.steps.setdefault(run_key, []).append(
+            StepRecord(name, command, False, elapsed, commit))
 
     def _execute(self, argv: list[str]) -> int:
         """Runs ``argv`` (``command_argv``'s ``[python, -m, module, flags...]``) in a child
@@ -417,8 +435,7 @@ class Runner:
         """With ``force``, delete the run folder the first time this Runner meets the run."""
         if self.force and resolved.key not in self._refreshed:
             self._refreshed.add(resolved.key)
-            if os.path.isdir(resolved.directory):
-                shutil.rmtree(resolved.directory)
+            _remove_run(resolved.directory)
 
     def train(self, spec: RunSpec) -> ResolvedRun:
         """Make sure ``spec`` is trained (its teacher and pseudo labels first); returns it."""
@@ -426,13 +443,22 @@ class Runner:
         self._refresh(resolved)
         if resolved.teacher is not None:
             self.train(spec.teacher)
-        os.makedirs(resolved.directory, exist_ok=True)
         if resolved.pseudo_label_flags is not None:
-            self._step(resolved.key, "pseudo-labelling",
-                       os.path.join(resolved.directory, PSEUDO_LABEL_MARKER),
-                       {"run": resolved.settings, "teacher": resolved.teacher.digest},
+            marker = os.path.join(resolved.directory, PSEUDO_LABEL_MARKER)
+            teacher_marker = read_json(os.path.join(resolved.teacher.directory, TRAIN_MARKER))
+            settings = {"run": resolved.settings, "teacher": resolved.teacher.digest,
+                        "teacher_trained": (teacher_marker or {}).get("finished")}
+            done = read_json(marker)
+            if done is not None and done.get("settings") != _as_stored(settings):
+                print(f"[stale] {resolved.key}: its pseudo labels are of another training of "
+                      f"its teacher {resolved.teacher.key}; removing {resolved.directory} to "
+                      "make them and the student again", flush=True)
+                _remove_run(resolved.directory)
+            os.makedirs(resolved.directory, exist_ok=True)
+            self._step(resolved.key, "pseudo-labelling", marker, settings,
                        command_argv(PSEUDO_LABEL_MODULE, resolved.pseudo_label_flags,
                                     self.python))
+        os.makedirs(resolved.directory, exist_ok=True)
         self._step(resolved.key, "training", os.path.join(resolved.directory, TRAIN_MARKER),
                    resolved.settings, command_argv(TRAIN_MODULE, resolved.train_flags,
                                                    self.python))
@@ -465,3 +491,19 @@ class Runner:
             raise CommandError(f"the evaluate command finished but wrote no readable "
                                f"{os.path.join(out, METRICS_FILE)}")
         return metrics
+
+
+def _now() -> str:
+    """Local time, ISO 8601 to the microsecond: a step's "finished", which the steps that use
+    its output compare (two trainings of one run within a second stay apart)."""
+    return datetime.datetime.now().astimezone().isoformat(timespec="microseconds")
+
+
+def _remove_run(directory: str) -> None:
+    """Deletes the run folder ``directory`` (the runner's own output), unless a live training
+    holds it: then ``run_lock.RunLockedError`` says which, and nothing is deleted."""
+    if not os.path.isdir(directory):
+        return
+    with run_lock.RunLock(directory, command="experiments.tables (removing the run)") as lock:
+        lock.acquire()
+    shutil.rmtree(directory)

@@ -45,6 +45,7 @@ Tables 4 and 7 by test-set loss (docs/method.md section 6); those tables say so.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import math
 
@@ -463,12 +464,13 @@ class TableBuilder:
             panels.append(Panel(table.panel_title(rule, parse), table.row_header,
                                 tuple(r.title for r in table.rows), tuple(columns), ours,
                                 published))
-        return TableResult(table.number, table.title, self._header(table),
+        records = self._run_records(table, metrics_by_run, since)
+        return TableResult(table.number, table.title, self._header(table, records),
                            panels,
                            [*table.notes, *table.parse_notes(), *table.eval_flag_notes],
-                           self._run_records(table, metrics_by_run, since))
+                           records)
 
-    def _header(self, table: TableDef) -> list[str]:
+    def _header(self, table: TableDef, records: list[dict]) -> list[str]:
         data = self.runner.data
         profile = data.profile
         lines = []
@@ -494,7 +496,17 @@ class TableBuilder:
         if any(data.is_synthetic(d) for d in {s.dataset for s in table.runs()}):
             lines.append("SYNTHETIC data: our numbers are not comparable with the paper's.")
         lines.append(FINAL_CHECKPOINT)
-        lines.append(f"Code: commit {git_commit()}.")
+        commit = git_commit()
+        lines.append(f"Code: commit {commit}.")
+        others = collections.Counter(
+            step["git_commit"] for record in records
+            for step in record["steps"] + record["teacher_steps"]
+            if step["git_commit"] != commit)
+        if others:
+            listed = ", ".join(f"{c} ({n} step{'s' if n > 1 else ''})"
+                               for c, n in sorted(others.items()))
+            lines.append(f"Reused from the cache, some steps ran with other code: {listed}; "
+                         "--force runs them again with this code.")
         return lines
 
     def _steps(self, key: str, since: dict[str, int]) -> list[dict]:
@@ -509,12 +521,14 @@ class TableBuilder:
 
     def _run_records(self, table: TableDef, metrics_by_run: dict,
                      since: dict[str, int]) -> list[dict]:
-        commit = git_commit()
+        """Per run: what it is, its settings, the records of its steps (and its teacher's), and
+        ``git_commit``, the commit of the code that trained it (``StepRecord.git_commit``)."""
         records = []
         for spec in table.runs():
             resolved = self.runner.resolve(spec)
             evaluations = {e.folder: m for (s, e), m in metrics_by_run.items() if s == spec}
             steps = self._steps(resolved.key, since)
+            trained = [s["git_commit"] for s in steps if s["step"] == "training"]
             teacher_steps = self._steps(resolved.teacher.key, since) if resolved.teacher else []
             records.append({
                 "key": resolved.key, "directory": resolved.directory,
@@ -523,7 +537,8 @@ class TableBuilder:
                 "flags": spec.train_flags, "crops": spec.crops,
                 "teacher": resolved.teacher.key if resolved.teacher else None,
                 "settings": resolved.settings, "train_flags": resolved.train_flags,
-                "git_commit": commit, "steps": steps, "teacher_steps": teacher_steps,
+                "git_commit": trained[0] if trained else "unknown", "steps": steps,
+                "teacher_steps": teacher_steps,
                 "wall_time_s": sum(s["wall_time_s"] for s in steps),
                 "metrics": evaluations,
             })
