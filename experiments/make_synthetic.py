@@ -11,7 +11,7 @@ contact sheet (default <output>/contact_sheet.png) of sample labelled frames wit
 keypoints drawn (Fig. 7 colours). --output must be new, empty, or a previous synthetic output
 holding only what was written for it (its marker file lists those files), which is replaced;
 anything else is refused before work starts, so the command never deletes or overwrites a file
-it did not write.
+it did not write. A --contact_sheet outside --output must be a new .png file.
 """
 from __future__ import annotations
 
@@ -49,6 +49,25 @@ def check_output(path: str) -> None:
     or empty folder, or a previous synthetic output holding only what was written for it
     (``ssl_pose.data.synthetic.check_replaceable``)."""
     check_replaceable(path, name=f"--output={path}")
+
+
+def check_contact_sheet(path: str, output: str) -> None:
+    """Raises ValueError (naming ``--contact_sheet``) unless the sheet may be written at
+    ``path``: a ``.png`` file name whose folders are folders or can be made, and either inside
+    ``output`` (new, or replaced with it) or not an existing file, which this command did not
+    write."""
+    name = f"--contact_sheet={path}"
+    if not path.lower().endswith(".png"):
+        raise ValueError(f"{name}: expected a .png file name")
+    path = os.path.abspath(path)
+    parent = os.path.dirname(path)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ValueError(f"{name}: {parent} is a file, so the sheet's folder cannot be made")
+    if os.path.exists(path) and not path.startswith(output + os.sep):
+        raise ValueError(f"{name} exists and was not written for --output; remove it or give "
+                         "another path (the command never overwrites a file it did not write)")
 
 
 def load_records(dataset: str, root: str):
@@ -111,8 +130,10 @@ def make_contact_sheet(dataset: str, records, path: str) -> None:
 def main(argv):
     del argv
     output = os.path.abspath(FLAGS.output)
+    sheet = FLAGS.contact_sheet or os.path.join(output, "contact_sheet.png")
     try:
         check_output(output)
+        check_contact_sheet(sheet, output)
     except ValueError as e:
         raise app.UsageError(str(e)) from None
     started = time.monotonic()
@@ -129,7 +150,6 @@ def main(argv):
         cells = ", ".join(f"seq{s} {c[0]}/{c[1]}" for s, c in sorted(counts.items()))
         print(f"  {split} (labelled/total): {cells}")
     print(f"  generated in {elapsed:.1f} s")
-    sheet = FLAGS.contact_sheet or os.path.join(output, "contact_sheet.png")
     make_contact_sheet(FLAGS.dataset, sample_records(FLAGS.dataset, splits), sheet)
     if os.path.abspath(sheet).startswith(output + os.sep):
         add_to_marker(output, sheet)  # written for the output, so replacing it may remove it

@@ -331,6 +331,26 @@ def test_make_synthetic_output_check(tmp_path, rmit_root):
         make_synthetic.check_output(str(tmp_path / "f.txt"))
 
 
+def test_the_contact_sheet_path_is_checked_before_work(tmp_path, run_in_process):
+    output = tmp_path / "rmit"
+    make_synthetic.check_contact_sheet(str(output / "contact_sheet.png"), str(output))
+    make_synthetic.check_contact_sheet(str(tmp_path / "new" / "sheet.png"), str(output))
+    theirs = tmp_path / "sheet.png"
+    theirs.write_text("the user's")
+    a_file = tmp_path / "afile"
+    a_file.write_text("x")
+    for path, message in [
+            (theirs, r" exists and was not written for --output; remove it or give another"),
+            (tmp_path / "sheet.txt", r": expected a \.png file name"),
+            (a_file / "sheet.png", rf": {a_file} is a file, so the sheet's folder cannot be made")]:
+        with pytest.raises(ValueError, match=rf"--contact_sheet={path}{message}"):
+            make_synthetic.check_contact_sheet(str(path), str(output))
+    proc = run_in_process("make_synthetic", "--dataset=rmit", "--profile=smoke",
+                          f"--output={output}", f"--contact_sheet={theirs}", expect_ok=False)
+    assert proc.returncode == 1 and "exists and was not written for --output" in proc.stderr
+    assert not output.exists() and theirs.read_text() == "the user's"
+
+
 @pytest.mark.parametrize("target, message", [
     ("user", "is not empty and holds no synthetic-data marker (.ssl_pose_synthetic.json); "
              "refusing to replace it"),
