@@ -193,9 +193,21 @@ def check_frame_count(video_path: str, output_dir: str, count: int, expected: in
 
 
 def label_entry_count(labels_dir: str, split: str, sequence: int) -> int:
-    """Number of entries (frames) in one label file."""
-    with open(layout.endovis_label_file(labels_dir, split, sequence), encoding="utf-8") as f:
-        return len(json.load(f))
+    """Number of entries (frames) in one label file; UsageError naming the file when it is
+    missing or not a JSON list."""
+    path = layout.endovis_label_file(labels_dir, split, sequence)
+    try:
+        with open(path, encoding="utf-8") as f:
+            entries = json.load(f)
+    except OSError as e:
+        raise app.UsageError(f"--endovis_labels={labels_dir}: cannot read {path} "
+                             f"({e.strerror}); expected the EndoVis pose labels "
+                             f"({README_HINT})") from None
+    except ValueError as e:
+        raise app.UsageError(f"--endovis_labels={labels_dir}: {path} is not JSON ({e})") from None
+    if not isinstance(entries, list):
+        raise app.UsageError(f"--endovis_labels={labels_dir}: {path} holds no list of frames")
+    return len(entries)
 
 
 def main(argv):
@@ -230,12 +242,14 @@ def run():
     targets = {s: layout.endovis_frame_dir(FLAGS.output, FLAGS.split, s) for s in videos}
     for out in targets.values():
         check_output(out, FLAGS.split, FLAGS.overwrite)
+    label_entries = {s: label_entry_count(FLAGS.endovis_labels, FLAGS.split, s)
+                     for s in videos} if FLAGS.endovis_labels else {}
     for sequence, video in videos.items():
         count = extract_video(video, targets[sequence], FLAGS.split,
                               label=f"{FLAGS.split} Dataset{sequence}",
                               allow_partial=FLAGS.allow_partial)
         if FLAGS.endovis_labels:
-            entries = label_entry_count(FLAGS.endovis_labels, FLAGS.split, sequence)
+            entries = label_entries[sequence]
             if entries != count:
                 logging.warning("%s Dataset%d: %d frames extracted but the label file has %d "
                                 "entries; frames and labels will not line up", FLAGS.split,

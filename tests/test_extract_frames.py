@@ -135,3 +135,23 @@ def test_cli_walks_the_download_into_the_loader_layout(tmp_path, run_command):
     assert sorted(os.listdir(frame_dir)) == [f"img_000{k}.png" for k in range(1, 6)]
     again = run_command("extract_frames", *args, expect_ok=False)
     assert again.returncode != 0 and "pass --overwrite" in again.stderr
+
+
+def test_the_label_folder_is_read_before_any_frame_is_written(tmp_path, run_in_process):
+    videos = tmp_path / "Tracking_Robotic_Testing"
+    os.makedirs(videos / "Dataset2")
+    write_video(str(videos / "Dataset2" / "Video.avi"), frames())
+    labels, root = tmp_path / "labels", tmp_path / "endovis"
+    labels.mkdir()
+    args = [f"--endovis_videos={videos}", "--split=test", f"--output={root}",
+            f"--endovis_labels={labels}"]
+    proc = run_in_process("extract_frames", *args, expect_ok=False)
+    missing = layout.endovis_label_file(str(labels), "test", 2)
+    assert proc.returncode == 1 and (f"--endovis_labels={labels}: cannot read {missing} (No "
+                                     "such file or directory)") in proc.stderr, proc.stderr
+    assert not root.exists()
+    os.makedirs(os.path.dirname(missing), exist_ok=True)
+    with open(missing, "w") as f:
+        f.write('[{"filename": "img_0001.png"}, {"filename": "img_0002.png"}]')
+    run_in_process("extract_frames", *args)
+    assert len(os.listdir(layout.endovis_frame_dir(str(root), "test", 2))) == 5
