@@ -716,3 +716,13 @@ def test_header_names_the_sweep_scale_and_its_sizes(tmp_path):
     assert f"({mh}x{mw} inputs, {quick.dataset('endovis').iterations} iterations)" in sweep[0]
     assert not any(h.startswith("Sweep scale:") for h in header("quick", 9))
     assert not any(h.startswith("Sweep scale:") for h in header("paper", 7))
+
+
+def test_header_names_the_runs_that_train_in_another_precision(tmp_path, monkeypatch):
+    """On a CPU with native bfloat16 the quick profile trains in mixed_bfloat16, but VAT in
+    float32."""
+    monkeypatch.setattr(profiles, "resolve_precision", lambda p: "mixed_bfloat16")
+    runner = runs.Runner(str(tmp_path), runs.DataConfig(profiles.get_profile("quick")))
+    (line,) = [h for h in tables.TableBuilder(runner)._header(tables.get_table(7), [])
+               if h.startswith("Profile quick, endovis")]
+    assert line.endswith("; mixed_bfloat16; eps1, eps0.1, eps10 in float32."), line

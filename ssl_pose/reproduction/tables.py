@@ -426,6 +426,19 @@ def metric_value(metrics_json: dict, group: str | None, joint: str | None, metri
     return 100.0 * value if metric in PERCENT_METRICS else value
 
 
+def _precisions(specs: list[RunSpec], default: str) -> str:
+    """The precision the runs ``specs`` train in: ``default`` (the profile's, resolved for this
+    machine), and the runs that set their own, e.g. "mixed_bfloat16; VAT (eps1, eps0.1) in
+    float32"."""
+    own: dict[str, list[str]] = {}
+    for spec in specs:
+        precision = dict(spec.settings).get("loop.precision", default)
+        if precision != default:
+            own.setdefault(precision, []).append(spec.name)
+    return "; ".join([default] + [f"{', '.join(names)} in {precision}"
+                                  for precision, names in sorted(own.items())])
+
+
 class TableBuilder:
     """Computes TableResults of TableDefs with one Runner (runs are shared through its cache)."""
 
@@ -484,7 +497,7 @@ class TableBuilder:
                     else f"{dp.input_size[0]}x{dp.input_size[1]} inputs")
             lines.append(f"Profile {profile.name}, {dataset}: {sizes}; {size}; "
                          f"{dp.iterations} iterations of batch {dp.batch_size}; "
-                         f"{dp.resolved_precision}.")
+                         f"{_precisions(specs, dp.resolved_precision)}.")
             main = profile.dataset(dataset, MAIN)
             if dp != main:
                 lines.append(
