@@ -13,8 +13,10 @@ no settings.json: then --dataset (default endovis) gives the paper's input size 
 be multiples of 2**(depth-1).
 
 The "serving_default" signature takes `frames`: uint8 RGB, [H, W, 3] or [B, H, W, 3], any H, W.
-It resizes them bilinearly (tf.image.resize, half-pixel centres) to the input size, scales to
-[-1, 1] as (v - 127.5) / 127.5, runs the network in inference mode and returns
+It makes the network inputs as training and the predict command do
+(ssl_pose.data.images.network_input: bilinear resize with half-pixel centres to the input size,
+rounded to 8 bits, then (v - 127.5) / 127.5 in [-1, 1]), runs the network in inference mode and
+returns
   maps:            float32 [B, input_height, input_width, C]  raw output maps (joints, limbs)
   total_variation: float32 [B]                                TV confidence of each frame
 Map coordinates are input-resolution pixels (ssl_pose.coords.input_to_frame maps them back).
@@ -30,6 +32,7 @@ from absl import app, flags
 
 from ssl_pose import cli, config as ssl_config
 from ssl_pose.confidence import total_variation
+from ssl_pose.data.images import network_input
 from ssl_pose.jsonfile import write_json
 from ssl_pose.model import check_input_size
 from ssl_pose.run_dir import (load_model, load_model_config, model_depth, model_dir_of,
@@ -57,9 +60,8 @@ class FrameServer(tf.Module):
         with tf.control_dependencies([check]):
             batch = tf.reshape(frames, tf.concat([[-1], shape[-3:]], axis=0))
         batch = tf.ensure_shape(batch, [None, None, None, 3])
-        resized = tf.image.resize(batch, self.input_size, method="bilinear")
-        images = (resized - 127.5) / 127.5
-        maps = tf.cast(self.model(images, training=False), tf.float32)
+        maps = tf.cast(self.model(network_input(batch, self.input_size), training=False),
+                       tf.float32)
         return {"maps": maps, "total_variation": total_variation(maps)}
 
 
@@ -104,7 +106,7 @@ def export(checkpoint: str, output_dir: str, input_size: tuple[int, int] | None 
         "dataset": spec.name,
         "input_size_source": size_source,
         "channels": channels if len(channels) == model.output_shape[-1] else None,
-        "normalisation": "(v - 127.5) / 127.5 after bilinear resize",
+        "normalisation": "(v - 127.5) / 127.5 after bilinear resize rounded to 8 bits",
     }
     path = os.path.join(output_dir, EXPORT_CONFIG)
     os.makedirs(os.path.dirname(path), exist_ok=True)

@@ -13,6 +13,7 @@ from experiments import export as export_command
 from experiments.convert_checkpoint import convert
 from experiments.export import EXPORT_CONFIG, export
 from ssl_pose.confidence import total_variation_np
+from ssl_pose.data.images import network_input
 from ssl_pose.model import build_dau_net
 from ssl_pose.run_dir import load_model, save_model_config
 from original_tf1 import original_arrays, save_tf1
@@ -45,8 +46,11 @@ def test_saved_model_serves_raw_frames_of_any_size(tmp_path):
     frame = np.random.default_rng(3).integers(0, 256, (20, 30, 3)).astype(np.uint8)
 
     single = serve(frames=tf.constant(frame))
-    resized = tf.image.resize(frame[np.newaxis].astype(np.float32), (16, 24), "bilinear")
-    expected = model((resized.numpy() - 127.5) / 127.5, training=False).numpy()
+    # The predict command's path: resize, round to 8 bits, normalise, then the Keras model.
+    expected = model(network_input(frame[np.newaxis], (16, 24)), training=False).numpy()
+    unrounded = tf.image.resize(frame[np.newaxis].astype(np.float32), (16, 24), "bilinear")
+    # Skipping the rounding changes these maps by far more than the tolerance below.
+    assert np.abs(model(unrounded / 127.5 - 1.0, training=False) - expected).max() > 1e-3
     assert single["maps"].dtype == tf.float32 and single["maps"].shape == (1, 16, 24, 9)
     np.testing.assert_allclose(single["maps"], expected, atol=1e-5)
     np.testing.assert_allclose(single["total_variation"], total_variation_np(expected),

@@ -8,6 +8,7 @@ import tensorflow as tf
 
 from experiments.export import EXPORT_CONFIG, export
 from ssl_pose import config
+from ssl_pose.data.images import network_input
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.model import build_dau_net
 from ssl_pose.run_dir import (AVERAGED_DIR, BEST_DIR, CONVERSION_FILE, SETTINGS_FILE,
@@ -120,8 +121,7 @@ def test_export_of_a_run_uses_its_dataset_and_trained_size(tmp_path):
     serve = tf.saved_model.load(str(tmp_path / "saved")).signatures["serving_default"]
     frame = np.random.default_rng(0).integers(0, 256, (72, 96, 3)).astype(np.uint8)
     maps = serve(frames=tf.constant(frame))["maps"]
-    expected = model(tf.image.resize(frame[None].astype(np.float32), RUN_SIZE) / 127.5 - 1.0,
-                     training=False)
+    expected = model(network_input(frame[None], RUN_SIZE), training=False)
     assert maps.shape == (1,) + RUN_SIZE + (config.RMIT_SPEC.num_maps,)
     np.testing.assert_allclose(maps, expected, atol=1e-5)
     with pytest.raises(ValueError, match=r"--dataset=endovis but the model of .* is for rmit"):
@@ -156,6 +156,5 @@ def test_exported_run_gives_evaluate_s_total_variation(tmp_path, synthetic_data_
     for frame in frames[:4]:
         rgb = cv2.imread(frame["image_path"], cv2.IMREAD_COLOR)[..., ::-1].copy()
         tv = float(serve(frames=tf.constant(rgb))["total_variation"][0])
-        # evaluate rounds the resized frame to 8 bits and the server does not: a difference
-        # of at most half a grey level per input pixel.
-        assert tv == pytest.approx(frame["tv"], rel=0.02)
+        # Both round the resized frame to 8 bits, as training does.
+        assert tv == pytest.approx(frame["tv"], rel=1e-4)
