@@ -12,10 +12,12 @@ of docs/method.md section 3, with or without the "dau-net/" scope; optimizer sta
 given, they must match it. --dataset sets the dropout rate recorded for fine-tuning (the
 paper's: 0.1 EndoVis, 0.3 RMIT); the activation is the paper's RLReLU.
 
-Writes to DIR (which must not already hold a model): a tf.train.Checkpoint(model=...) (ckpt-1),
+Writes to DIR, a new or empty folder: a tf.train.Checkpoint(model=...) (ckpt-1),
 model_config.json (the build_dau_net arguments, so train / evaluate / export can rebuild the
-network from DIR alone) and conversion.json (source, what was loaded and ignored).
-See README.md.
+network from DIR alone) and conversion.json (source, what was loaded and ignored). Any other
+DIR is refused before the checkpoint is read, so a conversion never replaces a file: one this
+command wrote before (its conversion.json; convert again into a new folder) as much as one it
+did not (e.g. DIR being the TF1 checkpoint's own folder). See README.md.
 """
 from __future__ import annotations
 
@@ -31,20 +33,39 @@ from ssl_pose.run_dir import CONVERSION_FILE, MODEL_CONFIG_FILE, save_model_conf
 from ssl_pose.model.original_checkpoint import infer_original_config, open_original_checkpoint
 
 
+def check_output(output_dir: str) -> None:
+    """ValueError naming ``output_dir`` unless ``convert`` may write it: absent or an empty
+    folder, and not under a file. A non-empty folder is refused whoever wrote it: a
+    conversion never replaces files, its own earlier output (with conversion.json) included."""
+    target = os.path.abspath(output_dir)
+    existing = target
+    while not os.path.lexists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        where = "is a file" if existing == target else f"lies under {existing!r}, a file"
+        raise ValueError(f"--output {output_dir!r} {where}, not a folder: expected a new or "
+                         "empty directory (see README.md)")
+    if existing == target and os.listdir(target):
+        if os.path.isfile(os.path.join(target, CONVERSION_FILE)):
+            raise ValueError(f"--output {output_dir!r} already holds a model converted before "
+                             f"({CONVERSION_FILE}); a conversion never replaces one: choose a "
+                             "new --output directory (see README.md)")
+        raise ValueError(f"--output {output_dir!r} exists and is not empty, and is not a folder "
+                         f"this command wrote (no {CONVERSION_FILE}); nothing in it is "
+                         "replaced: choose a new or empty --output directory (see README.md)")
+
 
 def convert(original: str, output_dir: str, dataset: str = ssl_config.ENDOVIS,
             base_features: int | None = None, depth: int | None = None,
             num_outputs: int | None = None, use_ema: bool = False) -> str:
     """Converts ``original`` into the model directory ``output_dir``; returns the new prefix.
 
-    Raises ValueError (bad dataset, missing / unreadable checkpoint, existing model in
-    ``output_dir``) before any model is built, and CheckpointMismatchError listing every
-    tensor that does not fit.
+    Raises ValueError (bad dataset, missing / unreadable checkpoint, ``output_dir`` not a new
+    or empty folder: ``check_output``) before any model is built or file written, and
+    CheckpointMismatchError listing every tensor that does not fit.
     """
     spec = ssl_config.get_spec(dataset)
-    if os.path.exists(os.path.join(output_dir, MODEL_CONFIG_FILE)):
-        raise ValueError(f"{output_dir!r} already holds a model ({MODEL_CONFIG_FILE}); "
-                         "choose a new --output directory (see README.md)")
+    check_output(output_dir)
     open_original_checkpoint(original)
     inferred = infer_original_config(original)
     model_config = {
@@ -74,7 +95,7 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     """Defines this command's flags in ``flag_values`` (the global FLAGS when run as a command)."""
     fv = {"flag_values": flag_values}
     flags.DEFINE_string("original", None, "Original TF1 checkpoint prefix or directory.", **fv)
-    flags.DEFINE_string("output", None, "New model directory to write.", **fv)
+    flags.DEFINE_string("output", None, "Model directory to write (new or empty).", **fv)
     flags.DEFINE_enum("dataset", ssl_config.ENDOVIS, list(ssl_config.DATASETS),
                       "Dataset whose dropout rate is recorded in model_config.json.", **fv)
     flags.DEFINE_integer("base_features", None, "Base features (default: from the checkpoint).",

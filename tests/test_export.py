@@ -1,6 +1,7 @@
 """SavedModel export and checkpoint conversion (library functions and command lines)."""
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -133,5 +134,39 @@ def test_convert_checkpoint_errors(tmp_path):
         convert(original, str(tmp_path / "out"), base_features=16)
     assert not os.path.exists(tmp_path / "out" / "model_config.json")
     convert(original, str(tmp_path / "out"))
-    with pytest.raises(ValueError, match=r"already holds a model"):
+    written = _listing(tmp_path / "out")
+    with pytest.raises(ValueError, match=r"already holds a model converted before "
+                       r"\(conversion\.json\); a conversion never replaces one"):
         convert(original, str(tmp_path / "out"))
+    assert _listing(tmp_path / "out") == written
+
+
+def _listing(folder):
+    """{name: bytes} of every file in ``folder``."""
+    return {name: (folder / name).read_bytes() for name in sorted(os.listdir(folder))}
+
+
+def test_convert_checkpoint_writes_only_into_a_new_or_empty_folder(tmp_path, run_in_process):
+    original_dir = tmp_path / "original"
+    save_tf1(str(original_dir / "model.ckpt-50000"), original_arrays(4, 2, OUTPUTS))
+    before = _listing(original_dir)
+    with pytest.raises(ValueError, match=r"--output '.*original' exists and is not empty, and "
+                       r"is not a folder this command wrote \(no conversion\.json\).*README"):
+        convert(str(original_dir), str(original_dir))
+    assert _listing(original_dir) == before  # its TF1 'checkpoint' state file untouched
+
+    (tmp_path / "empty").mkdir()
+    convert(str(original_dir), str(tmp_path / "empty"))
+    assert os.path.isfile(tmp_path / "empty" / "conversion.json")
+
+    (tmp_path / "notes.txt").write_text("mine")
+    for output, where in [(tmp_path / "notes.txt" / "model", "lies under '.*notes.txt', a file"),
+                          (tmp_path / "notes.txt", "is a file")]:
+        proc = run_in_process("convert_checkpoint", f"--original={original_dir}",
+                              f"--output={output}", expect_ok=False)
+        assert proc.returncode == 1
+        (line,) = proc.stderr.strip().splitlines()
+        assert re.fullmatch(f"experiments.convert_checkpoint: --output '{re.escape(str(output))}' "
+                            f"{where}, not a folder: expected a new or empty directory "
+                            r"\(see README.md\)", line), line
+    assert (tmp_path / "notes.txt").read_text() == "mine"
