@@ -1,7 +1,7 @@
 """Converts a TF1 checkpoint of the original implementation into an ssl-pose model directory.
 
   python -m experiments.convert_checkpoint --original=PATH --output=DIR
-      [--dataset=endovis] [--base_features=N] [--depth=N] [--num_outputs=N] [--ema]
+      [--dataset=endovis|rmit] [--base_features=N] [--depth=N] [--num_outputs=N] [--ema]
 
 --original is a checkpoint prefix written by the original repo's tf.train.Saver
 (e.g. .../model.ckpt-50000) or a directory holding one (its latest). Variable names are those
@@ -9,8 +9,11 @@ of docs/method.md section 3, with or without the "dau-net/" scope; optimizer sta
 --ema loads the ExponentialMovingAverage copies (the teacher of a mean-teacher run) instead.
 
 --base_features, --depth and --num_outputs default to what the checkpoint's shapes say;
-given, they must match it. --dataset sets the dropout rate recorded for fine-tuning (the
-paper's: 0.1 EndoVis, 0.3 RMIT); the activation is the paper's RLReLU.
+given, they must match it. The dataset is the one whose number of maps the checkpoint's output
+has (EndoVis 9, RMIT 4; ssl_pose.config); --dataset, if given, must agree, and is needed only
+for another number (a network of a joint subset). It is recorded in conversion.json, where
+evaluate / predict / export take it from, and sets the dropout rate recorded for fine-tuning
+(the paper's: 0.1 EndoVis, 0.3 RMIT); the activation is the paper's RLReLU.
 
 Writes to DIR, a new or empty folder: a tf.train.Checkpoint(model=...) (ckpt-1),
 model_config.json (the build_dau_net arguments, so train / evaluate / export can rebuild the
@@ -55,19 +58,46 @@ def check_output(output_dir: str) -> None:
                          "replaced: choose a new or empty --output directory (see README.md)")
 
 
-def convert(original: str, output_dir: str, dataset: str = ssl_config.ENDOVIS,
+def dataset_of_outputs(num_outputs: int, dataset: str | None, original: str) -> str:
+    """The dataset of a network of ``original`` with ``num_outputs`` output maps: the one
+    with that many maps (``DatasetSpec.num_maps``: EndoVis 9, RMIT 4), else ``dataset``.
+    ``dataset`` is None or a known name. ValueError naming ``original`` when ``dataset``
+    contradicts the map count, or when no dataset has that many maps and ``dataset`` is None."""
+    counts = ", ".join(f"{name} {spec.num_maps}" for name, spec in ssl_config.SPECS.items())
+    matching = [name for name, spec in ssl_config.SPECS.items() if spec.num_maps == num_outputs]
+    if not matching:
+        if dataset is None:
+            raise ValueError(f"{original!r} has {num_outputs} output maps, no dataset's number "
+                             f"({counts}): give --dataset, the dataset whose joint subset it "
+                             "predicts (see README.md)")
+        return dataset
+    (inferred,) = matching
+    if dataset is not None and dataset != inferred:
+        raise ValueError(f"--dataset={dataset} but {original!r} has {num_outputs} output maps, "
+                         f"{inferred}'s number ({counts}): omit --dataset or give {inferred} "
+                         "(see README.md)")
+    return inferred
+
+
+def convert(original: str, output_dir: str, dataset: str | None = None,
             base_features: int | None = None, depth: int | None = None,
             num_outputs: int | None = None, use_ema: bool = False) -> str:
     """Converts ``original`` into the model directory ``output_dir``; returns the new prefix.
 
-    Raises ValueError (bad dataset, missing / unreadable checkpoint, ``output_dir`` not a new
-    or empty folder: ``check_output``) before any model is built or file written, and
-    CheckpointMismatchError listing every tensor that does not fit.
+    ``dataset`` (recorded in conversion.json, its dropout rate in model_config.json) defaults
+    to the one the checkpoint's number of output maps says (``dataset_of_outputs``). Raises
+    ValueError (unknown dataset or one the map count contradicts, missing / unreadable
+    checkpoint, ``output_dir`` not a new or empty folder: ``check_output``) before any model
+    is built or file written, and CheckpointMismatchError listing every tensor that does not
+    fit.
     """
-    spec = ssl_config.get_spec(dataset)
+    if dataset is not None:
+        ssl_config.get_spec(dataset)
     check_output(output_dir)
     open_original_checkpoint(original)
     inferred = infer_original_config(original)
+    dataset = dataset_of_outputs(inferred["num_outputs"], dataset, original)
+    spec = ssl_config.get_spec(dataset)
     model_config = {
         "base_features": base_features if base_features is not None else inferred["base_features"],
         "depth": depth if depth is not None else inferred["depth"],
@@ -75,9 +105,9 @@ def convert(original: str, output_dir: str, dataset: str = ssl_config.ENDOVIS,
         "dropout": spec.dropout,
         "activation": "rlrelu",
     }
-    if model_config["num_outputs"] != spec.num_maps:
+    if inferred["num_outputs"] != spec.num_maps:
         logging.warning("%d output maps, but %s has %d channels (%s then limbs)",
-                        model_config["num_outputs"], dataset, spec.num_maps, spec.joint_names)
+                        inferred["num_outputs"], dataset, spec.num_maps, spec.joint_names)
     model = build_dau_net(**model_config)
     report = load_original_checkpoint(model, original, use_ema=use_ema)
     logging.info("%s", report.summary())
@@ -96,8 +126,10 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
     fv = {"flag_values": flag_values}
     flags.DEFINE_string("original", None, "Original TF1 checkpoint prefix or directory.", **fv)
     flags.DEFINE_string("output", None, "Model directory to write (new or empty).", **fv)
-    flags.DEFINE_enum("dataset", ssl_config.ENDOVIS, list(ssl_config.DATASETS),
-                      "Dataset whose dropout rate is recorded in model_config.json.", **fv)
+    flags.DEFINE_enum("dataset", None, list(ssl_config.DATASETS),
+                      "Dataset of the network, recorded in conversion.json, its dropout rate in "
+                      "model_config.json (default: the one with the checkpoint's number of "
+                      "output maps, EndoVis 9, RMIT 4).", **fv)
     flags.DEFINE_integer("base_features", None, "Base features (default: from the checkpoint).",
                          lower_bound=1, **fv)
     flags.DEFINE_integer("depth", None, "Resolution levels (default: from the checkpoint).",

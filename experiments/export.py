@@ -8,9 +8,9 @@ written by training or experiments.convert_checkpoint) or one checkpoint prefix 
 directory (ssl_pose.run_dir). The dataset and the network input size are the run's own, from
 its settings.json (for best/ and averaged/, the run's above them): a model trained at 128 x 160
 is exported at 128 x 160. --dataset, if given, must agree. A converted original checkpoint has
-no settings.json: then --dataset (default endovis) gives the paper's input size (EndoVis
-256 x 320, RMIT 288 x 384). --input_height / --input_width override the size; both sides must
-be multiples of 2**(depth-1).
+no settings.json: then the dataset its conversion.json records (else --dataset, default
+endovis) gives the paper's input size (EndoVis 256 x 320, RMIT 288 x 384). --input_height /
+--input_width override the size; both sides must be multiples of 2**(depth-1).
 
 The "serving_default" signature takes `frames`: uint8 RGB, [H, W, 3] or [B, H, W, 3], any H, W.
 It makes the network inputs as training and the predict command do
@@ -126,7 +126,8 @@ def define_flags(flag_values: flags.FlagValues = flags.FLAGS) -> None:
                          "--input_height).", lower_bound=1, **fv)
     flags.DEFINE_enum("dataset", None, list(ssl_config.DATASETS),
                       "Dataset of the model, for the channel names (default: the run's, from "
-                      "its settings.json; endovis for a converted original checkpoint).", **fv)
+                      "its settings.json, or a converted original checkpoint's, from its "
+                      "conversion.json; else endovis).", **fv)
     flags.mark_flags_as_required(["checkpoint", "output"], **fv)
 
 

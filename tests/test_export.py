@@ -11,11 +11,13 @@ from absl import app, flags
 
 from experiments import convert_checkpoint
 from experiments import export as export_command
-from experiments.convert_checkpoint import convert
+from experiments.convert_checkpoint import convert, dataset_of_outputs
 from experiments.export import EXPORT_CONFIG, export
+from ssl_pose import config
 from ssl_pose.confidence import total_variation_np
 from ssl_pose.data.images import network_input
 from ssl_pose.model import build_dau_net
+from ssl_pose.predictor import Predictor
 from ssl_pose.run_dir import load_model, save_model_config
 from original_tf1 import original_arrays, save_tf1
 from test_original_checkpoint import BASE, DEPTH, OUTPUTS, _images
@@ -117,6 +119,7 @@ def test_convert_checkpoint_command_writes_a_model_directory(tmp_path):
     with open(out / "conversion.json") as f:
         conversion = json.load(f)
     assert len(conversion["loaded"]) == 58 and len(conversion["ignored"]["optimizer"]) == 5
+    assert conversion["dataset"] == config.ENDOVIS
     model, _ = load_model(str(out))
     np.testing.assert_allclose(model(_images(), training=False), expected, atol=1e-4, rtol=1e-4)
 
@@ -170,3 +173,44 @@ def test_convert_checkpoint_writes_only_into_a_new_or_empty_folder(tmp_path, run
                             f"{where}, not a folder: expected a new or empty directory "
                             r"\(see README.md\)", line), line
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+@pytest.mark.slow
+def test_a_four_map_checkpoint_converts_to_an_rmit_model_predict_and_export_use(tmp_path):
+    original = str(tmp_path / "original" / "model.ckpt-50000")
+    save_tf1(original, original_arrays(4, 2, config.RMIT_SPEC.num_maps))
+    refused = _parse(convert_checkpoint, f"--original={original}", f"--output={tmp_path / 'a'}",
+                     "--dataset=endovis")
+    with pytest.raises(app.UsageError, match=r"^--dataset=endovis but '.*model\.ckpt-50000' has "
+                       r"4 output maps, rmit's number \(endovis 9, rmit 4\): omit --dataset or "
+                       r"give rmit \(see README.md\)$"):
+        convert_checkpoint.run(refused)
+    assert not os.path.exists(tmp_path / "a")
+
+    out = tmp_path / "converted"
+    convert_checkpoint.run(_parse(convert_checkpoint, f"--original={original}", f"--output={out}"))
+    with open(out / "model_config.json") as f:
+        assert json.load(f) == {"activation": "rlrelu", "base_features": 4, "depth": 2,
+                                "dropout": config.RMIT_SPEC.dropout, "num_outputs": 4}
+    with open(out / "conversion.json") as f:
+        assert json.load(f)["dataset"] == config.RMIT
+    predictor = Predictor.from_run_dir(str(out))  # as predict and evaluate load --checkpoint
+    assert (predictor.spec.name, predictor.input_size) == (config.RMIT, (288, 384))
+    assert predictor.channels == [0, 1, 2, 3]
+    written = export(str(out), str(tmp_path / "saved"))
+    assert (written["dataset"], written["input_size"]) == (config.RMIT, [288, 384])
+    assert written["channels"] == list(config.RMIT_SPEC.joint_names)
+
+
+def test_the_dataset_of_a_conversion_follows_the_number_of_output_maps():
+    assert dataset_of_outputs(9, None, "ckpt") == config.ENDOVIS
+    assert dataset_of_outputs(4, None, "ckpt") == config.RMIT
+    assert dataset_of_outputs(4, config.RMIT, "ckpt") == config.RMIT
+    with pytest.raises(ValueError, match=r"^--dataset=rmit but 'ckpt' has 9 output maps, "
+                       r"endovis's number"):
+        dataset_of_outputs(9, config.RMIT, "ckpt")
+    # Three maps (RMIT's tips and shaft, Tables 2 and 10) are no dataset's whole output.
+    with pytest.raises(ValueError, match=r"^'ckpt' has 3 output maps, no dataset's number "
+                       r"\(endovis 9, rmit 4\): give --dataset"):
+        dataset_of_outputs(3, None, "ckpt")
+    assert dataset_of_outputs(3, config.RMIT, "ckpt") == config.RMIT
