@@ -28,7 +28,10 @@ An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after th
 written. Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the
 chunks written are kept; run again with --resume), as for training. An existing output folder is
 refused unless --resume or --overwrite is given, and only a folder this command wrote (its
-``predict.json``): --overwrite removes only this command's files there.
+``predict.json``): --overwrite removes only this command's files there. Likewise an existing
+--overlay_video file is refused, and the input video always: only the overlay video that the
+folder's marker names (an earlier run's) is replaced, at the end of a run with --resume or
+--overwrite.
 
 --smooth=N (odd, off by default) replaces each joint by its median over N frames along its
 instrument's track (identities kept across frames by Hungarian matching, ``ssl_pose.tracking``)
@@ -49,6 +52,7 @@ from ssl_pose import cli, hardware
 
 FLAGS = flags.FLAGS
 MAX_BATCH = 256
+README = "README.md, 'Pose estimation on a video'"
 
 
 def define_flags() -> None:
@@ -70,7 +74,7 @@ def define_flags() -> None:
                          "else the paper's size for the dataset.")
     flags.DEFINE_integer("input_width", None, "Network input width (as --input_height).")
     flags.DEFINE_string("overlay_video", None, "Write the frames with the skeletons drawn to "
-                        "this .mp4 file.")
+                        "this new .mp4 file (or the one an earlier run of --output wrote).")
     flags.DEFINE_integer("smooth", 0, "Median over this odd number of frames along each "
                          "instrument's track; 0: off (the paper has no smoothing).")
     flags.DEFINE_bool("resume", False, "Continue the run in --output after its last chunk.")
@@ -101,11 +105,33 @@ def _check_flags() -> None:
 
 
 def _check_overlay_path(path: str) -> None:
+    """UsageError naming ``path`` unless --overlay_video may be written there: a .mp4 name in
+    a writable folder, not the --input video, and no file there or at its partial file
+    (``_partial_overlay``) but the overlay video that the marker of --output names (written by
+    an earlier run of that folder, which --resume or --overwrite then replaces)."""
+    from ssl_pose import pose_output
+
     if not path.lower().endswith(".mp4"):
         raise app.UsageError(f"--overlay_video={path}: expected a .mp4 file name")
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder) or not os.access(folder, os.W_OK | os.X_OK):
         raise app.UsageError(f"--overlay_video={path}: {folder} is not a writable folder")
+    if (os.path.isfile(path) and os.path.isfile(FLAGS.input)
+            and os.path.samefile(path, FLAGS.input)):
+        raise app.UsageError(f"--overlay_video={path} is the --input video: name another file "
+                             f"({README})")
+    ours = pose_output.recorded_settings(FLAGS.output).get("overlay_video")
+    for existing in (path, _partial_overlay(path)):
+        if os.path.lexists(existing) and os.path.abspath(path) != ours:
+            raise app.UsageError(
+                f"--overlay_video={path}: {existing} exists and is not an overlay video this "
+                f"command wrote for --output={FLAGS.output}, so it is not replaced: name a new "
+                f"file ({README})")
+
+
+def _partial_overlay(path: str) -> str:
+    """The file the overlay video ``path`` is written to before it is renamed to ``path``."""
+    return f"{path}.partial.mp4"
 
 
 def _predictor():
@@ -211,7 +237,7 @@ def _write_overlay(source, fill) -> int:
     (written beside, then renamed); returns the frame count. No file when there is no frame."""
     from ssl_pose import video
 
-    tmp = f"{FLAGS.overlay_video}.partial.mp4"
+    tmp = _partial_overlay(FLAGS.overlay_video)
     writer = video.VideoWriter(tmp, video.video_fps(source))
     fill(writer)
     writer.close()

@@ -60,6 +60,12 @@ def is_marked(folder: str) -> bool:
     return (read_json(os.path.join(folder, MARKER)) or {}).get("command") == COMMAND
 
 
+def recorded_settings(folder: str) -> dict:
+    """The settings this command's marker in ``folder`` records; {} without such a marker."""
+    marker = read_json(os.path.join(folder, MARKER)) or {}
+    return (marker.get("settings") or {}) if marker.get("command") == COMMAND else {}
+
+
 def own_files(folder: str) -> list[str]:
     """The files of a marked ``folder`` this command writes: the marker, the pose files, the
     chunks and their leftovers, and the overlay video the marker names if it lies inside."""
@@ -69,8 +75,7 @@ def own_files(folder: str) -> list[str]:
     if os.path.isdir(chunks):
         paths += [os.path.join(chunks, n) for n in sorted(os.listdir(chunks))
                   if _CHUNK_NAME.match(n) or _LEFTOVER.match(n)]
-    overlay = ((read_json(os.path.join(folder, MARKER)) or {}).get("settings") or {}).get(
-        "overlay_video")
+    overlay = recorded_settings(folder).get("overlay_video")
     if overlay and os.path.dirname(os.path.abspath(overlay)) == os.path.abspath(folder):
         paths.append(overlay)
     return [p for p in paths if os.path.isfile(p)]
@@ -110,7 +115,7 @@ def remove_own_files(folder: str) -> int:
 
 def changed_settings(folder: str, settings: dict) -> dict:
     """``{name: (recorded, given)}`` of the settings that differ from the marker's."""
-    recorded = (read_json(os.path.join(folder, MARKER)) or {}).get("settings") or {}
+    recorded = recorded_settings(folder)
     return {k: (recorded.get(k), v) for k, v in settings.items() if recorded.get(k) != v}
 
 

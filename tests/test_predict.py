@@ -507,6 +507,38 @@ def test_an_output_folder_is_refused_unless_ours_and_overwrite_removes_only_our_
                                                                str(folder / "f1.jpg")]
 
 
+@pytest.mark.slow
+def test_an_existing_overlay_video_is_refused_unless_this_command_wrote_it(
+        tiny_endovis_run, known_frames, tmp_path, run_in_process):
+    """A file at --overlay_video or at its partial file that the output's marker does not name
+    is refused before any frame and kept; the overlay an earlier run of the output wrote is
+    replaced with --overwrite, but not when it is the input video."""
+    video = write_video(tmp_path / "clip.avi", known_frames[0][:3])
+    out, overlay = tmp_path / "out", tmp_path / "overlay.mp4"
+    args = [f"--checkpoint={tiny_endovis_run}", f"--output={out}", f"--overlay_video={overlay}"]
+    for stranger in (overlay, tmp_path / "overlay.mp4.partial.mp4"):
+        stranger.write_bytes(b"mine")
+        proc = run_in_process("predict", *args, f"--input={video}", expect_ok=False)
+        assert proc.returncode == 1 and (
+            f"--overlay_video={overlay}: {stranger} exists and is not an overlay video this "
+            f"command wrote for --output={out}, so it is not replaced") in proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert stranger.read_bytes() == b"mine" and not out.exists()
+        stranger.unlink()
+
+    run_in_process("predict", *args, f"--input={video}")
+    first = overlay.stat().st_ino
+    proc = run_in_process("predict", *args, f"--input={video}", "--overwrite")
+    assert f"overlay: 3 frames written to {overlay}" in proc.stdout
+    assert overlay.stat().st_ino != first and read_video(overlay) == (3, (WIDTH, HEIGHT))
+    written = overlay.read_bytes()
+    proc = run_in_process("predict", *args, f"--input={overlay}", "--overwrite",
+                          expect_ok=False)
+    assert proc.returncode == 1 and (f"--overlay_video={overlay} is the --input video: name "
+                                     "another file") in proc.stderr
+    assert overlay.read_bytes() == written
+
+
 @pytest.mark.parametrize("flags, message", [
     (["--batch_size=0"], "--batch_size=0: expected 1 to 256"),
     (["--smooth=4"], "--smooth=4: expected 0 (off) or an odd number of frames >= 3"),
