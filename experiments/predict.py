@@ -25,9 +25,12 @@ shows the poses of the pose files: with --smooth, the smoothed ones (the input i
 second time to draw them at the end).
 
 An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
-written. Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the
-chunks written are kept; run again with --resume), as for training. An existing output folder is
-refused unless --resume or --overwrite is given, and only a folder this command wrote (its
+written, with the settings of then (the marker's; refused otherwise): for a folder given as
+--checkpoint or --original_checkpoint, the checkpoint it resolved to then (its latest), so a
+folder whose training has saved a later checkpoint since is refused: give the prefix of then.
+Exit status: 0 when every frame is done, 2 when stopped by SIGINT / SIGTERM (the chunks written
+are kept; run again with --resume), as for training. An existing output folder is refused
+unless --resume or --overwrite is given, and only a folder this command wrote (its
 ``predict.json``): --overwrite removes only this command's files there. Likewise an existing
 --overlay_video file is refused, and the input video always: only the overlay video that the
 folder's marker names (an earlier run's) is replaced, at the end of a run with --resume or
@@ -156,10 +159,13 @@ def _predictor():
 
 
 def _settings(predictor) -> dict:
-    """What fixes the poses of a folder, recorded in its marker and compared by --resume."""
+    """What fixes the poses of a folder, recorded in its marker and compared by --resume: for
+    the checkpoint, the prefix loaded (``predictor.checkpoint``), not the folder given, whose
+    latest checkpoint changes while training goes on."""
     absolute = lambda p: None if p is None else os.path.abspath(p)  # noqa: E731
-    return {"input": absolute(FLAGS.input), "checkpoint": absolute(FLAGS.checkpoint),
-            "original_checkpoint": absolute(FLAGS.original_checkpoint),
+    loaded = os.path.abspath(predictor.checkpoint)
+    return {"input": absolute(FLAGS.input), "checkpoint": loaded if FLAGS.checkpoint else None,
+            "original_checkpoint": loaded if FLAGS.original_checkpoint else None,
             "original_ema": FLAGS.original_ema, "dataset": predictor.spec.name,
             "input_size": list(predictor.input_size), "chunk_size": FLAGS.chunk_size,
             "overlay_video": absolute(FLAGS.overlay_video)}
@@ -174,9 +180,11 @@ def _prepare_folder(settings: dict) -> int:
     if FLAGS.resume and pose_output.is_marked(folder):
         changed = pose_output.changed_settings(folder, settings)
         if changed:
-            listed = "; ".join(f"{k}: {a!r} then, {b!r} now" for k, (a, b) in changed.items())
+            listed = "; ".join(f"{k}: {a!r} then, {b!r} now{_resolved(k, b)}"
+                               for k, (a, b) in changed.items())
             raise app.UsageError(f"--resume: {folder} was written with other settings ({listed}); "
-                                 "give the same flags, or --overwrite to start again")
+                                 "give the same settings, or --overwrite to start again "
+                                 f"({README})")
         pose_output.remove_leftovers(folder)
         chunks = pose_output.written_chunks(folder)
         return chunks[-1][1] + 1 if chunks else 0
@@ -185,6 +193,16 @@ def _prepare_folder(settings: dict) -> int:
         print(f"--overwrite: removed {removed} files of the earlier run in {folder}")
     pose_output.write_marker(folder, settings)
     return 0
+
+
+def _resolved(setting: str, value) -> str:
+    """``", which --FLAG=GIVEN resolves to"`` for the checkpoint prefix ``value`` of a
+    checkpoint setting when its flag gave another path (a folder: its latest checkpoint);
+    "" for another setting or the prefix itself."""
+    given = getattr(FLAGS, setting) if setting in ("checkpoint", "original_checkpoint") else None
+    if value is None or given is None or os.path.abspath(given) == value:
+        return ""
+    return f", which --{setting}={given} resolves to"
 
 
 class _Interrupted(KeyboardInterrupt):

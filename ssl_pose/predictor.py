@@ -151,21 +151,23 @@ class Predictor:
     def from_original_checkpoint(cls, path: str, spec: config.DatasetSpec, input_size=None,
                                  settings: evaluation.EvalSettings = evaluation.EvalSettings(),
                                  batch_size: int = 8, ema: bool = False) -> "Predictor":
-        """The network of a TF1 checkpoint of the original code (a prefix or its folder),
-        its architecture read from the checkpoint (``infer_original_config``), its EMA
-        weights with ``ema``; ``input_size`` defaults to the paper's (``spec.input_size``).
-        ValueError when it is no such checkpoint, its tensors do not fit, the network's depth
-        cannot take the input size or its outputs do not hold ``spec``'s maps."""
+        """The network of a TF1 checkpoint of the original code (a prefix or its folder: its
+        latest, the ``checkpoint`` named), its architecture read from the checkpoint
+        (``infer_original_config``), its EMA weights with ``ema``; ``input_size`` defaults to
+        the paper's (``spec.input_size``). ValueError when it is no such checkpoint, its tensors
+        do not fit, the network's depth cannot take the input size or its outputs do not hold
+        ``spec``'s maps."""
         from ssl_pose.model import build_dau_net, load_original_checkpoint
-        from ssl_pose.model.original_checkpoint import infer_original_config
+        from ssl_pose.model.original_checkpoint import infer_original_config, original_prefix
 
-        cfg = infer_original_config(path)
+        prefix = original_prefix(path)  # once: a folder's latest may change while we load
+        cfg = infer_original_config(prefix)
         model = build_dau_net(**cfg)
-        report = load_original_checkpoint(model, path, ema)
+        report = load_original_checkpoint(model, prefix, ema)
         logging.info("%s", report.summary())
         size = input_size or spec.input_size
         check_input_size(size[0], size[1], cfg["depth"])
-        return cls(model, spec, size, settings, batch_size, checkpoint=path)
+        return cls(model, spec, size, settings, batch_size, checkpoint=prefix)
 
     @property
     def is_oracle(self) -> bool:

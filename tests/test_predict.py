@@ -7,6 +7,7 @@ bilinear resize aligns pixel centres, x' = (x + 0.5) * 300 / 720 - 0.5, y' = (y 
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -327,6 +328,41 @@ def test_a_killed_run_resumes_after_its_last_chunk_and_gives_the_same_poses(
 
 
 @pytest.mark.slow
+def test_resume_refuses_a_run_folder_whose_latest_checkpoint_is_another_now(
+        tiny_endovis_run, known_frames, tmp_path, run_in_process):
+    """The marker records the checkpoint the run folder resolved to; once training has saved a
+    later one there, --resume with the folder is refused before any frame, naming both, and
+    --resume with the prefix of then finishes with the weights of then."""
+    import tensorflow as tf
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_endovis_run, run)
+    then = tf.train.latest_checkpoint(str(run))
+    video = write_video(tmp_path / "clip.avi", known_frames[0][:6])
+    out = tmp_path / "out"
+    args = [f"--input={video}", f"--output={out}", "--chunk_size=3", "--resume"]
+    run_in_process("predict", f"--checkpoint={run}", *args[:-1])
+    assert json.loads((out / "predict.json").read_text())["settings"]["checkpoint"] == then
+    for name in ("000003-000005.json", "../poses.json", "../poses.csv", "../skipped.csv"):
+        (out / "chunks" / name).unlink()  # as a run killed after its first chunk leaves it
+
+    now = str(run / "ckpt-1000")  # training went on in the run folder
+    for path in run.glob(os.path.basename(then) + ".*"):
+        shutil.copy(path, now + path.suffix)
+    (run / "checkpoint").write_text('model_checkpoint_path: "ckpt-1000"\n')
+    proc = run_in_process("predict", f"--checkpoint={run}", *args, expect_ok=False)
+    assert proc.returncode == 1 and (f"--resume: {out} was written with other settings "
+                                     f"(checkpoint: {then!r} then, {now!r} now, which "
+                                     f"--checkpoint={run} resolves to)") in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    assert os.listdir(out / "chunks") == ["000000-000002.json"]
+
+    proc = run_in_process("predict", f"--checkpoint={then}", *args)
+    assert "resuming after frame 2" in proc.stdout and "6 frames predicted" in proc.stdout
+    assert poses(out)["model"] == then
+
+
+@pytest.mark.slow
 def test_an_undecodable_frame_is_skipped_counted_and_listed(tiny_endovis_run, known_frames,
                                                             tmp_path, monkeypatch,
                                                             run_in_process):
@@ -577,6 +613,13 @@ def test_an_original_checkpoint_predicts_with_its_network(known_frames, tmp_path
                    f"--output={tmp_path / 'out'}", "--input_height=32", "--input_width=40")
     result = poses(tmp_path / "out")
     assert result["model"] == prefix and len(result["frames"]) == 3
+    # its folder: the latest checkpoint there, which the marker and poses.json name
+    run_in_process("predict", f"--original_checkpoint={tmp_path / 'original'}",
+                   f"--input={video}", f"--output={tmp_path / 'out-folder'}",
+                   "--input_height=32", "--input_width=40")
+    marker = json.loads((tmp_path / "out-folder" / "predict.json").read_text())
+    assert marker["settings"]["original_checkpoint"] == prefix
+    assert poses(tmp_path / "out-folder")["model"] == prefix
     # Each frame's TV, computed here: the decoded frame resized by OpenCV (bilinear, pixel
     # centres aligned), (v - 127.5) / 127.5, the original network, the anisotropic TV.
     model = build_dau_net(base_features=4, depth=3, num_outputs=9)

@@ -106,20 +106,29 @@ def original_weight_names(model: keras.Model) -> dict:
     return names
 
 
-def open_original_checkpoint(path: str) -> tf.train.CheckpointReader:
-    """A reader of the TF1 checkpoint at ``path`` (a prefix, or a directory: its latest).
+def original_prefix(path: str) -> str:
+    """The TF1 checkpoint prefix ``path`` names: ``path`` itself, or a directory's latest.
 
-    Raises ValueError naming ``path`` if it does not exist or is not a TF checkpoint.
+    Raises ValueError naming ``path`` if it does not exist or a directory holds no checkpoint.
     """
-    prefix = path
     if os.path.isdir(path):
         prefix = tf.train.latest_checkpoint(path)
         if prefix is None:
             raise ValueError(f"no checkpoint in directory {path!r}: expected a 'checkpoint' "
                              f"state file written by tf.train.Saver ({_DOC})")
-    elif not (os.path.exists(path) or os.path.exists(path + ".index")):
+        return prefix
+    if not (os.path.exists(path) or os.path.exists(path + ".index")):
         raise ValueError(f"checkpoint {path!r} does not exist: expected a TF checkpoint prefix "
                          f"(with {path}.index) or a directory holding one ({_DOC})")
+    return path
+
+
+def open_original_checkpoint(path: str) -> tf.train.CheckpointReader:
+    """A reader of the TF1 checkpoint at ``path`` (a prefix, or a directory: its latest).
+
+    Raises ValueError naming ``path`` if it does not exist or is not a TF checkpoint.
+    """
+    prefix = original_prefix(path)
     try:
         return tf.train.load_checkpoint(prefix)
     except (tf.errors.OpError, ValueError) as e:
