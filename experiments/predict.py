@@ -17,12 +17,12 @@ schema of ``evaluate --predictions``, plus each frame's TV band and each joint's
 ``poses.csv`` (one row per frame, instrument and joint: x, y in frame pixels and the joint's
 map value, with the frame's TV and its band: confident / uncertain / low, or nonfinite for maps
 holding NaN or Inf, the bands of ``ssl_pose.video_prediction``), ``skipped.csv`` (frames that
-could not be decoded: skipped, counted in the summary line and listed there), and ``chunks/``,
-the per-chunk results the pose files are assembled from. --overlay_video writes the parsed
-skeletons drawn on the frames, at their own size, with the frame's TV and band
-(``viz.draw_prediction``, as evaluate's --overlays); it has one frame per decoded frame and
-shows the poses of the pose files: with --smooth, the smoothed ones (the input is decoded a
-second time to draw them at the end).
+could not be decoded, or read within the frame count a video announces, its last frames too:
+skipped, counted in the summary line and listed there), and ``chunks/``, the per-chunk results
+the pose files are assembled from. --overlay_video writes the parsed skeletons drawn on the
+frames, at their own size, with the frame's TV and band (``viz.draw_prediction``, as evaluate's
+--overlays); it has one frame per decoded frame and shows the poses of the pose files: with
+--smooth, the smoothed ones (the input is decoded a second time to draw them at the end).
 
 An interrupted run (Ctrl-C, SIGTERM, or killed) continues with --resume after the last chunk
 written, with the settings of then (the marker's; refused otherwise): for a folder given as

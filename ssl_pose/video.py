@@ -75,7 +75,9 @@ def _read_video(path: str, start: int) -> Iterator[Frame]:
     (demuxed) and not decoded. A frame that OpenCV cannot grab or decode is yielded without an
     image; the next grab reads the frame after it. The video ends at the first failed grab at
     or past the frame count the container announces, or after ``MAX_FAILED_GRABS`` failed
-    grabs in a row (failed grabs with no frame read after them are not frames of the video)."""
+    grabs in a row; every failed grab before that, within the announced count, is a frame
+    that cannot be read, the last ones of the video too (a damaged end, or a container that
+    announces more frames than it holds)."""
     capture = open_capture(path)
     announced = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     try:
@@ -83,13 +85,12 @@ def _read_video(path: str, start: int) -> Iterator[Frame]:
         while True:
             if not capture.grab():
                 if index >= announced or len(failed) >= MAX_FAILED_GRABS:
+                    yield from _unreadable(failed, start)
                     return
                 failed.append(index)
                 index += 1
                 continue
-            for i in failed:
-                if i >= start:
-                    yield Frame(i, None, None, "OpenCV cannot read the frame")
+            yield from _unreadable(failed, start)
             failed = []
             if index >= start:
                 ok, image = capture.retrieve()
@@ -99,6 +100,14 @@ def _read_video(path: str, start: int) -> Iterator[Frame]:
             index += 1
     finally:
         capture.release()
+
+
+def _unreadable(indices: list[int], start: int) -> Iterator[Frame]:
+    """A ``Frame`` without an image for each video frame of ``indices`` from ``start`` on,
+    whose grab failed."""
+    for i in indices:
+        if i >= start:
+            yield Frame(i, None, None, "OpenCV cannot read the frame")
 
 
 def frame_files(pattern: str) -> list[str]:

@@ -509,6 +509,33 @@ def test_a_corrupted_video_frame_is_skipped_and_the_frames_after_it_kept(
 
 
 @pytest.mark.slow
+def test_corrupted_frames_at_the_end_of_a_video_are_skipped_not_dropped(
+        tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
+    # No frame is read after the last two, but the container announces 12 frames.
+    frames, keypoints = known_frames
+    video = write_video(tmp_path / "clip.avi", frames)
+    for index in (10, 11):
+        corrupt_mjpg_frame(video, index)
+    render_in_order(monkeypatch, keypoints[:10])
+    out = tmp_path / "out"
+    proc = run_in_process("predict", f"--checkpoint={tiny_endovis_run}", f"--input={video}",
+                          f"--input_height={INPUT[0]}", f"--input_width={INPUT[1]}",
+                          f"--output={out}")
+    assert "10 frames predicted, 2 skipped (frames 10, 11; skipped.csv)" in proc.stdout
+    assert "announced" not in proc.stdout  # no note: every announced frame is accounted for
+    with open(out / "skipped.csv", newline="") as f:
+        assert list(csv.reader(f)) == [["frame", "image_path", "reason"],
+                                       ["10", "", "OpenCV cannot read the frame"],
+                                       ["11", "", "OpenCV cannot read the frame"]]
+    result = poses(out)
+    assert [(s["frame"], s["reason"]) for s in result["skipped"]] == [
+        (10, "OpenCV cannot read the frame"), (11, "OpenCV cannot read the frame")]
+    assert [f["frame"] for f in result["frames"]] == list(range(10))
+    assert (result["frames_announced"], result["frames_read"]) == (12, 12)
+    assert_found_where_known(result["frames"], keypoints[:10])
+
+
+@pytest.mark.slow
 def test_an_output_folder_is_refused_unless_ours_and_overwrite_removes_only_our_files(
         tiny_endovis_run, known_frames, tmp_path, monkeypatch, run_in_process):
     frames, keypoints = known_frames
