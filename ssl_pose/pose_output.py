@@ -94,9 +94,11 @@ def check_folder(folder: str, overwrite: bool, resume: bool) -> None:
         if not (overwrite or resume):
             raise ValueError(f"--output={folder} holds the poses of an earlier run: pass "
                              "--resume to continue it or --overwrite to replace its files")
-    existing = folder
-    while not os.path.isdir(existing):
-        existing = os.path.dirname(os.path.abspath(existing))
+    existing = os.path.abspath(folder)
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        raise ValueError(f"--output={folder} lies under {existing}, a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise ValueError(f"--output={folder}: {existing} is not writable")
 

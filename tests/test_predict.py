@@ -553,6 +553,10 @@ def test_an_output_folder_is_refused_unless_ours_and_overwrite_removes_only_our_
                           expect_ok=False)
     assert proc.returncode == 1 and "holds files but no predict.json" in proc.stderr
     assert os.listdir(foreign) == ["notes.txt"]
+    under = foreign / "notes.txt" / "poses"
+    proc = run_in_process("predict", *args, f"--output={under}", expect_ok=False)
+    assert proc.returncode == 1 and (f"--output={under} lies under {foreign / 'notes.txt'}, a "
+                                     "file, not a folder") in proc.stderr, proc.stderr
 
     out = tmp_path / "out"
     run_in_process("predict", *args, f"--output={out}")
