@@ -265,7 +265,9 @@ def load_and_train(settings, strategy, model_dir: str, lock) -> int:
     except resume.SettingsChangedError as e:  # a field compared only once the data are loaded
         raise app.UsageError(str(e)) from None
     print(f"{result.status} at step {result.step}; latest checkpoint {result.checkpoint}"
-          + (f"; best {result.best}" if result.best else ""))
+          + (f"; best {result.best}" if result.best else "")
+          + (f"; {result.skipped_samples} training sample(s) skipped (unreadable)"
+             if result.skipped_samples else ""))
     return 0 if result.status == loop.COMPLETED else 2
 
 

@@ -140,6 +140,23 @@ def test_unreadable_frames_are_skipped_and_counted(train_records, tmp_path):
     assert table.evaluated_records == [records[0], records[2], records[1]]
 
 
+def test_a_training_sample_that_cannot_be_made_is_skipped_and_counted(train_records, tmp_path):
+    """A cached frame damaged during a run: the stream drops its samples and the next element
+    counts them (pipeline.SKIPPED_KEY), so the training loop can report them."""
+    records = [r for r in train_records if r.labelled][:3]
+    table = pipeline.make_frame_table(records, SPEC, SIZE, cache_dir=str(tmp_path / "cache"))
+    with open(table.paths[1], "wb") as f:
+        f.write(b"damaged")
+    settings = _settings(augment_policy="none", batch_size=2)
+    batches = _take(pipeline.build_train_dataset("labelled", SPEC, table, settings), 3)
+    rows = [int(pipeline._record_index(tf.constant(i, tf.int64), 3, settings.seed,
+                                       pipeline._LABELLED)) for i in range(12)]
+    kept = [i for i, row in enumerate(rows) if row != 1][:6]
+    expected = [i - previous - 1 for previous, i in zip([-1] + kept, kept)]
+    assert [int(v) for b in batches for v in b[pipeline.SKIPPED_KEY]] == expected
+    assert sum(expected) == rows[:kept[-1]].count(1) > 0
+
+
 def test_an_evaluation_counts_a_skipped_frame_and_its_labels_as_misses(train_records, tmp_path):
     """Oracle maps of the readable frames: every label of theirs is found, every label of the
     unreadable one is a false negative."""

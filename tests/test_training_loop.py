@@ -17,6 +17,7 @@ import pytest
 import tensorflow as tf
 
 from ssl_pose.data import sources
+from ssl_pose.data.pipeline import SKIPPED_KEY
 from ssl_pose.model import build_dau_net
 from ssl_pose.run_dir import load_model, load_model_config, restore_weights
 from ssl_pose.training import NonFiniteLossError, model_config, train
@@ -102,6 +103,27 @@ def test_resumed_run_ends_with_identical_weights(source, tmp_path):
     assert iterations_a == iterations_b == 6
     for a, b in zip(weights_a, weights_b):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.slow
+def test_samples_the_pipeline_skipped_are_reported_as_they_happen_and_counted(source, tmp_path):
+    """The stream counts the samples its error skipping dropped before each sample
+    (pipeline.SKIPPED_KEY): here 3 before step 3's batch."""
+    settings = tiny_settings(iterations=4, checkpoint_every=100)
+    fn = pipeline_fn(settings, source)
+
+    def with_skips(start):
+        def edit(step, batch):
+            dropped = tf.one_hot(2, BATCH, on_value=3, off_value=0, dtype=tf.int64)
+            return dict(batch, **{SKIPPED_KEY: tf.where(tf.equal(step, 2), dropped,
+                                                        batch[SKIPPED_KEY])})
+        return fn(start).enumerate(start).map(edit)
+
+    out = io.StringIO()
+    result = train(settings, with_skips, str(tmp_path), progress_stream=out)
+    assert (result.status, result.skipped_samples) == ("completed", 3)
+    assert ("step 3: 3 training sample(s) could not be made and were skipped (3 in this run; "
+            "TensorFlow's warning names the error)") in out.getvalue()
 
 
 @pytest.mark.slow

@@ -362,12 +362,30 @@ def _pseudo_maps_fn(folder: str, labels, header, input_size):
 _graph_fn = tf.autograph.experimental.do_not_convert
 
 
+SKIPPED_KEY = "skipped_before"
+
+
 def _stream(n: int, start: int, fn, batch: int, parallel: int) -> tf.data.Dataset:
-    """Samples start, start+1, ... mapped by ``fn`` in order and batched."""
+    """Samples start, start+1, ... mapped by ``fn`` in order and batched.
+
+    A sample whose map fails (an unreadable file) is dropped by tf.data's error skipping,
+    which logs the error, and counted: every element holds ``SKIPPED_KEY``, int64, the number
+    of samples dropped just before it (0 unless one was), so that the batch's sum is what the
+    training loop reports.
+    """
     ds = tf.data.Dataset.range(start, np.iinfo(np.int64).max)
-    ds = ds.map(_graph_fn(fn), num_parallel_calls=parallel, deterministic=True)
+    ds = ds.map(_graph_fn(lambda i: (i, fn(i))), num_parallel_calls=parallel,
+                deterministic=True)
     ds = ds.ignore_errors(log_warning=True)
+    ds = ds.scan(tf.constant(start - 1, tf.int64), _graph_fn(_count_dropped))
     return ds.batch(batch, drop_remainder=True)
+
+
+def _count_dropped(previous: tf.Tensor, indexed):
+    """``scan`` step over ``(sample index, element)``: the element with ``SKIPPED_KEY``, the
+    samples between ``previous`` and this one, which error skipping dropped."""
+    index, element = indexed
+    return index, {**element, SKIPPED_KEY: index - previous - 1}
 
 
 def build_train_dataset(stream: str, spec: config.DatasetSpec, labelled: FrameTable,

@@ -38,9 +38,11 @@ import sys
 from typing import Callable, Iterable
 
 import keras
+import numpy as np
 import tensorflow as tf
 
 from ssl_pose import hardware, run_lock
+from ssl_pose.data.pipeline import SKIPPED_KEY
 from ssl_pose.model import (
     build_dau_net,
     dropout_seed_variables,
@@ -88,7 +90,10 @@ class TrainResult:
 
     ``status`` is "completed" (reached ``loop.iterations``) or "interrupted" (signal or
     ``stop_at_step``); ``step`` the optimizer steps done in total; ``history`` the loss terms
-    of every step of this call (floats); ``checkpoint`` the latest checkpoint prefix.
+    of every step of this call (floats); ``checkpoint`` the latest checkpoint prefix;
+    ``skipped_samples`` the training samples of this call that could not be made (an
+    unreadable file; ``ssl_pose.data.pipeline.SKIPPED_KEY``), so that the later ones moved
+    forward.
     """
 
     status: str
@@ -97,6 +102,7 @@ class TrainResult:
     history: list
     checkpoint: str | None
     best: dict | None = None
+    skipped_samples: int = 0
 
 
 def model_config(settings: TrainSettings) -> dict:
@@ -486,13 +492,24 @@ def _periodic_actions(settings: TrainSettings, trainer: Trainer, summaries: Trai
     return actions
 
 
+def _skipped_samples(strategy, batch) -> int:
+    """The samples the input pipeline dropped before those of ``batch`` (its ``SKIPPED_KEY``
+    summed over replicas; 0 for a dataset without it)."""
+    if not isinstance(batch, dict) or SKIPPED_KEY not in batch:
+        return 0
+    return int(sum(np.sum(t) for t in strategy.experimental_local_results(batch[SKIPPED_KEY])))
+
+
 def _run_steps(trainer: Trainer, dataset_fn, end: int, iterations: int,
-               actions: list[PeriodicAction], progress: Progress, stop: SignalStop) -> list:
+               actions: list[PeriodicAction], progress: Progress,
+               stop: SignalStop) -> tuple[list, int]:
     """Trains from ``trainer.start`` to step ``end`` (or to the step that sees a stop signal),
-    running the due ``actions`` after each step; returns the loss terms of every step."""
+    running the due ``actions`` after each step; returns the loss terms of every step and the
+    number of training samples the input pipeline skipped, each reported as it happens."""
     strategy = trainer.strategy
     iterator = iter(strategy.experimental_distribute_dataset(dataset_fn(trainer.start)))
     history = []
+    skipped = 0
     step = trainer.start
     with stop.listening():
         while step < end:
@@ -502,6 +519,12 @@ def _run_steps(trainer: Trainer, dataset_fn, end: int, iterations: int,
                 raise RuntimeError(
                     f"the training dataset ended after step {step}, before "
                     f"iterations={iterations}; dataset_fn must repeat") from None
+            dropped = _skipped_samples(strategy, batch)
+            if dropped:
+                skipped += dropped
+                progress.message(
+                    f"step {step + 1}: {dropped} training sample(s) could not be made and were "
+                    f"skipped ({skipped} in this run; TensorFlow's warning names the error)")
             values = {k: float(v) for k, v in trainer.train_step(batch).items()}
             step += 1
             _check_finite(step, values, trainer.saver)
@@ -515,7 +538,7 @@ def _run_steps(trainer: Trainer, dataset_fn, end: int, iterations: int,
                 raise _diverged(step, str(e), trainer.saver, from_loss=False) from None
             if outcome.last:
                 break
-    return history
+    return history, skipped
 
 
 def _bytes_to_save(trainer: Trainer, best) -> tuple[int, str]:
@@ -545,13 +568,14 @@ def _train(settings, dataset_fn, model_dir, evaluate_fn, strategy, chief, config
     stop = SignalStop(progress)
     actions = _periodic_actions(settings, trainer, summaries, progress, stop, evaluate_fn, best)
     end = loop.iterations if stop_at_step is None else min(loop.iterations, stop_at_step)
-    history = []
+    history, skipped = [], 0
     if trainer.start < end:
-        history = _run_steps(trainer, dataset_fn, end, loop.iterations, actions, progress, stop)
+        history, skipped = _run_steps(trainer, dataset_fn, end, loop.iterations, actions,
+                                      progress, stop)
         progress.close()
     summaries.flush()
     step = trainer.start + len(history)
     best_info = ({"metric": best.metric, "value": best.best_value, "step": best.best_step}
                  if best is not None else None)
     return TrainResult(COMPLETED if step >= loop.iterations else INTERRUPTED, step,
-                       trainer.start, history, trainer.saver.latest, best_info)
+                       trainer.start, history, trainer.saver.latest, best_info, skipped)
