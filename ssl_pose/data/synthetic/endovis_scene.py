@@ -11,9 +11,11 @@ the whole range of motion, while motion blur always uses the displacement over o
 Instruments: training and test sequences 1-4 use the ``needle_driver`` family (grey shaft,
 short straight jaws); test sequences 5-6 use ``curved_grasper`` (black, thinner shaft, long
 curved jaws), never seen in training, as EndoVis test 5-6 contain other instruments.
-Tool ids mirror the release: tool1 enters from the right, tool2 from the left (train 1, 3,
-test 1); test 5-6 use tool1 and tool4. Train 3's tool2 leaves the view for the middle third of
-the sequence.
+Tool ids follow the release's: tool1 enters from the right, tool2 from the left (train 1 and
+test 1, the release's two-instrument sequences of tool1 and tool2); test 5-6 use tool1 and
+tool4. Departure: train 3, whose release labels tool1 only, has tool2 too here, out of the view
+for the middle third of the sequence, so the stand-in has more two-instrument training frames
+than the release (data/README.md).
 """
 from __future__ import annotations
 
