@@ -134,6 +134,21 @@ def test_allow_changes_resumes_and_records_each_change_at_the_step_resumed_from(
     assert (run.dataset, run.input_size) == ("endovis", (32, 40))
 
 
+def test_holding_out_a_validation_split_on_resume_is_refused_before_the_data_load(
+        train, run_copy):
+    """The tiny run trained on every labelled frame: periodic evaluation on a validation split
+    would change the frames it trains on, so no --allow_changes can resume it that way."""
+    path = run_copy / SETTINGS_FILE
+    before = path.read_bytes()
+    line = _one_line_error(train(f"--iterations={TINY_STEP + 3}", "--eval_every=3",
+                                 "--allow_changes=loop.eval_every"))
+    assert (f"'{run_copy}' holds a run that trained on every labelled training frame, and "
+            "periodic evaluation on a validation split (--eval_every with "
+            "--best_split=validation) would hold some of them out: resume it without "
+            "--eval_every, or with --best_split=test") in line
+    assert path.read_bytes() == before
+
+
 def test_allow_changes_refuses_an_unknown_name_listing_the_valid_ones(train):
     line = _one_line_error(train("--allow_changes=learning_rate", "--learning_rate=0.002"))
     assert "unknown setting(s) learning_rate (--learning_rate sets optimizer.learning_rate)" in line

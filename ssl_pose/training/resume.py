@@ -175,6 +175,26 @@ def _describe(change: Change) -> str:
     return f"{change.path} ({flag}): {_show(change.old)} -> {_show(change.new)}"
 
 
+def _check_same_training_frames(model_dir: str, values: dict, settings: S.TrainSettings) -> None:
+    """SettingsChangedError when ``settings`` would hold out a validation split of the training
+    frames and the recorded run (settings.json ``values``) did not, or the reverse: periodic
+    evaluation on the validation split (``TrainSettings.holds_out_validation``) changes the
+    frames a run trains on, which no resume may do."""
+    loop = values.get("loop") or {}
+    recorded = bool(loop.get("eval_every")) and loop.get("best_split") == S.VALIDATION
+    if recorded == settings.holds_out_validation:
+        return
+    if recorded:
+        how = ("trained without its validation split, which periodic evaluation on it holds "
+               "out: resume it with its --eval_every and --best_split=validation")
+    else:
+        how = ("trained on every labelled training frame, and periodic evaluation on a "
+               "validation split (--eval_every with --best_split=validation) would hold some "
+               "of them out: resume it without --eval_every, or with --best_split=test")
+    raise SettingsChangedError(f"{model_dir!r} holds a run that {how}, or train a new run in "
+                               f"another --model_dir ({_DOC})")
+
+
 def check_resume(model_dir: str, settings: S.TrainSettings, allow_changes: Iterable[str] = (),
                  unknown: Iterable[str] = ()) -> Resume:
     """Whether resolved ``settings`` may train in ``model_dir`` (module docstring); reads
@@ -202,6 +222,7 @@ def check_resume(model_dir: str, settings: S.TrainSettings, allow_changes: Itera
         return Resume()
     path = os.path.join(model_dir, SETTINGS_FILE)
     values, history = read_settings(model_dir)
+    _check_same_training_frames(model_dir, values, settings)
     changes = differences(values, settings, path, unknown)
     refused = [c for c in changes if _is_fixed(c)
                or (c.path not in allowed and not _is_free(c, values, settings))]
