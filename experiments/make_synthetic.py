@@ -120,7 +120,7 @@ def make_contact_sheet(dataset: str, records, path: str) -> None:
         if image is None:
             raise FileNotFoundError(f"frame {r.image_path} could not be read")
         images.append(viz.draw_skeleton(image, r.keypoints, spec, bgr=True))
-        captions.append(f"{r.split}{r.sequence} frame {r.frame_index}")
+        captions.append(f"SYNTHETIC {r.split}{r.sequence} frame {r.frame_index}")
     sheet = viz.contact_sheet(images, columns=3, captions=captions, tile_width=480)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     if not cv2.imwrite(path, sheet):

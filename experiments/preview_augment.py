@@ -33,8 +33,9 @@ def define_flags():
     flags.DEFINE_integer("seed", 0, "Seed of the random op parameters.")
 
 
-def preview_grid(spec, table, ops, samples, seed, input_size, columns=5):
-    """uint8 RGB grid, maps overlaid: per frame 'input' then each op, ``columns`` per row."""
+def preview_grid(spec, table, ops, samples, seed, input_size, columns=5, synthetic=False):
+    """uint8 RGB grid, maps overlaid: per frame 'input' then each op, ``columns`` per row;
+    each caption starts with SYNTHETIC when ``synthetic`` (frames of the stand-in)."""
     import tensorflow as tf
 
     from ssl_pose import viz
@@ -59,7 +60,7 @@ def preview_grid(spec, table, ops, samples, seed, input_size, columns=5):
                 out = augment.OPS[op](sample, s)
             rgb = viz.to_uint8_rgb(out["image"].numpy())
             tiles.append(viz.overlay_maps(rgb, out["maps"].numpy(), spec))
-            captions.append(f"frame {r + 1}: {op}")
+            captions.append(f"{'SYNTHETIC ' if synthetic else ''}frame {r + 1}: {op}")
     return viz.contact_sheet(tiles, columns=min(columns, len(tiles)), captions=captions,
                              tile_width=max(input_size[1], 240))
 
@@ -81,15 +82,19 @@ def main(argv):
         raise app.UsageError(f"unknown ops {unknown}; expected some of {known}")
     if FLAGS.samples < 1:
         raise app.UsageError(f"--samples={FLAGS.samples}: expected >= 1")
+    if not FLAGS.output.lower().endswith(".png"):
+        raise app.UsageError(f"--output={FLAGS.output}: expected a .png file name")
     source = sources.resolve_source(FLAGS.dataset, FLAGS.data_root, profile=FLAGS.profile)
     records, _ = sources.load_split(source, "train")
     labelled = [r for r in records if r.labelled and r.num_instruments]
     # Prefer frames with two instruments first: they show random swapping best.
     labelled.sort(key=lambda r: -r.num_instruments)
     table = pipeline.make_frame_table(labelled[: FLAGS.samples + 1], spec, spec.input_size)
-    grid = preview_grid(spec, table, ops, FLAGS.samples, FLAGS.seed, spec.input_size)
+    grid = preview_grid(spec, table, ops, FLAGS.samples, FLAGS.seed, spec.input_size,
+                        synthetic=source.synthetic)
     os.makedirs(os.path.dirname(os.path.abspath(FLAGS.output)), exist_ok=True)
-    cv2.imwrite(FLAGS.output, grid[..., ::-1])
+    if not cv2.imwrite(FLAGS.output, grid[..., ::-1]):
+        raise OSError(f"could not write {FLAGS.output} (a writable folder is needed)")
     print(f"wrote {FLAGS.output} ({len(ops)} ops x {min(FLAGS.samples, len(table))} frames, "
           f"{source.description})")
 

@@ -667,3 +667,27 @@ def test_random_geometric_ops_are_deterministic_given_the_seed(name):
     for key, value in run(1).items():
         np.testing.assert_array_equal(value, first[key])
     assert any(not np.array_equal(run(n)["image"], first["image"]) for n in (2, 3, 4))
+
+
+@pytest.mark.slow
+def test_the_preview_command_titles_stand_in_frames_synthetic(run_in_process, monkeypatch,
+                                                              smoke_endovis_root, tmp_path):
+    from ssl_pose import viz
+
+    proc = run_in_process("preview_augment", f"--output={tmp_path / 'preview.jpg'}",
+                          expect_ok=False)
+    assert proc.returncode == 1 and "expected a .png file name" in proc.stderr
+    drawn, sheet = [], viz.contact_sheet
+
+    def recording_sheet(images, columns, captions=None, **kwargs):
+        drawn.extend(captions)
+        return sheet(images, columns, captions, **kwargs)
+
+    monkeypatch.setattr(viz, "contact_sheet", recording_sheet)
+    output = tmp_path / "preview.png"
+    proc = run_in_process("preview_augment", f"--data_root={smoke_endovis_root}",
+                          "--samples=1", "--ops=hflip", f"--output={output}")
+    assert "(1 ops x 1 frames, SYNTHETIC stand-in" in proc.stdout
+    assert drawn == ["SYNTHETIC frame 1: input", "SYNTHETIC frame 1: hflip"]
+    grid = cv2.imread(str(output))
+    assert grid is not None and grid.shape[1] > grid.shape[0]  # two tiles side by side
