@@ -33,6 +33,7 @@ from ssl_pose import cli, config as ssl_config
 from ssl_pose.jsonfile import write_json
 from ssl_pose.model import build_dau_net, load_original_checkpoint
 from ssl_pose.run_dir import CONVERSION_FILE, MODEL_CONFIG_FILE, save_model_config
+from ssl_pose.run_lock import nearest_existing
 from ssl_pose.model.original_checkpoint import infer_original_config, open_original_checkpoint
 
 
@@ -41,9 +42,7 @@ def check_output(output_dir: str) -> None:
     folder, and not under a file. A non-empty folder is refused whoever wrote it: a
     conversion never replaces files, its own earlier output (with conversion.json) included."""
     target = os.path.abspath(output_dir)
-    existing = target
-    while not os.path.lexists(existing):
-        existing = os.path.dirname(existing)
+    existing = nearest_existing(target)
     if not os.path.isdir(existing):
         where = "is a file" if existing == target else f"lies under {existing!r}, a file"
         raise ValueError(f"--output {output_dir!r} {where}, not a folder: expected a new or "

@@ -26,6 +26,7 @@ from ssl_pose import cli, config, viz
 from ssl_pose.data import layout
 from ssl_pose.data.synthetic import PROFILES, check_replaceable, generate_atomically
 from ssl_pose.data.synthetic.writer import add_to_marker
+from ssl_pose.run_lock import nearest_existing
 
 FLAGS = flags.FLAGS
 
@@ -60,9 +61,7 @@ def check_contact_sheet(path: str, output: str) -> None:
     if not path.lower().endswith(".png"):
         raise ValueError(f"{name}: expected a .png file name")
     path = os.path.abspath(path)
-    parent = os.path.dirname(path)
-    while not os.path.exists(parent):
-        parent = os.path.dirname(parent)
+    parent = nearest_existing(os.path.dirname(path))
     if not os.path.isdir(parent):
         raise ValueError(f"{name}: {parent} is a file, so the sheet's folder cannot be made")
     if os.path.exists(path) and not path.startswith(output + os.sep):

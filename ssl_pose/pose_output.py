@@ -38,6 +38,7 @@ import numpy as np
 from ssl_pose import config
 from ssl_pose.jsonfile import read_json, write_json
 from ssl_pose.predictions import joint_values, predictions_file
+from ssl_pose.run_lock import nearest_existing
 from ssl_pose.video import VideoWriter
 
 MARKER = "predict.json"
@@ -94,9 +95,7 @@ def check_folder(folder: str, overwrite: bool, resume: bool) -> None:
         if not (overwrite or resume):
             raise ValueError(f"--output={folder} holds the poses of an earlier run: pass "
                              "--resume to continue it or --overwrite to replace its files")
-    existing = os.path.abspath(folder)
-    while not os.path.exists(existing):
-        existing = os.path.dirname(existing)
+    existing = nearest_existing(folder)
     if not os.path.isdir(existing):
         raise ValueError(f"--output={folder} lies under {existing}, a file, not a folder")
     if not os.access(existing, os.W_OK | os.X_OK):

@@ -185,7 +185,7 @@ def _missing_folders(path: str) -> list[str]:
     return missing
 
 
-def _nearest_existing(path: str) -> str:
+def nearest_existing(path: str) -> str:
     """``path`` if it exists, else its nearest existing ancestor (where it would be made)."""
     missing = _missing_folders(path)
     return os.path.dirname(missing[0]) if missing else os.path.abspath(path)
@@ -195,7 +195,7 @@ def check_writable(folder: str) -> None:
     """Checks that files can be created and removed in ``folder`` (or, when it does not exist
     yet, in the nearest existing folder above it, where it would be made) with a probe file
     ``.write-probe-*``; RunDirError naming ``folder`` otherwise."""
-    where = _nearest_existing(folder)
+    where = nearest_existing(folder)
     try:
         fd, probe = tempfile.mkstemp(dir=where, prefix=PROBE_PREFIX)
         os.close(fd)
@@ -211,7 +211,7 @@ def check_free_space(folder: str, need: int, what: str = "a checkpoint") -> None
     """RunDirError naming ``folder`` and ``what`` (the saves ``need`` is for, e.g. "a
     checkpoint, best/ and averaged/") when its disk has fewer than ``need`` bytes free
     (``shutil.disk_usage``)."""
-    free = shutil.disk_usage(_nearest_existing(folder)).free
+    free = shutil.disk_usage(nearest_existing(folder)).free
     if free < need:
         raise RunDirError(f"not enough free disk space in {folder!r} for {what}: about "
                           f"{need} bytes are needed, {free} are free; free some space or give a "
